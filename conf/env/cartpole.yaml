@@ -1,0 +1,8 @@
+# Gymnasium's CartPole-v1 (its own physics), one sub-env per run.
+defaults:
+  - /schema/env/cartpole@_here_
+  - _self_
+
+max_episode_steps: 500
+# typical ranges of [x, x_dot, theta, theta_dot]; the episode ends at |x| > 2.4, |theta| > 0.2095
+bounds: [[-2.4, 2.4], [-3.0, 3.0], [-0.2095, 0.2095], [-3.5, 3.5]]

@@ -1,0 +1,13 @@
+# Double inverted pendulum on a cart (DPOAC paper, 002 seed): Lagrangian model,
+# RK4 (or scipy DOP853) at dt = 0.02 s, 500-step episodes, starts within 0.1 rad of upright.
+#   rl-lab env=dpoac agent=tabular_q      |  rl-lab env=dpoac agent=lqr
+defaults:
+  - /schema/env/dpoac@_here_
+  - _self_
+
+force_max: 30.0      # with 2 levels the snapped LQR balances 100% of starts (README, Figures)
+force_levels: 2
+integrator: rk4
+substeps: 2
+# typical ranges of [x, th1, th2, x', th1', th2'] for discretising/normalising agents
+bounds: [[-2.4, 2.4], [-0.5, 0.5], [-0.5, 0.5], [-3.0, 3.0], [-5.0, 5.0], [-8.0, 8.0]]

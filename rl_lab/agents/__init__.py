@@ -1,0 +1,7 @@
+"""Agents: the registry entries rl-lab provides (interface in :mod:`rl_lab.agents.base`)."""
+
+from rl_lab.registry import agents
+
+agents.register("tabular_q", "rl_lab.agents.tabular_q:TabularQ", description="tabular Q-learning on discretised bins")
+agents.register("random", "rl_lab.agents.baselines:RandomAgent", description="uniform random actions")
+agents.register("lqr", "rl_lab.agents.baselines:LQRAgent", description="DPOAC LQR controller (reference)")

@@ -1,0 +1,157 @@
+"""The agent interface: what the runner gives an agent and what it asks back.
+
+An agent holds the state of all R runs of an experiment on a leading run axis
+and answers batched calls; the runner owns stepping, episode accounting,
+schedules and logging (see :mod:`rl_lab.runner`). Every agent, built-in or
+plugin, is constructed with keyword arguments only::
+
+    Agent(config=..., observation_space=..., action_space=..., num_runs=R,
+          rngs=[np.random.Generator per run], env_config=...)
+
+and answers:
+
+* ``act(obs_RO, epsilon_R) -> actions_R``: one action per run, exploring with
+  that run's epsilon;
+* ``greedy(obs_RO) -> actions_R``: the same with epsilon = 0;
+* ``learn(batch)``: one :class:`Transitions` row per run, with ``batch.mask_R``
+  false where that row is not a transition (a finished run, an autoreset step);
+* ``end_episodes(done_R)``: hook called with the runs whose episode just ended;
+* ``state_dict() / load_state_dict()``: numpy arrays only, for saving.
+
+Runs never share randomness: run k draws only from ``rngs[k]``, so its numbers
+do not depend on which runs share its batch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import gymnasium
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Transitions:
+    """One step of all R runs (index 0 is the run)."""
+
+    obs_RO: np.ndarray  # observation the action was chosen in
+    action_R: np.ndarray  # int64 action taken
+    reward_R: np.ndarray  # float reward received
+    next_obs_RO: np.ndarray  # observation after the step
+    terminated_R: np.ndarray  # bool: episode ended in a terminal state (no bootstrap)
+    truncated_R: np.ndarray  # bool: episode cut by a time limit (bootstrap)
+    mask_R: np.ndarray  # bool: this row is a real transition of a live run
+
+
+class UniformStreams:
+    """Per-run uniform random numbers, drawn in blocks.
+
+    Calling R generators once per step is a Python loop over runs on the hot
+    path; instead each run's generator fills a block of ``block`` steps at
+    once and the runner reads one column per step (seeds as data). Run k's
+    numbers depend only on ``rngs[k]``.
+    """
+
+    def __init__(self, rngs: Sequence[np.random.Generator], per_step: int, block: int = 4096):
+        self.rngs = list(rngs)
+        self.per_step = per_step
+        self.block = block
+        self._pos = block
+        self._buf = np.empty((len(self.rngs), block, per_step))
+
+    def next(self) -> np.ndarray:
+        """(R, per_step) uniforms in [0, 1) for this step."""
+        if self._pos == self.block:
+            for k, rng in enumerate(self.rngs):
+                self._buf[k] = rng.random((self.block, self.per_step))
+            self._pos = 0
+        out = self._buf[:, self._pos]
+        self._pos += 1
+        return out
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "pos": self._pos,
+            "buf": self._buf.copy(),
+            "rngs": [rng.bit_generator.state for rng in self.rngs],
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._pos = int(state["pos"])
+        self._buf = np.array(state["buf"])
+        for rng, s in zip(self.rngs, state["rngs"], strict=True):
+            rng.bit_generator.state = s
+
+
+def epsilon_greedy(q_RA: np.ndarray, epsilon_R: np.ndarray, u_R2: np.ndarray) -> np.ndarray:
+    """Epsilon-greedy actions with uniform tie-breaking among maximal Q values.
+
+    The DPOAC paper (sec. 5.2.1) breaks ties at random; argmax would always
+    pick the first action, which biases an all-zero initial table. ``u_R2``
+    holds two uniforms per run: column 0 decides explore vs exploit, column 1
+    picks the random action or the tied maximiser.
+
+    >>> q = np.array([[1.0, 3.0, 3.0], [5.0, 0.0, 0.0]])
+    >>> epsilon_greedy(q, np.zeros(2), np.array([[0.5, 0.9], [0.5, 0.1]])).tolist()
+    [2, 0]
+    >>> epsilon_greedy(q, np.ones(2), np.array([[0.5, 0.1], [0.5, 0.9]])).tolist()
+    [0, 2]
+    """
+    n_runs, n_actions = q_RA.shape
+    explore_R = u_R2[:, 0] < epsilon_R
+    random_R = np.minimum((u_R2[:, 1] * n_actions).astype(np.int64), n_actions - 1)
+    ties_RA = q_RA == q_RA.max(axis=1, keepdims=True)
+    n_ties_R = ties_RA.sum(axis=1)
+    pick_R = np.minimum((u_R2[:, 1] * n_ties_R).astype(np.int64), n_ties_R - 1)
+    # index of the pick_R-th True in each row
+    greedy_R = np.argmax(np.cumsum(ties_RA, axis=1) > pick_R[:, None], axis=1)
+    return np.where(explore_R, random_R, greedy_R)
+
+
+class Agent:
+    """Base class documenting the interface; subclasses override the calls."""
+
+    def __init__(
+        self,
+        *,
+        config: Any,
+        observation_space: gymnasium.Space,
+        action_space: gymnasium.Space,
+        num_runs: int,
+        rngs: Sequence[np.random.Generator],
+        env_config: Any = None,
+    ):
+        if len(rngs) != num_runs:
+            raise ValueError(f"got {len(rngs)} generators for {num_runs} runs")
+        self.config = config
+        self.observation_space = observation_space
+        self.action_space = action_space
+        self.num_runs = num_runs
+        self.rngs = list(rngs)
+        self.env_config = env_config
+
+    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
+        return self.act(obs_RO, np.zeros(self.num_runs))
+
+    def learn(self, batch: Transitions) -> None:
+        """Non-learning agents (controllers, random) keep this no-op."""
+
+    def end_episodes(self, done_R: np.ndarray) -> None:
+        """Called after the runs in ``done_R`` finished an episode."""
+
+    def state_dict(self) -> dict[str, Any]:
+        return {}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        pass
+
+
+def require_discrete(action_space: gymnasium.Space, agent: str) -> int:
+    """Number of actions, or a clear error for a non-Discrete action space."""
+    if not isinstance(action_space, gymnasium.spaces.Discrete):
+        raise ValueError(f"agent {agent!r} needs a Discrete action space, got {action_space}")
+    return int(action_space.n)

@@ -1,0 +1,107 @@
+"""Tabular Q-learning on a uniform grid of bins, for all runs at once.
+
+Each observation dimension d is clipped to ``[low_d, high_d]`` and cut into
+``bins_d`` equal cells; the cell indices form one flat state index. The
+update is the DPOAC paper's eq. (5) (002 seed, sec. 5.2.2) with a discount:
+
+    Q(s, a) <- (1 - alpha) Q(s, a) + alpha (r + gamma max_a' Q(s', a'))
+
+with no bootstrap when the episode terminated (a time-limit truncation does
+bootstrap: the state after it is not terminal).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from rl_lab.agents.base import Agent, Transitions, UniformStreams, epsilon_greedy, require_discrete
+from rl_lab.config import ConfigError, TabularQConfig
+
+
+class Discretizer:
+    """Maps (..., D) observations to flat cell indices of a ``bins`` grid.
+
+    >>> d = Discretizer(bins=[2, 3], low=[0.0, 0.0], high=[1.0, 3.0])
+    >>> d(np.array([[0.1, 0.5], [0.9, 2.5], [5.0, -1.0]])).tolist()
+    [0, 5, 3]
+    """
+
+    def __init__(self, *, bins: list[int], low: list[float], high: list[float]):
+        self.bins = np.asarray(bins, dtype=np.int64)
+        self.low = np.asarray(low, dtype=np.float64)
+        self.width = np.asarray(high, dtype=np.float64) - self.low
+        # row-major strides: the last dimension varies fastest
+        self.strides = np.concatenate([np.cumprod(self.bins[::-1])[::-1][1:], [1]])
+        self.n_states = int(np.prod(self.bins))
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        cell = np.floor((obs - self.low) / self.width * self.bins).astype(np.int64)
+        return np.clip(cell, 0, self.bins - 1) @ self.strides
+
+
+class TabularQ(Agent):
+    """Q table ``q_RSA`` (runs x states x actions) over a discretised state."""
+
+    def __init__(self, *, config: TabularQConfig, observation_space, action_space, num_runs, rngs, env_config=None):
+        super().__init__(
+            config=config,
+            observation_space=observation_space,
+            action_space=action_space,
+            num_runs=num_runs,
+            rngs=rngs,
+            env_config=env_config,
+        )
+        n_actions = require_discrete(action_space, "tabular_q")
+        n_dims = int(np.prod(observation_space.shape))
+        bins = list(config.bins)
+        if len(bins) == 1:
+            bins = bins * n_dims
+        if len(bins) != n_dims:
+            raise ConfigError(
+                f"agent.bins has {len(bins)} entries but the observation has {n_dims} dimensions; "
+                f"give one value, or one per dimension"
+            )
+        bounds = config.bounds if config.bounds is not None else getattr(env_config, "bounds", None)
+        if bounds is None:
+            raise ConfigError("agent.bounds is null and the env gives no bounds; set agent.bounds")
+        if len(bounds) != n_dims:
+            raise ConfigError(f"agent.bounds has {len(bounds)} entries, the observation has {n_dims} dimensions")
+        low, high = zip(*bounds)
+        self.discretize = Discretizer(bins=bins, low=list(low), high=list(high))
+        n_cells = self.discretize.n_states * n_actions * num_runs
+        if n_cells > 200_000_000:
+            raise ConfigError(f"agent.bins={bins} makes a table of {n_cells:,} entries over {num_runs} runs; use fewer bins")
+        self.alpha, self.gamma = config.alpha, config.gamma
+        self.q_RSA = np.full((num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
+        self._run_R = np.arange(num_runs)
+        self._explore = UniformStreams(self.rngs, per_step=2)
+
+    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
+        q_RA = self.q_RSA[self._run_R, self.discretize(obs_RO)]
+        return epsilon_greedy(q_RA, epsilon_R, self._explore.next())
+
+    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
+        # deterministic: the first maximiser (no exploration stream consumed)
+        return self.q_RSA[self._run_R, self.discretize(obs_RO)].argmax(axis=1)
+
+    def learn(self, batch: Transitions) -> None:
+        run = np.flatnonzero(batch.mask_R)
+        if run.size == 0:
+            return
+        s = self.discretize(batch.obs_RO[run])
+        s_next = self.discretize(batch.next_obs_RO[run])
+        a = batch.action_R[run]
+        bootstrap = ~batch.terminated_R[run]
+        target = batch.reward_R[run] + self.gamma * bootstrap * self.q_RSA[run, s_next].max(axis=1)
+        # one transition per run, so (run, s, a) never repeats within a step
+        self.q_RSA[run, s, a] = (1.0 - self.alpha) * self.q_RSA[run, s, a] + self.alpha * target
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"q_RSA": self.q_RSA.copy(), "explore": self._explore.state_dict()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.q_RSA[...] = state["q_RSA"]
+        if "explore" in state:
+            self._explore.load_state_dict(state["explore"])

@@ -1,0 +1,84 @@
+"""The ``rl-lab`` command: a Hydra app composing env, agent and schedule.
+
+    rl-lab env=cartpole agent=tabular_q schedule=linear runner.runs=20
+    rl-lab --cfg job agent=tabular_q schedule.end=0.05
+    rl-lab -m runner.seed=0,100 schedule.horizon=20000,40000
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+
+import hydra
+from omegaconf import DictConfig, OmegaConf
+
+from rl_lab.config import ConfigError, register_configs, to_object
+from rl_lab.registry import RegistryError
+
+log = logging.getLogger("rl_lab")
+
+register_configs()
+
+
+def _hydra_context() -> tuple[Path, list[str], dict[str, str]]:
+    """Output dir, override strings and sweep tags of the current Hydra job."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    hc = HydraConfig.get()
+    tags = {}
+    if hc.mode == RunMode.MULTIRUN:
+        tags = {"rl_lab.sweep_dir": str(Path(hc.sweep.dir).resolve()), "rl_lab.job_num": str(hc.job.num)}
+    return Path(hc.runtime.output_dir), list(hc.overrides.task), tags
+
+
+def format_summary(report, cfg) -> str:
+    s = report.summary
+    lines = [
+        "",
+        f"rl-lab: {cfg.agent.name} on {cfg.env.name}, {cfg.runner.runs} runs x {cfg.runner.episodes} episodes",
+        f"  final return (mean of each run's last {min(cfg.runner.final_episodes, cfg.runner.episodes)} episodes): "
+        f"{s['final_return_mean']:.1f}  [{cfg.runner.ci:.0%} CI {s['final_return_ci_low']:.1f}, "
+        f"{s['final_return_ci_high']:.1f}], IQM {s['final_return_iqm']:.1f}",
+        f"  wall time {s['wall_time_s']:.1f} s, {s['env_steps']:.0f} env steps ({s['env_steps_per_s']:.0f}/s)",
+        f"  plot:   {report.plot_path}",
+        f"  curves: {report.curves_path}",
+    ]
+    if report.parent_run_id:
+        uri = cfg.tracking.uri
+        lines += [
+            f"  MLflow: experiment {cfg.tracking.experiment!r}, parent run {report.parent_run_id} ({uri})",
+            f"  open it: mlflow ui --backend-store-uri {uri}"
+            if uri.startswith("sqlite")
+            else f"  open it: {uri}",
+        ]
+    return "\n".join(lines)
+
+
+@hydra.main(version_base="1.3", config_path="pkg://rl_lab.conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    """Run one experiment; returns its final mean return (for sweepers)."""
+    from rl_lab.experiment import run_experiment
+
+    try:
+        cfg_obj = to_object(cfg)
+        output_dir, overrides, tags = _hydra_context()
+        report = run_experiment(
+            cfg_obj,
+            output_dir=output_dir,
+            resolved=OmegaConf.to_container(cfg, resolve=True),
+            overrides=overrides,
+            extra_tags=tags,
+        )
+    except (ConfigError, RegistryError) as exc:
+        # bad input: one clear line, non-zero exit, no traceback
+        print(f"rl-lab: error: {exc}", file=sys.stderr)
+        sys.exit(2)
+    print(format_summary(report, cfg_obj))
+    return report.summary["final_return_mean"]
+
+
+if __name__ == "__main__":
+    main()

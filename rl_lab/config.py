@@ -1,0 +1,285 @@
+"""Typed configuration: every hyperparameter is a dataclass field here.
+
+The dataclasses are stored in Hydra's ConfigStore as schemas (group
+``schema/<group>``); the YAML options in ``conf/<group>/<name>.yaml`` extend
+them (``defaults: [/schema/agent/tabular_q@_here_, _self_]``). OmegaConf then
+rejects unknown keys and wrong types at composition, before anything runs.
+
+Ranges (``episodes >= 1``, ``0 <= epsilon <= 1``) are not something OmegaConf
+types can say, so fields carry them as metadata (:func:`field`) and
+:func:`validate` checks the whole tree, naming the full key on failure.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any, Optional
+
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A config value outside its allowed range; the message names the key."""
+
+
+def field(
+    default: Any = MISSING,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+    choices: tuple[Any, ...] | None = None,
+    factory: Any = None,
+) -> Any:
+    """A dataclass field whose allowed range :func:`validate` checks."""
+    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices}
+    meta = {k: v for k, v in meta.items() if v is not None}
+    if factory is not None:
+        return dataclasses.field(default_factory=factory, metadata=meta)
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def _range_text(meta: dict[str, Any]) -> str:
+    if "choices" in meta:
+        return "one of " + ", ".join(repr(c) for c in meta["choices"])
+    lo = f"{meta['ge']} <=" if "ge" in meta else f"{meta['gt']} <" if "gt" in meta else ""
+    hi = f"<= {meta['le']}" if "le" in meta else f"< {meta['lt']}" if "lt" in meta else ""
+    return " ".join(p for p in (lo, "value", hi) if p)
+
+
+def _in_range(value: Any, meta: dict[str, Any]) -> bool:
+    if "choices" in meta:
+        return value in meta["choices"]
+    values = value if isinstance(value, (list, tuple)) else [value]
+    for v in values:
+        if v is None:
+            continue
+        if isinstance(v, float) and math.isnan(v):
+            return False
+        if "ge" in meta and not v >= meta["ge"]:
+            return False
+        if "gt" in meta and not v > meta["gt"]:
+            return False
+        if "le" in meta and not v <= meta["le"]:
+            return False
+        if "lt" in meta and not v < meta["lt"]:
+            return False
+    return True
+
+
+def validate(obj: Any, path: str = "") -> None:
+    """Check every field range and every ``check()`` hook below ``obj``.
+
+    Raises :class:`ConfigError` naming the first offending key, e.g.
+    ``runner.episodes=0 is out of range: allowed 1 <= value``.
+    """
+    if not dataclasses.is_dataclass(obj):
+        return
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        key = f"{path}{f.name}"
+        if f.metadata and not _in_range(value, dict(f.metadata)):
+            raise ConfigError(
+                f"{key}={value!r} is out of range: allowed {_range_text(dict(f.metadata))}"
+            )
+        validate(value, key + ".")
+    check = getattr(obj, "check", None)
+    if callable(check):
+        for sub_key, message in check():
+            raise ConfigError(f"{path}{sub_key}: {message}")
+
+
+def _check_bounds(key: str, bounds: Optional[list[list[float]]]) -> list[tuple[str, str]]:
+    if bounds is None:
+        return []
+    for i, pair in enumerate(bounds):
+        if len(pair) != 2:
+            return [(key, f"entry {i} must be [low, high], got {list(pair)}")]
+        low, high = pair
+        if not low < high:
+            return [(key, f"entry {i} needs low < high, got low={low}, high={high}")]
+    return []
+
+
+# --------------------------------------------------------------------- envs
+@dataclass
+class EnvConfig:
+    name: str = MISSING  # registry name of the env (== the config option name)
+    # typical [low, high] of each observation dimension; discretising and
+    # normalising agents use these when their own bounds are null
+    bounds: Optional[list[list[float]]] = None
+
+    def check(self) -> list[tuple[str, str]]:
+        return _check_bounds("bounds", self.bounds)
+
+
+@dataclass
+class CartPoleConfig(EnvConfig):
+    name: str = "cartpole"
+    max_episode_steps: int = field(500, ge=1)  # time limit; CartPole-v1 uses 500
+    sutton_barto_reward: bool = False  # Gymnasium's option: 0 per step, -1 on failure
+
+
+@dataclass
+class DPOACConfig(EnvConfig):
+    """Double inverted pendulum on a cart (rl_lab/envs/dpoac.py has the model)."""
+
+    name: str = "dpoac"
+    m_cart: float = field(1.5, gt=0.0)  # cart mass, kg (Bogdanov 2004)
+    m1: float = field(0.5, gt=0.0)  # lower rod mass, kg
+    m2: float = field(0.75, gt=0.0)  # upper rod mass, kg
+    L1: float = field(0.5, gt=0.0)  # lower rod length, m
+    L2: float = field(0.75, gt=0.0)  # upper rod length, m
+    g: float = field(9.81, ge=0.0)  # gravity, m/s^2
+    dt: float = field(0.02, gt=0.0)  # control step, s (the paper's 0.02)
+    max_steps: int = field(500, ge=1)  # truncation: 500 steps = 10 s as in the paper
+    x_threshold: float = field(2.4, gt=0.0)  # |x| beyond this ends the episode, m
+    theta_threshold: float = field(math.pi / 2, gt=0.0)  # |theta_i| beyond this ends it (horizontal)
+    force_max: float = field(30.0, gt=0.0)  # F: the levels span [-F, F], N
+    force_levels: int = field(2, ge=2)  # K evenly spaced force levels (2: push left/right)
+    integrator: str = field("rk4", choices=("rk4", "dop853"))  # dop853: scipy reference
+    substeps: int = field(2, ge=1)  # RK4 substeps per dt (2 keeps 500 steps within ~2e-5 of DOP853)
+    init_noise: float = field(0.1, ge=0.0)  # start angles ~ U(-init_noise, init_noise), rad
+    perturb_all: bool = False  # true: all six start states perturbed, not only the angles
+    reward: str = field("alive", choices=("alive", "shaped"))  # shaped: upright/centred bonus in [0, 1]
+
+
+# ------------------------------------------------------------------- agents
+@dataclass
+class AgentConfig:
+    name: str = MISSING  # registry name of the agent (== the config option name)
+
+
+@dataclass
+class TabularQConfig(AgentConfig):
+    name: str = "tabular_q"
+    alpha: float = field(0.1, gt=0.0, le=1.0)  # step size in Q <- (1-alpha) Q + alpha target
+    gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
+    # bins per observation dimension (one value is used for every dimension)
+    bins: list[int] = field(factory=lambda: [3, 3, 8, 10], ge=1)
+    # [low, high] clip bounds per dimension; null takes the env's `bounds`
+    bounds: Optional[list[list[float]]] = None
+    init_q: float = 0.0  # initial Q value; > 0 is optimistic and explores more
+
+    def check(self) -> list[tuple[str, str]]:
+        return _check_bounds("bounds", self.bounds)
+
+
+@dataclass
+class RandomAgentConfig(AgentConfig):
+    name: str = "random"
+
+
+@dataclass
+class LQRConfig(AgentConfig):
+    """DPOAC's classical-control reference: u = -K s snapped to the force levels."""
+
+    name: str = "lqr"
+    # diagonal of the state weight Q (Bogdanov 2004): [x, th1, th2, x', th1', th2']
+    q_diag: list[float] = field(factory=lambda: [5.0, 50.0, 50.0, 20.0, 700.0, 700.0], ge=0.0)
+    r: float = field(1.0, gt=0.0)  # control weight R
+
+
+# ---------------------------------------------------------------- schedules
+@dataclass
+class ScheduleConfig:
+    name: str = MISSING  # registry name of the epsilon schedule
+
+
+@dataclass
+class LinearScheduleConfig(ScheduleConfig):
+    """DPOAC paper (002 seed, sec. 5.2.1): r = max((N-n)/N, 0), eps = (s-e) r + e."""
+
+    name: str = "linear"
+    start: float = field(1.0, ge=0.0, le=1.0)  # s: epsilon at n = 0
+    end: float = field(0.0, ge=0.0, le=1.0)  # e: epsilon from n = N on
+    horizon: int = field(40_000, ge=1)  # N: decay length, in `unit`s of that run
+    unit: str = field("steps", choices=("steps", "episodes"))  # what n counts
+
+
+@dataclass
+class ConstantScheduleConfig(ScheduleConfig):
+    name: str = "constant"
+    value: float = field(0.1, ge=0.0, le=1.0)  # the CartPole article's DQN used 0.1
+
+
+# ------------------------------------------------------------------- runner
+@dataclass
+class RunnerConfig:
+    runs: int = field(20, ge=1)  # R independent runs, trained together as one batch
+    episodes: int = field(1000, ge=1)  # E episodes per run; a run stops at exactly E
+    seed: int = field(0, ge=0)  # run k uses seed + k
+    final_episodes: int = field(100, ge=1)  # last episodes averaged for the final return
+    ci: float = field(0.95, gt=0.0, lt=1.0)  # confidence level of bootstrap intervals
+    bootstrap_resamples: int = field(2000, ge=100)  # scipy.stats.bootstrap n_resamples
+    window: int = field(1, ge=1)  # moving-average window of the plot (display only)
+    log_every: int = field(100, ge=1)  # flush per-episode metrics to MLflow this often
+    progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
+
+
+@dataclass
+class TrackingConfig:
+    enabled: bool = True  # false: train and write outputs/, no MLflow
+    uri: str = "sqlite:///outputs/mlflow.db"  # MLflow tracking URI (sqlite file or http server)
+    experiment: str = "rl-lab"  # MLflow experiment name
+    artifact_location: str = "outputs/mlartifacts"  # for new experiments; relative to the cwd
+    run_name: Optional[str] = None  # parent run name; null: "<env>-<agent>-<schedule>"
+
+
+# --------------------------------------------------------------------- root
+@dataclass
+class RLLabConfig:
+    env: EnvConfig = MISSING  # which environment (conf/env/)
+    agent: AgentConfig = MISSING  # which agent (conf/agent/)
+    schedule: ScheduleConfig = MISSING  # epsilon schedule (conf/schedule/)
+    runner: RunnerConfig = dataclasses.field(default_factory=RunnerConfig)
+    tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+
+
+SCHEMAS: dict[str, dict[str, type]] = {
+    "env": {"cartpole": CartPoleConfig, "dpoac": DPOACConfig},
+    "agent": {"tabular_q": TabularQConfig, "random": RandomAgentConfig, "lqr": LQRConfig},
+    "schedule": {"linear": LinearScheduleConfig, "constant": ConstantScheduleConfig},
+    "runner": {"default": RunnerConfig},
+    "tracking": {"mlflow": TrackingConfig},
+}
+
+
+def register_configs() -> None:
+    """Store the root schema and every group schema in Hydra's ConfigStore."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="rl_lab_schema", node=RLLabConfig)
+    for group, options in SCHEMAS.items():
+        for name, node in options.items():
+            cs.store(group=f"schema/{group}", name=name, node=node, package=group)
+
+
+def _reject_unknown_keys(node: Any, obj: Any, path: str = "") -> None:
+    # Hydra's `+key=value` appends even to structured nodes, and to_object then
+    # drops the key silently; a typo must not be ignored.
+    if not (dataclasses.is_dataclass(obj) and isinstance(node, DictConfig)):
+        return
+    fields = {f.name for f in dataclasses.fields(obj)}
+    for key in node.keys():
+        if key not in fields:
+            raise ConfigError(
+                f"{path}{key} is not a setting of {path.rstrip('.') or 'the config'} "
+                f"({type(obj).__name__}); known: {', '.join(sorted(fields))}"
+            )
+        _reject_unknown_keys(node[key], getattr(obj, key), f"{path}{key}.")
+
+
+def to_object(cfg: DictConfig) -> RLLabConfig:
+    """Composed DictConfig -> validated dataclass tree."""
+    obj = OmegaConf.to_object(cfg)
+    if not isinstance(obj, RLLabConfig):
+        raise ConfigError(f"the config is not an rl-lab config (got {type(obj).__name__})")
+    cfg_plain = OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k != "hydra"]) if "hydra" in cfg else cfg
+    _reject_unknown_keys(cfg_plain, obj)
+    validate(obj)
+    return obj

@@ -1,0 +1,29 @@
+"""Environments: the registry entries and Gymnasium ids rl-lab provides.
+
+An env entry point is a factory ``make_vector(config, num_envs) -> VectorEnv``
+returning a Gymnasium 1.x vector env with next-step autoreset and one RNG per
+sub-env (``reset(seed=[...])`` seeds each), so run k depends only on its seed.
+"""
+
+import gymnasium
+
+from rl_lab.registry import envs
+
+envs.register(
+    "cartpole",
+    "rl_lab.envs.cartpole:make_vector",
+    description="Gymnasium CartPole-v1, per-run seeded vector env",
+)
+envs.register(
+    "dpoac",
+    "rl_lab.envs.dpoac:make_vector",
+    description="double inverted pendulum on a cart (Lagrangian model, RK4)",
+)
+
+if "rl_lab/DPOAC-v0" not in gymnasium.registry:
+    gymnasium.register(
+        "rl_lab/DPOAC-v0",
+        entry_point="rl_lab.envs.dpoac:DPOACEnv",
+        vector_entry_point="rl_lab.envs.dpoac:DPOACVectorEnv",
+        max_episode_steps=None,  # the env truncates at its own max_steps
+    )

@@ -1,0 +1,85 @@
+"""Gymnasium's CartPole-v1, vectorised with one RNG per sub-env.
+
+Gymnasium's ``CartPoleVectorEnv`` steps all sub-envs with one numpy expression
+(the physics we want, unchanged) but draws every reset from one shared
+generator, so sub-env k's start states would depend on how many other sub-envs
+reset before it. rl-lab needs run k's results to be independent of which runs
+share its batch, so :class:`PerRunCartPoleVectorEnv` keeps Gymnasium's step and
+replaces only the reset draws with per-sub-env generators, drawn exactly as
+``CartPoleEnv.reset`` does (``uniform(-0.05, 0.05, size=4)``). Sub-env k seeded
+with ``s`` therefore starts where ``gym.make("CartPole-v1").reset(seed=s)`` does.
+
+>>> env = PerRunCartPoleVectorEnv(num_envs=3)
+>>> obs, _ = env.reset(seed=[7, 8, 9])
+>>> single, _ = gymnasium.make("CartPole-v1").reset(seed=8)
+>>> bool(np.array_equal(obs[1], single))
+True
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import gymnasium
+import numpy as np
+from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+from gymnasium.utils import seeding
+
+from rl_lab.config import CartPoleConfig
+
+
+class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
+    """``CartPoleVectorEnv`` whose sub-env ``i`` draws resets from its own RNG.
+
+    ``reset(seed=[s_0, ..., s_{N-1}])`` seeds each sub-env; ``reset(seed=s)``
+    seeds sub-env ``i`` with ``s + i`` (Gymnasium's convention). Next-step
+    autoreset is Gymnasium's: the step after a done returns the reset
+    observation with reward 0 and ignores that sub-env's action.
+    """
+
+    def __init__(self, num_envs: int = 1, max_episode_steps: int = 500, **kwargs: Any):
+        super().__init__(num_envs=num_envs, max_episode_steps=max_episode_steps, **kwargs)
+        self.sub_rngs: list[np.random.Generator] = [
+            seeding.np_random(None)[0] for _ in range(num_envs)
+        ]
+
+    def _draw_starts(self, which: np.ndarray) -> np.ndarray:
+        # (4, k) start states, one draw of 4 from each resetting sub-env's RNG
+        return np.stack(
+            [self.sub_rngs[i].uniform(self.low, self.high, size=(4,)) for i in which], axis=1
+        )
+
+    def reset(
+        self,
+        *,
+        seed: int | Sequence[int] | None = None,
+        options: dict[str, Any] | None = None,
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is not None:
+            seeds = (
+                [seed + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer)) else list(seed)
+            )
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} sub-envs")
+            self.sub_rngs = [seeding.np_random(int(s))[0] for s in seeds]
+        super().reset(seed=None, options=options)
+        self.state = self._draw_starts(np.arange(self.num_envs))
+        return self.state.T.astype(np.float32), {}
+
+    def step(self, action: np.ndarray):
+        resetting = np.flatnonzero(self.prev_done)
+        obs, reward, terminated, truncated, info = super().step(action)
+        if resetting.size:
+            # Gymnasium drew these starts from its shared RNG; redraw per sub-env.
+            self.state[:, resetting] = self._draw_starts(resetting)
+            obs = self.state.T.astype(np.float32)
+        return obs, reward, terminated, truncated, info
+
+
+def make_vector(config: CartPoleConfig, num_envs: int) -> PerRunCartPoleVectorEnv:
+    """The registry's factory: one sub-env per run."""
+    return PerRunCartPoleVectorEnv(
+        num_envs=num_envs,
+        max_episode_steps=config.max_episode_steps,
+        sutton_barto_reward=config.sutton_barto_reward,
+    )

@@ -1,0 +1,190 @@
+"""The one training loop every agent goes through.
+
+All R runs of an experiment advance in lockstep: one vector env with one
+sub-env per run, one batched ``act`` and one batched ``learn`` per step. The
+runner, not the agent, owns stepping, episode accounting, the epsilon
+schedule and the hand-off to logging.
+
+Gymnasium 1.x vector envs autoreset on the *next* step: after sub-env k
+reports terminated or truncated, the following ``step`` ignores k's action and
+returns its reset observation. That step is not a transition: it is masked
+out of ``learn``, of the step counters and of the episode's return. A run that
+has finished its E episodes keeps being stepped (the batch has a fixed shape)
+but is masked the same way, so it logs exactly E episodes.
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+
+from rl_lab.agents.base import Agent, Transitions
+
+log = logging.getLogger(__name__)
+
+EpisodeCallback = Callable[[np.ndarray, np.ndarray], None]
+
+
+def run_seeds(seed: int, runs: int) -> np.ndarray:
+    """Run k's seed is ``seed + k`` (so one run can be re-run alone)."""
+    return seed + np.arange(runs, dtype=np.int64)
+
+
+def run_streams(seeds: np.ndarray) -> tuple[list[int], list[np.random.Generator]]:
+    """Independent streams of each run: an env seed and the agent's generator.
+
+    ``SeedSequence(seed).spawn`` gives statistically independent children, so
+    the env's reset draws and the agent's exploration never share numbers.
+    """
+    env_seeds, agent_rngs = [], []
+    for seed in seeds:
+        env_ss, agent_ss = np.random.SeedSequence(int(seed)).spawn(2)
+        env_seeds.append(int(env_ss.generate_state(1)[0]))
+        agent_rngs.append(np.random.Generator(np.random.PCG64(agent_ss)))
+    return env_seeds, agent_rngs
+
+
+@dataclass
+class RunResult:
+    """Per-episode results of R runs x E episodes."""
+
+    seeds: np.ndarray  # (R,) run seeds
+    returns_RE: np.ndarray  # (R, E) undiscounted episode returns
+    lengths_RE: np.ndarray  # (R, E) episode lengths in steps
+    epsilon_RE: np.ndarray  # (R, E) epsilon at the episode's last step
+    env_steps: int  # transitions over all runs (autoreset and finished-run steps excluded)
+    vector_steps: int  # calls to the vector env's step
+    wall_time_s: float  # time in the training loop
+
+
+class Progress:
+    """A tqdm bar on a terminal, plain log lines elsewhere (CI, files)."""
+
+    def __init__(self, total: int, mode: str, runs: int):
+        if mode == "auto":
+            mode = "bar" if sys.stderr.isatty() else "log"
+        self.mode, self.total, self.runs = mode, total, runs
+        self.done = 0
+        self._bar = None
+        self._last = time.perf_counter()
+        self._start = self._last
+        if mode == "bar":
+            from tqdm.auto import tqdm
+
+            self._bar = tqdm(total=total, unit="ep", desc=f"{runs} runs", dynamic_ncols=True)
+
+    def update(self, n: int, recent_return: Callable[[], float]) -> None:
+        self.done += n
+        now = time.perf_counter()
+        if self._bar is not None:
+            self._bar.update(n)
+            if now - self._last > 0.5:
+                self._bar.set_postfix(recent_return=f"{recent_return():.1f}", refresh=False)
+                self._last = now
+        elif self.mode == "log" and (now - self._last > 10.0 or self.done == self.total):
+            rate = self.done / max(now - self._start, 1e-9)
+            eta = (self.total - self.done) / max(rate, 1e-9)
+            log.info(
+                "episodes %d/%d (%.0f%%), recent mean return %.1f, ETA %.0fs",
+                self.done, self.total, 100 * self.done / self.total, recent_return(), eta,
+            )
+            self._last = now
+
+    def close(self) -> None:
+        if self._bar is not None:
+            self._bar.close()
+
+
+class Runner:
+    """Trains R runs of ``agent`` on the vector ``env`` for E episodes each."""
+
+    def __init__(
+        self,
+        *,
+        env,
+        agent: Agent,
+        schedule,
+        episodes: int,
+        seeds: np.ndarray,
+        env_seeds: list[int],
+        on_episodes: Optional[EpisodeCallback] = None,
+        progress: str = "none",
+    ):
+        self.env, self.agent, self.schedule = env, agent, schedule
+        self.episodes = episodes
+        self.seeds = np.asarray(seeds)
+        self.env_seeds = env_seeds
+        self.on_episodes = on_episodes
+        self.progress_mode = progress
+        runs = len(self.seeds)
+        if getattr(env, "num_envs", runs) != runs:
+            raise ValueError(f"env has {env.num_envs} sub-envs for {runs} runs")
+        self.returns_RE = np.full((runs, episodes), np.nan)
+        self.lengths_RE = np.zeros((runs, episodes), dtype=np.int64)
+        self.epsilon_RE = np.full((runs, episodes), np.nan)
+
+    def _recent_return(self, episodes_R: np.ndarray, window: int = 100) -> float:
+        vals = [self.returns_RE[k, max(0, e - window) : e].mean() for k, e in enumerate(episodes_R) if e > 0]
+        return float(np.mean(vals)) if vals else float("nan")
+
+    def run(self) -> RunResult:
+        runs, E = len(self.seeds), self.episodes
+        by_episode = getattr(self.schedule, "unit", "steps") == "episodes"
+        progress = Progress(runs * E, self.progress_mode, runs)
+
+        obs_RO, _ = self.env.reset(seed=self.env_seeds)
+        episodes_R = np.zeros(runs, dtype=np.int64)  # finished episodes per run
+        steps_R = np.zeros(runs, dtype=np.int64)  # transitions per run (schedule's n)
+        ep_return_R = np.zeros(runs)
+        ep_length_R = np.zeros(runs, dtype=np.int64)
+        live_R = np.ones(runs, dtype=bool)  # run still has episodes to play
+        autoreset_R = np.zeros(runs, dtype=bool)  # this step only resets the sub-env
+        vector_steps = 0
+        start = time.perf_counter()
+        try:
+            while live_R.any():
+                epsilon_R = self.schedule(episodes_R if by_episode else steps_R)
+                action_R = self.agent.act(obs_RO, epsilon_R)
+                next_obs_RO, reward_R, term_R, trunc_R, _ = self.env.step(action_R)
+                vector_steps += 1
+                mask_R = live_R & ~autoreset_R
+                self.agent.learn(
+                    Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R)
+                )
+                ep_return_R += np.where(mask_R, reward_R, 0.0)
+                ep_length_R += mask_R
+                steps_R += mask_R
+                done_R = (term_R | trunc_R) & mask_R
+                if done_R.any():
+                    k = np.flatnonzero(done_R)
+                    e = episodes_R[k]
+                    self.returns_RE[k, e] = ep_return_R[k]
+                    self.lengths_RE[k, e] = ep_length_R[k]
+                    self.epsilon_RE[k, e] = epsilon_R[k]
+                    episodes_R[k] += 1
+                    ep_return_R[k] = 0.0
+                    ep_length_R[k] = 0
+                    live_R &= episodes_R < E
+                    self.agent.end_episodes(done_R)
+                    if self.on_episodes is not None:
+                        self.on_episodes(k, e)
+                    progress.update(k.size, lambda: self._recent_return(episodes_R))
+                autoreset_R = term_R | trunc_R
+                obs_RO = next_obs_RO
+        finally:
+            progress.close()
+            self.env.close()
+        return RunResult(
+            seeds=self.seeds,
+            returns_RE=self.returns_RE,
+            lengths_RE=self.lengths_RE,
+            epsilon_RE=self.epsilon_RE,
+            env_steps=int(steps_R.sum()),
+            vector_steps=vector_steps,
+            wall_time_s=time.perf_counter() - start,
+        )

@@ -1,0 +1,232 @@
+"""MLflow tracking: one parent run per experiment, one child run per seed.
+
+Parent: the resolved config flattened into params (``agent.alpha``), tags for
+env, agent, schedule, git commit and the Hydra override string; per-episode
+aggregates (``return_mean``, ``return_std``, ``return_ci_low``,
+``return_ci_high``, ``return_iqm``), summary metrics, and artifacts
+(``curves.csv``, ``learning_curve.png``, ``config.yaml``).
+Child k: ``episode_return``, ``episode_length``, ``epsilon`` at step = episode.
+
+Metrics go through ``log_batch`` in chunks, flushed every ``runner.log_every``
+episodes, so a crash keeps what was logged before it; a failed experiment's
+runs end FAILED (KILLED on Ctrl-C) rather than staying RUNNING.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import time
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from rl_lab.config import TrackingConfig
+
+log = logging.getLogger(__name__)
+
+PARENT_TAG = "mlflow.parentRunId"
+MAX_METRICS_PER_BATCH = 1000  # MLflow's log_batch limit
+MAX_PARAMS_PER_BATCH = 100
+MAX_PARAM_LENGTH = 6000
+
+
+def flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """``{"agent": {"alpha": 0.1}}`` -> ``{"agent.alpha": 0.1}`` (lists stay values).
+
+    >>> flatten({"agent": {"alpha": 0.1, "bins": [3, 3]}, "seed": 0})
+    {'agent.alpha': 0.1, 'agent.bins': [3, 3], 'seed': 0}
+    """
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def git_commit(*paths: Path) -> str | None:
+    """The commit of the first git checkout among ``paths`` (None outside one)."""
+    for path in paths:
+        try:
+            out = subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=path, capture_output=True, text=True, timeout=5
+            )
+        except (OSError, subprocess.SubprocessError):
+            continue
+        if out.returncode == 0:
+            return out.stdout.strip()
+    return None
+
+
+def prepare_uri(uri: str) -> str:
+    """Create the folder of a local sqlite store (sqlite does not)."""
+    if uri.startswith("sqlite:///"):
+        Path(uri[len("sqlite:///") :]).expanduser().parent.mkdir(parents=True, exist_ok=True)
+    return uri
+
+
+class NullTracker:
+    """Tracking disabled (``tracking.enabled=false``): every call is a no-op."""
+
+    parent_run_id = None
+    run_ids: list[str] = []
+
+    def start(self, **_: Any) -> None: ...
+    def log_episodes(self, *_: Any) -> None: ...
+    def flush(self) -> None: ...
+    def finish(self, **_: Any) -> None: ...
+    def fail(self, exc: BaseException) -> None: ...
+
+
+class MlflowTracker:
+    """Writes one experiment (parent + R children) into an MLflow store."""
+
+    def __init__(self, config: TrackingConfig, log_every: int):
+        from mlflow.tracking import MlflowClient
+
+        self.config = config
+        self.log_every = log_every
+        self.client = MlflowClient(tracking_uri=prepare_uri(config.uri))
+        self.parent_run_id: str | None = None
+        self.run_ids: list[str] = []
+        self._pending: list[tuple[np.ndarray, np.ndarray]] = []
+        self._pending_count = 0
+        self._result: Any = None
+
+    # ------------------------------------------------------------ set-up
+    def _experiment_id(self) -> str:
+        exp = self.client.get_experiment_by_name(self.config.experiment)
+        if exp is not None:
+            return exp.experiment_id
+        location = Path(self.config.artifact_location).expanduser().resolve()
+        try:
+            return self.client.create_experiment(self.config.experiment, artifact_location=location.as_uri())
+        except Exception:
+            # another job of a parallel sweep created it between our two calls
+            exp = self.client.get_experiment_by_name(self.config.experiment)
+            if exp is None:
+                raise
+            return exp.experiment_id
+
+    def start(
+        self,
+        *,
+        params: Mapping[str, Any],
+        tags: Mapping[str, str],
+        run_name: str,
+        seeds: Sequence[int],
+        result_arrays: Any,
+    ) -> None:
+        """Create the parent and one child per seed, log params and tags."""
+        from mlflow.entities import Param, RunTag
+
+        self._result = result_arrays
+        experiment_id = self._experiment_id()
+        parent = self.client.create_run(experiment_id, run_name=run_name, tags=dict(tags))
+        self.parent_run_id = parent.info.run_id
+        items = [Param(k, _param_value(v)) for k, v in params.items()]
+        for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
+            self.client.log_batch(self.parent_run_id, params=items[i : i + MAX_PARAMS_PER_BATCH])
+        for k, seed in enumerate(seeds):
+            child = self.client.create_run(
+                experiment_id,
+                run_name=f"{run_name}/run-{k}",
+                tags={**tags, PARENT_TAG: self.parent_run_id, "rl_lab.run_index": str(k)},
+            )
+            self.client.log_batch(
+                child.info.run_id,
+                params=[Param("run_index", str(k)), Param("seed", str(int(seed)))],
+                tags=[RunTag("rl_lab.seed", str(int(seed)))],
+            )
+            self.run_ids.append(child.info.run_id)
+
+    # ------------------------------------------------------------ metrics
+    def log_episodes(self, runs: np.ndarray, episodes: np.ndarray) -> None:
+        """Runner callback: these (run, episode) pairs just finished."""
+        self._pending.append((runs.copy(), episodes.copy()))
+        self._pending_count += runs.size
+        if self._pending_count >= self.log_every * len(self.run_ids):
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._pending:
+            return
+        from mlflow.entities import Metric
+
+        runs = np.concatenate([r for r, _ in self._pending])
+        episodes = np.concatenate([e for _, e in self._pending])
+        self._pending, self._pending_count = [], 0
+        res = self._result
+        now = int(time.time() * 1000)
+        for k in np.unique(runs):
+            eps = episodes[runs == k]
+            metrics = [
+                Metric(name, float(values[k, e]), now, int(e))
+                for e in eps
+                for name, values in (
+                    ("episode_return", res.returns_RE),
+                    ("episode_length", res.lengths_RE),
+                    ("epsilon", res.epsilon_RE),
+                )
+            ]
+            self._log_metrics(self.run_ids[k], metrics)
+
+    def _log_metrics(self, run_id: str, metrics: list) -> None:
+        for i in range(0, len(metrics), MAX_METRICS_PER_BATCH):
+            self.client.log_batch(run_id, metrics=metrics[i : i + MAX_METRICS_PER_BATCH])
+
+    # ------------------------------------------------------------ the end
+    def finish(
+        self,
+        *,
+        curve: Any,
+        summary: Mapping[str, float],
+        child_summaries: Sequence[Mapping[str, float]],
+        artifacts: Iterable[Path],
+    ) -> None:
+        from mlflow.entities import Metric
+
+        self.flush()
+        now = int(time.time() * 1000)
+        columns = ["return_mean", "return_std", "return_ci_low", "return_ci_high", "return_iqm"]
+        metrics = [
+            Metric(col, float(row[col]), now, int(row["episode"]))
+            for row in curve[["episode", *columns]].to_dict("records")
+            for col in columns
+        ]
+        metrics += [Metric(k, float(v), now, 0) for k, v in summary.items()]
+        self._log_metrics(self.parent_run_id, metrics)
+        for run_id, child in zip(self.run_ids, child_summaries, strict=True):
+            self._log_metrics(run_id, [Metric(k, float(v), now, 0) for k, v in child.items()])
+        for path in artifacts:
+            self.client.log_artifact(self.parent_run_id, str(path))
+        for run_id in [*self.run_ids, self.parent_run_id]:
+            self.client.set_terminated(run_id, "FINISHED")
+
+    def fail(self, exc: BaseException) -> None:
+        """Keep what was logged, record the error, end every run FAILED/KILLED."""
+        if self.parent_run_id is None:
+            return
+        status = "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED"
+        try:
+            self.flush()
+        except Exception:  # the store itself may be what failed; still try to mark runs
+            log.exception("could not flush metrics of the failed experiment")
+        try:
+            self.client.set_tag(self.parent_run_id, "rl_lab.error", f"{type(exc).__name__}: {exc}"[:5000])
+            for run_id in [*self.run_ids, self.parent_run_id]:
+                self.client.set_terminated(run_id, status)
+        except Exception:
+            log.exception("could not mark the MLflow runs %s", status)
+
+
+def _param_value(value: Any) -> str:
+    text = str(value)
+    return text if len(text) <= MAX_PARAM_LENGTH else text[: MAX_PARAM_LENGTH - 3] + "..."
+
+
+def make_tracker(config: TrackingConfig, log_every: int) -> MlflowTracker | NullTracker:
+    return MlflowTracker(config, log_every) if config.enabled else NullTracker()

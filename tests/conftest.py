@@ -1,0 +1,43 @@
+"""Shared helpers: compose configs the way `rl-lab` does, real sqlite stores."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_module
+
+import rl_lab  # noqa: F401  (registers envs and agents)
+from rl_lab.config import RLLabConfig, register_configs, to_object
+
+register_configs()
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def compose_cfg(*overrides: str):
+    """The DictConfig `rl-lab <overrides>` would run."""
+    with initialize_config_module("rl_lab.conf", version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+def make_cfg(*overrides: str) -> RLLabConfig:
+    """Composed and validated, as the CLI does before training."""
+    return to_object(compose_cfg(*overrides))
+
+
+@pytest.fixture
+def sqlite_uri(tmp_path: Path) -> str:
+    return f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+
+def rl_lab_cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
+    """Run the installed `rl-lab` console script as a user would."""
+    exe = Path(sys.executable).with_name("rl-lab")
+    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
+    return subprocess.run(
+        [str(exe), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
+    )

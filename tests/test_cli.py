@@ -1,0 +1,69 @@
+"""The `rl-lab` command end to end, as a user runs it (real subprocesses, real store)."""
+
+from __future__ import annotations
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from tests.conftest import rl_lab_cli
+
+
+def all_runs(uri):
+    client = MlflowClient(uri)
+    exps = client.search_experiments()
+    return client.search_runs([e.experiment_id for e in exps]) if exps else []
+
+
+def test_runs_from_any_directory_with_default_store(tmp_path):
+    proc = rl_lab_cli("runner.runs=2", "runner.episodes=10", "runner.progress=log", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout
+    assert "rl-lab: tabular_q on cartpole, 2 runs x 10 episodes" in out
+    assert "mlflow ui --backend-store-uri sqlite:///outputs/mlflow.db" in out
+    assert (tmp_path / "outputs" / "mlflow.db").is_file()
+    runs = all_runs(f"sqlite:///{tmp_path / 'outputs' / 'mlflow.db'}")
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    assert len(parents) == 1 and len(runs) == 3
+    assert parents[0].info.run_id in out
+    assert "episodes 20/20 (100%)" in out  # plain progress log lines off a terminal
+    pngs = list((tmp_path / "outputs" / "runs").rglob("learning_curve.png"))
+    assert len(pngs) == 1
+
+
+def test_cfg_job_introspection_trains_nothing(tmp_path):
+    proc = rl_lab_cli("--cfg", "job", "agent=tabular_q", "schedule.end=0.05", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "end: 0.05" in proc.stdout and "name: tabular_q" in proc.stdout
+    assert not (tmp_path / "outputs" / "mlflow.db").exists()
+
+
+@pytest.mark.parametrize(
+    "override,expected",
+    [
+        ("runner.episodes=0", "runner.episodes=0 is out of range: allowed 1 <= value"),
+        ("runner.runs=-1", "runner.runs=-1 is out of range"),
+        ("schedule.end=1.5", "schedule.end=1.5 is out of range: allowed 0.0 <= value <= 1.0"),
+        ("agent.bins=[0]", "agent.bins=[0] is out of range"),
+        ("env.name=cartpol", "unknown env 'cartpol'; known envs: cartpole, dpoac. Did you mean 'cartpole'?"),
+        ("agent=tabular", "Could not find 'agent/tabular'"),
+        ("agent.alhpa=0.1", "agent.alhpa"),
+    ],
+)
+def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, expected):
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    proc = rl_lab_cli(override, f"tracking.uri={uri}", cwd=tmp_path, timeout=120)
+    assert proc.returncode != 0
+    assert expected in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "m.db").exists() or all_runs(uri) == []
+
+
+def test_multirun_groups_jobs_by_sweep(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    proc = rl_lab_cli("-m", "runner.seed=0,1", "runner.runs=1", "runner.episodes=5", f"tracking.uri={uri}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    parents = [r for r in all_runs(uri) if "mlflow.parentRunId" not in r.data.tags]
+    assert len(parents) == 2
+    assert len({p.data.tags["rl_lab.sweep_dir"] for p in parents}) == 1
+    assert {p.data.tags["rl_lab.job_num"] for p in parents} == {"0", "1"}
+    assert {p.data.params["runner.seed"] for p in parents} == {"0", "1"}

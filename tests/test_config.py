@@ -1,0 +1,124 @@
+"""Composition and validation: every option composes, bad input names its key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra.errors import ConfigCompositionException
+from omegaconf import OmegaConf
+
+from rl_lab.config import ConfigError, validate
+from tests.conftest import REPO, compose_cfg, make_cfg
+
+GROUPS = ["env", "agent", "schedule", "runner", "tracking", "experiment"]
+
+
+def options(group: str) -> list[str]:
+    return sorted(p.stem for p in (REPO / "conf" / group).glob("*.yaml"))
+
+
+@pytest.mark.parametrize(
+    "group,option", [(g, o) for g in GROUPS for o in options(g)], ids=lambda v: str(v)
+)
+def test_every_option_composes_and_validates(group, option):
+    overrides = [f"{group}={option}"]
+    if group == "agent" and option == "lqr":
+        overrides.append("env=dpoac")  # the controller is for DPOAC
+    cfg = make_cfg(*overrides)
+    if group in ("env", "agent", "schedule"):
+        assert getattr(cfg, group).name == option  # option name == registry name
+
+
+def test_every_group_has_options():
+    for group in GROUPS:
+        assert options(group), f"conf/{group} is empty"
+
+
+def test_defaults_are_the_documented_experiment():
+    cfg = make_cfg()
+    assert (cfg.env.name, cfg.agent.name, cfg.schedule.name) == ("cartpole", "tabular_q", "linear")
+    assert (cfg.runner.runs, cfg.runner.episodes) == (20, 1000)
+    assert cfg.tracking.uri == "sqlite:///outputs/mlflow.db"
+
+
+def test_override_reaches_the_typed_config():
+    cfg = make_cfg("schedule.end=0.05", "agent.alpha=0.3", "runner.runs=3")
+    assert cfg.schedule.end == 0.05 and cfg.agent.alpha == 0.3 and cfg.runner.runs == 3
+    assert type(cfg.agent).__name__ == "TabularQConfig"
+
+
+@pytest.mark.parametrize(
+    "override,key",
+    [("agent.alhpa=0.1", "agent.alhpa"), ("runner.episodes=abc", "runner.episodes"), ("agent.bins=x", "agent.bins")],
+)
+def test_mistyped_key_or_wrong_type_fails_at_composition(override, key):
+    with pytest.raises(ConfigCompositionException) as info:
+        compose_cfg(override)
+    text = str(info.value) + str(info.value.__cause__)
+    assert key in text
+
+
+def test_appended_unknown_key_is_rejected_not_dropped():
+    with pytest.raises(ConfigError, match=r"runner\.epsiodes is not a setting of runner .*episodes"):
+        make_cfg("+runner.epsiodes=3")
+
+
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("runner.episodes=0", "runner.episodes"),
+        ("runner.episodes=-5", "runner.episodes"),
+        ("runner.runs=0", "runner.runs"),
+        ("schedule.end=1.5", "schedule.end"),
+        ("schedule.start=-0.1", "schedule.start"),
+        ("schedule.horizon=0", "schedule.horizon"),
+        ("schedule.unit=hours", "schedule.unit"),
+        ("agent.bins=[3,0,8,10]", "agent.bins"),
+        ("agent.alpha=0", "agent.alpha"),
+        ("agent.gamma=1.5", "agent.gamma"),
+        ("agent.bounds=[[0.0,1.0],[1.0,1.0],[0.0,1.0],[0.0,1.0]]", "agent.bounds"),
+        ("env.bounds=[[1.0,0.0]]", "env.bounds"),
+        ("runner.ci=1.0", "runner.ci"),
+    ],
+)
+def test_out_of_range_value_names_key_and_range(override, key):
+    with pytest.raises(ConfigError) as info:
+        make_cfg(override)
+    message = str(info.value)
+    assert message.startswith(key), message
+    assert "allowed" in message or "low < high" in message
+
+
+def test_constant_schedule_range_checked():
+    with pytest.raises(ConfigError, match=r"schedule\.value=1\.2 .*0\.0 <= value <= 1\.0"):
+        make_cfg("schedule=constant", "schedule.value=1.2")
+
+
+def test_validate_accepts_boundaries():
+    cfg = make_cfg("schedule.end=0.0", "schedule.start=1.0", "runner.episodes=1", "agent.alpha=1.0")
+    validate(cfg)  # no exception: the boundaries themselves are allowed
+    assert cfg.schedule.end == 0.0
+
+
+def test_preset_is_global_and_overridable():
+    cfg = make_cfg("experiment=cartpole_tabular", "runner.runs=2")
+    assert cfg.runner.runs == 2 and cfg.runner.episodes == 1000
+
+
+def test_resolved_config_round_trips_to_yaml():
+    dcfg = compose_cfg("agent.bins=[2]")
+    text = OmegaConf.to_yaml(dcfg)
+    assert "bins:\n  - 2" in text or "bins:\n- 2" in text
+
+
+def test_configs_ship_with_the_package():
+    """pkg://rl_lab.conf is what the app loads, so `rl-lab` works from any directory."""
+    import importlib.resources
+
+    root = importlib.resources.files("rl_lab.conf")
+    assert root.joinpath("config.yaml").is_file()
+    assert sorted(p.name for p in root.joinpath("agent").iterdir() if p.name.endswith(".yaml")) == [
+        f"{o}.yaml" for o in options("agent")
+    ]
+    assert Path(str(root)).resolve() == (REPO / "conf").resolve() or "site-packages" in str(root)

@@ -1,0 +1,103 @@
+"""Contracts every registered env and agent must meet (parametrised over the registries)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rl_lab import registry
+from rl_lab.config import ConfigError
+from rl_lab.experiment import build, train
+from tests.conftest import make_cfg
+
+ENVS = registry.envs.names()
+AGENTS = registry.agents.names()
+# pairs that are refused by design, with the reason the agent gives
+INCOMPATIBLE = {("lqr", "cartpole"): "controls env=dpoac only"}
+PAIRS = [(a, e) for a in AGENTS for e in ENVS if (a, e) not in INCOMPATIBLE]
+
+
+def make_env(name, n):
+    cfg = make_cfg(f"env={name}")
+    return registry.envs.load(name)(cfg.env, n)
+
+
+def rollout(env, seeds, steps=60, action_seed=0):
+    obs, _ = env.reset(seed=seeds)
+    rng = np.random.default_rng(action_seed)
+    out = [obs]
+    for _ in range(steps):
+        obs, r, term, trunc, _ = env.step(rng.integers(env.single_action_space.n, size=env.num_envs))
+        out.append(obs)
+    env.close()
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name", ENVS)
+def test_env_is_a_next_step_autoreset_vector_env(name):
+    import gymnasium
+
+    env = make_env(name, 3)
+    assert isinstance(env, gymnasium.vector.VectorEnv)
+    assert env.metadata["autoreset_mode"] == gymnasium.vector.AutoresetMode.NEXT_STEP
+    obs, _ = env.reset(seed=[1, 2, 3])
+    assert obs.shape == (3, *env.single_observation_space.shape)
+    assert all(env.single_observation_space.contains(o) for o in obs)
+    env.close()
+
+
+@pytest.mark.parametrize("name", ENVS)
+def test_env_same_seed_same_rollout_different_seed_differs(name):
+    a = rollout(make_env(name, 2), [5, 6])
+    b = rollout(make_env(name, 2), [5, 6])
+    c = rollout(make_env(name, 2), [7, 8])
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a[0], c[0])
+
+
+@pytest.mark.parametrize("name", ENVS)
+def test_env_sub_env_depends_only_on_its_seed(name):
+    """Sub-env 1 seeded 9 behaves the same next to any neighbours (actions fixed)."""
+    actions = np.random.default_rng(3).integers(2, size=(150, 1))
+    def trace(seeds):
+        env = make_env(name, len(seeds))
+        obs, _ = env.reset(seed=seeds)
+        out = [obs[-1]]
+        for a in actions:
+            obs, *_ = env.step(np.repeat(a, len(seeds)))
+            out.append(obs[-1])
+        env.close()
+        return np.array(out)
+    np.testing.assert_array_equal(trace([9]), trace([100, 200, 9]))
+
+
+@pytest.mark.parametrize("agent,env", PAIRS)
+def test_agent_tiny_run_is_reproducible(agent, env):
+    overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=3", "schedule.horizon=100"]
+    if agent == "tabular_q" and env == "dpoac":
+        overrides.append("agent.bins=[4]")
+    res_a = train(build(make_cfg(*overrides)), 3)
+    res_b = train(build(make_cfg(*overrides)), 3)
+    assert res_a.returns_RE.shape == (2, 3) and not np.isnan(res_a.returns_RE).any()
+    np.testing.assert_array_equal(res_a.returns_RE, res_b.returns_RE)
+
+
+@pytest.mark.parametrize("agent,env", PAIRS)
+def test_agent_state_dict_is_numpy_and_round_trips(agent, env):
+    overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=2"]
+    if agent == "tabular_q" and env == "dpoac":
+        overrides.append("agent.bins=[4]")
+    built = build(make_cfg(*overrides))
+    train(built, 2)
+    state = built.agent.state_dict()
+    built2 = build(make_cfg(*overrides))
+    built2.agent.load_state_dict(state)
+    obs = np.zeros((2, *built.env.single_observation_space.shape), dtype=np.float32)
+    np.testing.assert_array_equal(built.agent.greedy(obs), built2.agent.greedy(obs))
+
+
+@pytest.mark.parametrize("pair,reason", INCOMPATIBLE.items())
+def test_incompatible_pair_fails_clearly(pair, reason):
+    agent, env = pair
+    with pytest.raises(ConfigError, match=reason):
+        build(make_cfg(f"agent={agent}", f"env={env}"))

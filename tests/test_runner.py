@@ -1,0 +1,148 @@
+"""The shared loop: lockstep runs, episode accounting, autoreset, reproducibility."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+
+from rl_lab.agents.base import Agent
+from rl_lab.envs.cartpole import PerRunCartPoleVectorEnv
+from rl_lab.experiment import build, train
+from tests.conftest import make_cfg
+
+
+def tiny(*overrides, runs=3, episodes=30):
+    cfg = make_cfg(f"runner.runs={runs}", f"runner.episodes={episodes}", "schedule.horizon=2000", *overrides)
+    built = build(cfg)
+    return built, train(built, episodes)
+
+
+def test_batch_invariance_run_alone_equals_run_in_batch_of_8():
+    """Run k's results (and learned table) do not depend on which runs share its batch."""
+    k = 5
+    batch8, res8 = tiny("runner.seed=0", runs=8, episodes=60)
+    alone, res1 = tiny(f"runner.seed={k}", runs=1, episodes=60)
+    np.testing.assert_array_equal(res8.returns_RE[k], res1.returns_RE[0])
+    np.testing.assert_array_equal(res8.lengths_RE[k], res1.lengths_RE[0])
+    np.testing.assert_array_equal(res8.epsilon_RE[k], res1.epsilon_RE[0])
+    np.testing.assert_array_equal(batch8.agent.q_RSA[k], alone.agent.q_RSA[0])
+
+
+def test_same_seed_same_numbers_different_seed_differs():
+    _, a = tiny("runner.seed=3")
+    _, b = tiny("runner.seed=3")
+    _, c = tiny("runner.seed=4")
+    np.testing.assert_array_equal(a.returns_RE, b.returns_RE)
+    assert not np.array_equal(a.returns_RE, c.returns_RE)
+    # run k of seed s is run k-1 of seed s+1
+    np.testing.assert_array_equal(a.returns_RE[1:], c.returns_RE[:-1])
+
+
+def test_every_run_logs_exactly_e_episodes_and_counts_only_transitions():
+    _, res = tiny(runs=4, episodes=25)
+    assert res.returns_RE.shape == (4, 25)
+    assert not np.isnan(res.returns_RE).any()
+    # CartPole pays 1 per transition, so return == length, and the lengths add
+    # up to the transitions counted: autoreset steps are in neither
+    np.testing.assert_array_equal(res.returns_RE, res.lengths_RE)
+    assert res.lengths_RE.sum() == res.env_steps
+    # lockstep: the vector env stepped for the slowest run, plus one reset step per episode
+    slowest = (res.lengths_RE + 1).sum(axis=1).max()
+    assert res.vector_steps == slowest - 1
+
+
+class Recorder(Agent):
+    """Random actions; records every batch the runner hands to learn()."""
+
+    def __init__(self, **kw):
+        super().__init__(**kw)
+        self.rows = []
+        self.ended = []
+
+    def act(self, obs_RO, epsilon_R):
+        return np.array([rng.integers(2) for rng in self.rngs])
+
+    def learn(self, batch):
+        self.rows.append(batch)
+
+    def end_episodes(self, done_R):
+        self.ended.append(done_R.copy())
+
+
+def run_recorder(runs, episodes, max_steps):
+    from rl_lab.runner import Runner, run_seeds, run_streams
+
+    seeds = run_seeds(0, runs)
+    env_seeds, rngs = run_streams(seeds)
+    env = PerRunCartPoleVectorEnv(num_envs=runs, max_episode_steps=max_steps)
+    agent = Recorder(config=None, observation_space=env.single_observation_space,
+                     action_space=env.single_action_space, num_runs=runs, rngs=rngs)
+    sched = lambda n: np.zeros(len(n))  # noqa: E731
+    res = Runner(env=env, agent=agent, schedule=sched, episodes=episodes, seeds=seeds, env_seeds=env_seeds).run()
+    return agent, res
+
+
+def test_autoreset_step_is_masked_and_truncation_is_flagged():
+    agent, res = run_recorder(runs=2, episodes=3, max_steps=5)
+    mask = np.array([b.mask_R for b in agent.rows])
+    trunc = np.array([b.truncated_R for b in agent.rows])
+    term = np.array([b.terminated_R for b in agent.rows])
+    # episodes of at most 5 steps: each done row is followed by a masked reset row
+    for r in range(2):
+        done_rows = np.flatnonzero((trunc[:, r] | term[:, r]) & mask[:, r])
+        assert len(done_rows) == 3
+        for t in done_rows[:-1]:
+            assert not mask[t + 1, r]
+            # the reset row's observation is a fresh start drawn in [-0.05, 0.05]
+            assert np.all(np.abs(agent.rows[t + 1].next_obs_RO[r]) <= 0.05 + 1e-6)
+    assert mask.sum() == res.env_steps
+    assert (trunc & mask).sum() == (res.lengths_RE == 5).sum()
+    # end_episodes saw each run's 3 episodes
+    assert np.array(agent.ended).sum(axis=0).tolist() == [3, 3]
+
+
+def test_finished_runs_are_masked_while_others_continue():
+    agent, res = run_recorder(runs=3, episodes=4, max_steps=200)
+    mask = np.array([b.mask_R for b in agent.rows])
+    for r in range(3):
+        last_live = np.flatnonzero(mask[:, r]).max()
+        assert mask[: last_live + 1, r].sum() == res.lengths_RE[r].sum()
+        assert not mask[last_live + 1 :, r].any()
+
+
+def test_vector_cartpole_sub_env_equals_gymnasium_single_env():
+    """Gymnasium's physics, per-sub-env seeding: sub-env i == CartPole-v1 seeded s_i."""
+    seeds = [11, 12, 13]
+    venv = PerRunCartPoleVectorEnv(num_envs=3)
+    obs, _ = venv.reset(seed=seeds)
+    singles = [gymnasium.make("CartPole-v1") for _ in seeds]
+    sobs = [e.reset(seed=s)[0] for e, s in zip(singles, seeds)]
+    rng = np.random.default_rng(0)
+    pending = [False] * 3
+    for _ in range(300):
+        a = rng.integers(2, size=3)
+        obs, r, term, trunc, _ = venv.step(a)
+        for i, env in enumerate(singles):
+            if pending[i]:  # vector env's next-step autoreset
+                sobs[i], _ = env.reset()
+                pending[i] = False
+                np.testing.assert_allclose(obs[i], sobs[i], atol=1e-6)
+                continue
+            sobs[i], sr, st, str_, _ = env.step(int(a[i]))
+            np.testing.assert_allclose(obs[i], sobs[i], atol=1e-5)
+            assert (st, str_) == (term[i], trunc[i])
+            pending[i] = st or str_
+
+
+def test_tabular_q_learns_cartpole():
+    _, res = tiny("runner.seed=0", "schedule.horizon=10000", runs=8, episodes=300)
+    first, last = res.returns_RE[:, :50].mean(), res.returns_RE[:, -50:].mean()
+    print(f"tabular_q on CartPole, 8 runs: first 50 episodes {first:.1f}, last 50 {last:.1f}")
+    assert first < 40  # near random (about 22) while exploring
+    assert last > 100  # measured about 170 with these settings
+
+
+def test_random_agent_does_not_learn():
+    _, res = tiny("agent=random", runs=4, episodes=100)
+    assert 15 < res.returns_RE.mean() < 35  # random CartPole episodes last about 22 steps
