@@ -143,3 +143,38 @@ def plot_learning_curve(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def value_slice(agent: Any, *, n_dims: int, index: int, low: float, high: float, points: int = 101):
+    """V(s) = max_a Q(s, a) along component ``index``, the others at 0 (the CartPole article's figure).
+
+    Returns ``(grid_N, v_RN)``: one curve per run.
+    """
+    grid_N = np.linspace(low, high, points)
+    obs_NO = np.zeros((points, n_dims), dtype=np.float32)
+    obs_NO[:, index] = grid_N
+    obs_RNO = np.broadcast_to(obs_NO, (agent.num_runs, points, n_dims))
+    return grid_N, agent.q_values(obs_RNO).max(axis=-1)
+
+
+def plot_value_slice(grid_N: np.ndarray, v_RN: np.ndarray, path: str | Path, *, xlabel: str, title: str = "") -> Path:
+    """Each run's V slice drawn faintly, their mean in bold."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4), dpi=120)
+    for v in v_RN:
+        ax.plot(grid_N, v, color="tab:green", alpha=0.2, linewidth=0.8)
+    ax.plot(grid_N, v_RN.mean(axis=0), color="tab:green", linewidth=2.2, label=f"mean of {len(v_RN)} runs")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("V(s) = max_a Q(s, a)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path)
+    plt.close(fig)
+    return path

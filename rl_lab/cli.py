@@ -14,6 +14,7 @@ from pathlib import Path
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from rl_lab.agents.base import DivergenceError
 from rl_lab.config import ConfigError, register_configs, to_object
 from rl_lab.registry import RegistryError
 
@@ -43,9 +44,18 @@ def format_summary(report, cfg) -> str:
         f"{s['final_return_mean']:.1f}  [{cfg.runner.ci:.0%} CI {s['final_return_ci_low']:.1f}, "
         f"{s['final_return_ci_high']:.1f}], IQM {s['final_return_iqm']:.1f}",
         f"  wall time {s['wall_time_s']:.1f} s, {s['env_steps']:.0f} env steps ({s['env_steps_per_s']:.0f}/s)",
-        f"  plot:   {report.plot_path}",
-        f"  curves: {report.curves_path}",
     ]
+    if "eval_return_mean" in s:
+        lines.append(
+            f"  greedy evaluation ({cfg.runner.eval_episodes} episodes per run, epsilon 0, fresh seeds): "
+            f"{s['eval_return_mean']:.1f}  [{cfg.runner.ci:.0%} CI {s['eval_return_ci_low']:.1f}, "
+            f"{s['eval_return_ci_high']:.1f}]"
+        )
+    lines += [f"  plot:   {report.plot_path}", f"  curves: {report.curves_path}"]
+    if report.value_slice_path is not None:
+        lines.append(f"  value slice: {report.value_slice_path}")
+    if report.agent_paths:
+        lines.append(f"  agents: {report.agent_paths[0].parent}/ (evaluate: rl-lab-evaluate evaluate.source={report.output_dir})")
     if report.parent_run_id:
         uri = cfg.tracking.uri
         lines += [
@@ -76,6 +86,9 @@ def main(cfg: DictConfig) -> float:
         # bad input: one clear line, non-zero exit, no traceback
         print(f"rl-lab: error: {exc}", file=sys.stderr)
         sys.exit(2)
+    except DivergenceError as exc:  # the runs are marked FAILED in MLflow with their history
+        print(f"rl-lab: diverged: {exc}", file=sys.stderr)
+        sys.exit(1)
     print(format_summary(report, cfg_obj))
     return report.summary["final_return_mean"]
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
-from typing import Any, Optional
+from typing import Any, ClassVar, Optional
 
 from omegaconf import MISSING, DictConfig, OmegaConf
 
@@ -107,6 +107,11 @@ def _check_bounds(key: str, bounds: Optional[list[list[float]]]) -> list[tuple[s
 # --------------------------------------------------------------------- envs
 @dataclass
 class EnvConfig:
+    # the field holding the episode time limit (evaluation caps episodes through it)
+    time_limit_field: ClassVar[Optional[str]] = None
+    # which observation index is the pole/lower-rod angle (the heuristic agent's input)
+    angle_index: ClassVar[Optional[int]] = None
+
     name: str = MISSING  # registry name of the env (== the config option name)
     # typical [low, high] of each observation dimension; discretising and
     # normalising agents use these when their own bounds are null
@@ -118,6 +123,9 @@ class EnvConfig:
 
 @dataclass
 class CartPoleConfig(EnvConfig):
+    time_limit_field: ClassVar[Optional[str]] = "max_episode_steps"
+    angle_index: ClassVar[Optional[int]] = 2
+
     name: str = "cartpole"
     max_episode_steps: int = field(500, ge=1)  # time limit; CartPole-v1 uses 500
     sutton_barto_reward: bool = False  # Gymnasium's option: 0 per step, -1 on failure
@@ -126,6 +134,9 @@ class CartPoleConfig(EnvConfig):
 @dataclass
 class DPOACConfig(EnvConfig):
     """Double inverted pendulum on a cart (rl_lab/envs/dpoac.py has the model)."""
+
+    time_limit_field: ClassVar[Optional[str]] = "max_steps"
+    angle_index: ClassVar[Optional[int]] = 1
 
     name: str = "dpoac"
     m_cart: float = field(1.5, gt=0.0)  # cart mass, kg (Bogdanov 2004)
@@ -169,8 +180,38 @@ class TabularQConfig(AgentConfig):
 
 
 @dataclass
+class LinearQConfig(AgentConfig):
+    """Linear Q-learning, Q(s, a) = w_a . phi(s) (DPOAC paper, sec. 5.3 and Algorithm 1)."""
+
+    name: str = "linear_q"
+    # step size alpha of w_a <- w_a + alpha delta phi(s) (Fourier: alpha / ||c|| per feature)
+    alpha: float = field(0.01, gt=0.0)
+    gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
+    # feature map phi: fourier (Konidaris et al. 2011), raw (obs + bias), paper (DPOAC's vector + bias)
+    features: str = field("fourier", choices=("fourier", "raw", "paper"))
+    order: int = field(3, ge=1)  # Fourier order n: coefficients c in {0..n}^D
+    # Fourier only: at most this many non-zero entries per c (null: all (n+1)^D features)
+    max_coupling: Optional[int] = field(None, ge=1)
+    # Fourier only: [low, high] per dimension mapped to [0, 1]; null takes the env's `bounds`
+    bounds: Optional[list[list[float]]] = None
+    init_q: float = 0.0  # initial Q(s, a) everywhere (the bias weight); > 0 is optimistic
+
+    def check(self) -> list[tuple[str, str]]:
+        return _check_bounds("bounds", self.bounds)
+
+
+@dataclass
 class RandomAgentConfig(AgentConfig):
     name: str = "random"
+
+
+@dataclass
+class HeuristicConfig(AgentConfig):
+    """The overview's basic policy: push left when the angle is negative, else right."""
+
+    name: str = "heuristic"
+    # observation index of the angle; null: the env's (CartPole: pole angle, DPOAC: lower rod)
+    angle_index: Optional[int] = field(None, ge=0)
 
 
 @dataclass
@@ -218,6 +259,10 @@ class RunnerConfig:
     window: int = field(1, ge=1)  # moving-average window of the plot (display only)
     log_every: int = field(100, ge=1)  # flush per-episode metrics to MLflow this often
     progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
+    eval_episodes: int = field(100, ge=0)  # greedy (epsilon = 0) episodes per run after training, fresh seeds; 0: none
+    save_agents: bool = True  # save each run's learned state (agents/run-<k>.npz) and log it
+    value_slice: bool = True  # plot V(s) = max_a Q(s, a) along one state component (agents with Q values)
+    value_slice_index: Optional[int] = field(None, ge=0)  # that component; null: the env's angle
 
 
 @dataclass
@@ -239,9 +284,38 @@ class RLLabConfig:
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
 
 
+@dataclass
+class EvaluateConfig:
+    """`rl-lab-evaluate`: greedy episodes of saved agents or of a non-learning agent."""
+
+    # a training run's output dir (holding config.yaml and agents/) or its MLflow parent run id;
+    # null: evaluate the composed env/agent as they are (non-learning agents)
+    source: Optional[str] = None
+    episodes: int = field(500, ge=1)  # greedy episodes per run
+    max_steps: Optional[int] = field(None, ge=1)  # step cap per episode; null: the env's time limit
+    # env seeds: null reuses the training run's evaluation seeds (so it reproduces the in-training
+    # greedy evaluation exactly); a number n uses fresh seeds n + k for run k
+    seed: Optional[int] = field(None, ge=0)
+    video: bool = False  # record one greedy episode of `video_run`
+    video_run: int = field(0, ge=0)  # which run to record
+    video_format: str = field("gif", choices=("gif", "mp4"))  # mp4 needs imageio-ffmpeg
+    log_to_mlflow: bool = True  # with an MLflow source: log results and video to that parent run
+
+
+@dataclass
+class EvaluateAppConfig(RLLabConfig):
+    evaluate: EvaluateConfig = dataclasses.field(default_factory=EvaluateConfig)
+
+
 SCHEMAS: dict[str, dict[str, type]] = {
     "env": {"cartpole": CartPoleConfig, "dpoac": DPOACConfig},
-    "agent": {"tabular_q": TabularQConfig, "random": RandomAgentConfig, "lqr": LQRConfig},
+    "agent": {
+        "tabular_q": TabularQConfig,
+        "linear_q": LinearQConfig,
+        "random": RandomAgentConfig,
+        "heuristic": HeuristicConfig,
+        "lqr": LQRConfig,
+    },
     "schedule": {"linear": LinearScheduleConfig, "constant": ConstantScheduleConfig},
     "runner": {"default": RunnerConfig},
     "tracking": {"mlflow": TrackingConfig},
@@ -254,6 +328,7 @@ def register_configs() -> None:
 
     cs = ConfigStore.instance()
     cs.store(name="rl_lab_schema", node=RLLabConfig)
+    cs.store(name="rl_lab_evaluate_schema", node=EvaluateAppConfig)
     for group, options in SCHEMAS.items():
         for name, node in options.items():
             cs.store(group=f"schema/{group}", name=name, node=node, package=group)
@@ -274,10 +349,10 @@ def _reject_unknown_keys(node: Any, obj: Any, path: str = "") -> None:
         _reject_unknown_keys(node[key], getattr(obj, key), f"{path}{key}.")
 
 
-def to_object(cfg: DictConfig) -> RLLabConfig:
+def to_object(cfg: DictConfig) -> Any:
     """Composed DictConfig -> validated dataclass tree."""
     obj = OmegaConf.to_object(cfg)
-    if not isinstance(obj, RLLabConfig):
+    if not isinstance(obj, (RLLabConfig, EvaluateAppConfig)):
         raise ConfigError(f"the config is not an rl-lab config (got {type(obj).__name__})")
     cfg_plain = OmegaConf.masked_copy(cfg, [k for k in cfg.keys() if k != "hydra"]) if "hydra" in cfg else cfg
     _reject_unknown_keys(cfg_plain, obj)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -9,8 +10,9 @@ from typing import Any
 import numpy as np
 
 from rl_lab import registry
-from rl_lab.config import RLLabConfig
-from rl_lab.runner import Runner, run_seeds, run_streams
+from rl_lab.agents.base import Agent
+from rl_lab.config import ConfigError, RLLabConfig
+from rl_lab.runner import Runner, eval_seeds, evaluate, run_seeds, run_streams
 from rl_lab.schedules import make_schedule
 
 
@@ -23,11 +25,26 @@ class Built:
     env_seeds: list[int]
 
 
-def build(cfg: RLLabConfig) -> Built:
+def with_time_limit(env_cfg: Any, max_steps: int | None) -> Any:
+    """A copy of the env config whose episodes are capped at ``max_steps``."""
+    if max_steps is None:
+        return env_cfg
+    field_name = getattr(env_cfg, "time_limit_field", None)
+    if field_name is None:
+        raise ConfigError(f"env {env_cfg.name!r} has no time limit setting; evaluate.max_steps cannot cap it")
+    return dataclasses.replace(env_cfg, **{field_name: max_steps})
+
+
+def make_env(env_cfg: Any, num_envs: int, render_mode: str | None = None):
+    factory = registry.envs.load(env_cfg.name)
+    return factory(env_cfg, num_envs) if render_mode is None else factory(env_cfg, num_envs, render_mode=render_mode)
+
+
+def build(cfg: RLLabConfig, *, runs: int | None = None) -> Built:
     """Env, agent and schedule for all runs; raises before anything is logged."""
-    runs = cfg.runner.runs
+    runs = cfg.runner.runs if runs is None else runs
     # load both factories first: an unknown name must fail before any construction
-    make_env = registry.envs.load(cfg.env.name)
+    registry.envs.load(cfg.env.name)
     agent_cls = registry.agents.load(cfg.agent.name)
     schedule = make_schedule(cfg.schedule)
     seeds = run_seeds(cfg.runner.seed, runs)
@@ -65,7 +82,7 @@ def train(built: Built, episodes: int, *, on_episodes=None, progress: str = "non
 class Report:
     """What an experiment produced (returned by :func:`run_experiment`)."""
 
-    result: Any  # RunResult
+    result: Any  # RunResult of training
     curve: Any  # per-episode aggregate (pandas DataFrame)
     summary: dict[str, float]
     output_dir: Path
@@ -73,6 +90,33 @@ class Report:
     curves_path: Path
     parent_run_id: str | None
     child_run_ids: list[str]
+    eval_result: Any = None  # RunResult of greedy evaluation, if any
+    agent_paths: list[Path] = dataclasses.field(default_factory=list)
+    value_slice_path: Path | None = None
+
+
+def _value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | None:
+    from rl_lab import aggregate
+
+    if not cfg.runner.value_slice or type(built.agent).q_values is Agent.q_values:
+        return None
+    index = cfg.runner.value_slice_index
+    if index is None:
+        index = getattr(cfg.env, "angle_index", None) or 0
+    bounds = getattr(cfg.env, "bounds", None)
+    space = built.env.single_observation_space
+    if bounds is not None and index < len(bounds):
+        low, high = bounds[index]
+    else:
+        low, high = float(space.low.flat[index]), float(space.high.flat[index])
+        if not (np.isfinite(low) and np.isfinite(high)):
+            return None
+    grid, v_RN = aggregate.value_slice(built.agent, n_dims=int(np.prod(space.shape)), index=index, low=low, high=high)
+    return aggregate.plot_value_slice(
+        grid, v_RN, output_dir / "value_slice.png",
+        xlabel=f"observation[{index}] (others 0)",
+        title=f"{cfg.agent.name} on {cfg.env.name}: V along observation {index}",
+    )
 
 
 def run_experiment(
@@ -83,7 +127,7 @@ def run_experiment(
     overrides: list[str] | None = None,
     extra_tags: dict[str, str] | None = None,
 ) -> Report:
-    """Validate-built, train, aggregate, plot and log one experiment.
+    """Build, train, evaluate greedily, save, aggregate, plot and log one experiment.
 
     Everything that can reject the config (registries, agent/env construction)
     runs before the MLflow runs are created, so bad input leaves no run.
@@ -91,22 +135,24 @@ def run_experiment(
     import yaml
 
     from rl_lab import aggregate
+    from rl_lab.saving import save_agents
     from rl_lab.tracking import flatten, git_commit, make_tracker
 
     output_dir = Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     built = build(cfg)
+    rc = cfg.runner
     runner = Runner(
         env=built.env,
         agent=built.agent,
         schedule=built.schedule,
-        episodes=cfg.runner.episodes,
+        episodes=rc.episodes,
         seeds=built.seeds,
         env_seeds=built.env_seeds,
-        progress=cfg.runner.progress,
+        progress=rc.progress,
     )
     try:
-        tracker = make_tracker(cfg.tracking, cfg.runner.log_every)
+        tracker = make_tracker(cfg.tracking, rc.log_every)
     except Exception:
         built.env.close()
         raise
@@ -116,8 +162,8 @@ def run_experiment(
         "rl_lab.env": cfg.env.name,
         "rl_lab.agent": cfg.agent.name,
         "rl_lab.schedule": cfg.schedule.name,
-        "rl_lab.runs": str(cfg.runner.runs),
-        "rl_lab.episodes": str(cfg.runner.episodes),
+        "rl_lab.runs": str(rc.runs),
+        "rl_lab.episodes": str(rc.episodes),
         "rl_lab.overrides": " ".join(overrides or []),
         "rl_lab.output_dir": str(output_dir.resolve()),
         **(extra_tags or {}),
@@ -131,16 +177,29 @@ def run_experiment(
         tracker.start(
             params=flatten(resolved), tags=tags, run_name=run_name, seeds=built.seeds, result_arrays=runner
         )
+        if tracker.parent_run_id:
+            (output_dir / "mlflow_run_id").write_text(tracker.parent_run_id + "\n")
         result = runner.run()
-        rc = cfg.runner
-        curve = aggregate.aggregate_curve(
-            result.returns_RE, confidence=rc.ci, n_resamples=rc.bootstrap_resamples, seed=rc.seed
-        )
-        summary = aggregate.summarize(
-            result, final_episodes=rc.final_episodes, confidence=rc.ci, n_resamples=rc.bootstrap_resamples, seed=rc.seed
-        )
+        stats = dict(confidence=rc.ci, n_resamples=rc.bootstrap_resamples, seed=rc.seed)
+        curve = aggregate.aggregate_curve(result.returns_RE, **stats)
+        summary = aggregate.summarize(result, final_episodes=rc.final_episodes, **stats)
         final_R = result.returns_RE[:, -rc.final_episodes :].mean(axis=1)
         child_summaries = [{"final_return_mean": float(v)} for v in final_R]
+        eval_result = None
+        if rc.eval_episodes > 0:
+            eval_result = evaluate(built.agent, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
+                                   env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
+            eval_R = eval_result.returns_RE.mean(axis=1)
+            low, high = aggregate.bootstrap_ci(eval_R, method="BCa", **stats)
+            summary |= {"eval_return_mean": float(eval_R.mean()), "eval_return_ci_low": float(low[0]),
+                        "eval_return_ci_high": float(high[0])}
+            for child, value in zip(child_summaries, eval_R):
+                child["eval_return_mean"] = float(value)
+        artifacts = []
+        agent_paths = []
+        if rc.save_agents:
+            agent_paths = save_agents(built.agent, output_dir / "agents", agent_name=cfg.agent.name, seeds=built.seeds)
+            artifacts += agent_paths
         curves_path = output_dir / "curves.csv"
         aggregate.curves_frame(result).to_csv(curves_path, index=False)
         curve.to_csv(output_dir / "curve_aggregate.csv", index=False)
@@ -150,14 +209,14 @@ def run_experiment(
             output_dir / "learning_curve.png",
             window=rc.window,
             confidence=rc.ci,
-            title=f"{cfg.agent.name} on {cfg.env.name}: {cfg.runner.runs} runs x {cfg.runner.episodes} episodes",
+            title=f"{cfg.agent.name} on {cfg.env.name}: {rc.runs} runs x {rc.episodes} episodes",
         )
-        tracker.finish(
-            curve=curve,
-            summary=summary,
-            child_summaries=child_summaries,
-            artifacts=[curves_path, output_dir / "curve_aggregate.csv", plot_path, config_path],
-        )
+        value_slice_path = _value_slice(cfg, built, output_dir)
+        artifacts += [curves_path, output_dir / "curve_aggregate.csv", plot_path, config_path]
+        if value_slice_path is not None:
+            artifacts.append(value_slice_path)
+        tracker.finish(curve=curve, summary=summary, child_summaries=child_summaries, artifacts=artifacts,
+                       output_dir=output_dir)
     except BaseException as exc:
         tracker.fail(exc)
         raise
@@ -170,4 +229,7 @@ def run_experiment(
         curves_path=curves_path,
         parent_run_id=tracker.parent_run_id,
         child_run_ids=list(tracker.run_ids),
+        eval_result=eval_result,
+        agent_paths=agent_paths,
+        value_slice_path=value_slice_path,
     )

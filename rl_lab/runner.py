@@ -23,7 +23,7 @@ from typing import Callable, Optional
 
 import numpy as np
 
-from rl_lab.agents.base import Agent, Transitions
+from rl_lab.agents.base import Agent, DivergenceError, Transitions
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +47,23 @@ def run_streams(seeds: np.ndarray) -> tuple[list[int], list[np.random.Generator]
         env_seeds.append(int(env_ss.generate_state(1)[0]))
         agent_rngs.append(np.random.Generator(np.random.PCG64(agent_ss)))
     return env_seeds, agent_rngs
+
+
+def eval_seeds(seeds: np.ndarray) -> list[int]:
+    """Env seeds for greedy evaluation after training: the third child of each
+    run's SeedSequence, so evaluation starts are fresh (never training's)."""
+    return [int(np.random.SeedSequence(int(s)).spawn(3)[2].generate_state(1)[0]) for s in seeds]
+
+
+def evaluate(agent: Agent, env, *, episodes: int, env_seeds: list[int], seeds: np.ndarray | None = None) -> "RunResult":
+    """M greedy (epsilon = 0) episodes per run, all runs in lockstep, no learning.
+
+    The training loop itself in greedy mode (same episode accounting); ``env``
+    has one sub-env per run of ``agent``.
+    """
+    seeds = np.arange(len(env_seeds)) if seeds is None else seeds
+    return Runner(env=env, agent=agent, schedule=None, episodes=episodes, seeds=seeds, env_seeds=env_seeds,
+                  greedy=True).run()
 
 
 @dataclass
@@ -114,6 +131,7 @@ class Runner:
         env_seeds: list[int],
         on_episodes: Optional[EpisodeCallback] = None,
         progress: str = "none",
+        greedy: bool = False,
     ):
         self.env, self.agent, self.schedule = env, agent, schedule
         self.episodes = episodes
@@ -121,6 +139,7 @@ class Runner:
         self.env_seeds = env_seeds
         self.on_episodes = on_episodes
         self.progress_mode = progress
+        self.greedy = greedy  # evaluation: agent.greedy, no learning, no schedule
         runs = len(self.seeds)
         if getattr(env, "num_envs", runs) != runs:
             raise ValueError(f"env has {env.num_envs} sub-envs for {runs} runs")
@@ -132,9 +151,20 @@ class Runner:
         vals = [self.returns_RE[k, max(0, e - window) : e].mean() for k, e in enumerate(episodes_R) if e > 0]
         return float(np.mean(vals)) if vals else float("nan")
 
+    def _learn(self, batch: Transitions, episodes_R: np.ndarray) -> None:
+        try:
+            self.agent.learn(batch)
+        except DivergenceError as exc:
+            if exc.episodes is not None:
+                raise
+            # the agent knows the runs, the runner knows their episodes
+            raise DivergenceError(exc.runs, exc.quantity, episodes_R[exc.runs]) from None
+
     def run(self) -> RunResult:
         runs, E = len(self.seeds), self.episodes
         by_episode = getattr(self.schedule, "unit", "steps") == "episodes"
+        greedy = self.greedy
+        zeros_R = np.zeros(runs)
         progress = Progress(runs * E, self.progress_mode, runs)
 
         obs_RO, _ = self.env.reset(seed=self.env_seeds)
@@ -148,14 +178,18 @@ class Runner:
         start = time.perf_counter()
         try:
             while live_R.any():
-                epsilon_R = self.schedule(episodes_R if by_episode else steps_R)
-                action_R = self.agent.act(obs_RO, epsilon_R)
+                if greedy:
+                    epsilon_R = zeros_R
+                    action_R = self.agent.greedy(obs_RO)
+                else:
+                    epsilon_R = self.schedule(episodes_R if by_episode else steps_R)
+                    action_R = self.agent.act(obs_RO, epsilon_R)
                 next_obs_RO, reward_R, term_R, trunc_R, _ = self.env.step(action_R)
                 vector_steps += 1
                 mask_R = live_R & ~autoreset_R
-                self.agent.learn(
-                    Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R)
-                )
+                if not greedy:
+                    self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R),
+                                episodes_R)
                 ep_return_R += np.where(mask_R, reward_R, 0.0)
                 ep_length_R += mask_R
                 steps_R += mask_R
@@ -170,7 +204,8 @@ class Runner:
                     ep_return_R[k] = 0.0
                     ep_length_R[k] = 0
                     live_R &= episodes_R < E
-                    self.agent.end_episodes(done_R)
+                    if not greedy:
+                        self.agent.end_episodes(done_R)
                     if self.on_episodes is not None:
                         self.on_episodes(k, e)
                     progress.update(k.size, lambda: self._recent_return(episodes_R))

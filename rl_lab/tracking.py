@@ -186,6 +186,7 @@ class MlflowTracker:
         summary: Mapping[str, float],
         child_summaries: Sequence[Mapping[str, float]],
         artifacts: Iterable[Path],
+        output_dir: Path | None = None,
     ) -> None:
         from mlflow.entities import Metric
 
@@ -202,7 +203,9 @@ class MlflowTracker:
         for run_id, child in zip(self.run_ids, child_summaries, strict=True):
             self._log_metrics(run_id, [Metric(k, float(v), now, 0) for k, v in child.items()])
         for path in artifacts:
-            self.client.log_artifact(self.parent_run_id, str(path))
+            # keep sub-folders (agents/run-0.npz) as they are on disk
+            rel = path.parent.relative_to(output_dir) if output_dir and path.parent != output_dir else None
+            self.client.log_artifact(self.parent_run_id, str(path), artifact_path=str(rel) if rel else None)
         for run_id in [*self.run_ids, self.parent_run_id]:
             self.client.set_terminated(run_id, "FINISHED")
 

@@ -16,7 +16,11 @@ and answers:
 * ``learn(batch)``: one :class:`Transitions` row per run, with ``batch.mask_R``
   false where that row is not a transition (a finished run, an autoreset step);
 * ``end_episodes(done_R)``: hook called with the runs whose episode just ended;
-* ``state_dict() / load_state_dict()``: numpy arrays only, for saving.
+* ``state_dict() / load_state_dict()``: the learned state as numpy arrays with
+  the run axis first (saved per run as ``agents/run-<k>.npz``); other entries
+  (exploration stream positions) are optional and only restore a full batch;
+* optionally ``q_values(obs_RNO) -> q_RNA``: action values at N states per run
+  (value-function plots); agents without Q values leave it unimplemented.
 
 Runs never share randomness: run k draws only from ``rngs[k]``, so its numbers
 do not depend on which runs share its batch.
@@ -42,6 +46,24 @@ class Transitions:
     terminated_R: np.ndarray  # bool: episode ended in a terminal state (no bootstrap)
     truncated_R: np.ndarray  # bool: episode cut by a time limit (bootstrap)
     mask_R: np.ndarray  # bool: this row is a real transition of a live run
+
+
+class DivergenceError(FloatingPointError):
+    """An agent's numbers stopped being finite (weights, TD error, loss).
+
+    Agents raise it with the runs and the quantity; the runner adds the
+    episode each run was in, so the message names run, episode and quantity.
+    """
+
+    def __init__(self, runs: Sequence[int], quantity: str, episodes: Sequence[int] | None = None):
+        self.runs = [int(r) for r in runs]
+        self.quantity = quantity
+        self.episodes = None if episodes is None else [int(e) for e in episodes]
+        where = ", ".join(
+            f"run {r}" + (f" (episode {e})" if self.episodes is not None else "")
+            for r, e in zip(self.runs, self.episodes or [None] * len(self.runs))
+        )
+        super().__init__(f"{quantity} is not finite in {where}; lower the step size or check the features")
 
 
 class UniformStreams:
@@ -148,6 +170,9 @@ class Agent:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass
+
+    def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
+        raise NotImplementedError(f"{type(self).__name__} has no Q values")
 
 
 def require_discrete(action_space: gymnasium.Space, agent: str) -> int:

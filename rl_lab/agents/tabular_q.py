@@ -86,6 +86,9 @@ class TabularQ(Agent):
         # deterministic: the first maximiser (no exploration stream consumed)
         return self.q_RSA[self._run_R, self.discretize(obs_RO)].argmax(axis=1)
 
+    def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
+        return self.q_RSA[self._run_R[:, None], self.discretize(obs_RNO)]
+
     def learn(self, batch: Transitions) -> None:
         run = np.flatnonzero(batch.mask_R)
         if run.size == 0:

@@ -1,6 +1,6 @@
 """Environments: the registry entries and Gymnasium ids rl-lab provides.
 
-An env entry point is a factory ``make_vector(config, num_envs) -> VectorEnv``
+An env entry point is a factory ``make_vector(config, num_envs, render_mode=None) -> VectorEnv``
 returning a Gymnasium 1.x vector env with next-step autoreset and one RNG per
 sub-env (``reset(seed=[...])`` seeds each), so run k depends only on its seed.
 """

@@ -76,10 +76,11 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         return obs, reward, terminated, truncated, info
 
 
-def make_vector(config: CartPoleConfig, num_envs: int) -> PerRunCartPoleVectorEnv:
+def make_vector(config: CartPoleConfig, num_envs: int, render_mode: str | None = None) -> PerRunCartPoleVectorEnv:
     """The registry's factory: one sub-env per run."""
     return PerRunCartPoleVectorEnv(
         num_envs=num_envs,
         max_episode_steps=config.max_episode_steps,
         sutton_barto_reward=config.sutton_barto_reward,
+        render_mode=render_mode,
     )

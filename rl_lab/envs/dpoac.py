@@ -1075,7 +1075,7 @@ _KWARGS = tuple(_DEFAULTS) + ("render_mode",)
 _CONFIG_ONLY = {"name", "bounds"}  # rl-lab EnvConfig fields that are not env arguments
 
 
-def make_vector(config: Any, num_envs: int) -> DPOACVectorEnv:
+def make_vector(config: Any, num_envs: int, render_mode: str | None = None) -> DPOACVectorEnv:
     """rl-lab's env factory: a :class:`DPOACVectorEnv` with one sub-env per run.
 
     ``config`` is a mapping (an OmegaConf ``DictConfig`` is one), a dataclass
@@ -1094,4 +1094,6 @@ def make_vector(config: Any, num_envs: int) -> DPOACVectorEnv:
     if unknown:
         raise TypeError(f"unknown DPOAC env setting(s) {unknown}; known: {sorted(_KWARGS)}")
     kwargs = {k: v for k, v in items.items() if k in _KWARGS}
+    if render_mode is not None:
+        kwargs["render_mode"] = render_mode
     return DPOACVectorEnv(num_envs=num_envs, **kwargs)
