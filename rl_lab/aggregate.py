@@ -78,11 +78,37 @@ def aggregate_curve(returns_RE: np.ndarray, *, confidence: float, n_resamples: i
     )
 
 
-def summarize(result: RunResult, *, final_episodes: int, confidence: float, n_resamples: int, seed: int = 0) -> dict[str, float]:
-    """Summary metrics: the final return (mean of each run's last episodes) with its CI."""
+def episodes_to_threshold(mean_E: np.ndarray, threshold: float, window: int) -> int | None:
+    """First episode at which the trailing ``window``-episode average of the mean curve reaches ``threshold``."""
+    reached = np.flatnonzero(moving_average(mean_E, window)[window - 1 :] >= threshold)
+    return int(reached[0] + window - 1) if reached.size else None
+
+
+def summarize(
+    result: RunResult,
+    *,
+    final_episodes: int,
+    confidence: float,
+    n_resamples: int,
+    seed: int = 0,
+    threshold: float | None = None,
+) -> dict[str, float]:
+    """Summary metrics for comparison tables.
+
+    ``final_return_*``: each run's mean over its last ``final_episodes``
+    episodes, then mean/CI/IQM over runs. ``return_auc``: the area under the
+    mean curve per episode (the mean return over all episodes: learning speed
+    and level in one number). ``episodes_to_threshold``: see
+    :func:`episodes_to_threshold` (absent when never reached).
+    """
     final_R = result.returns_RE[:, -final_episodes:].mean(axis=1)
     low, high = bootstrap_ci(final_R, confidence=confidence, n_resamples=n_resamples, seed=seed, method="BCa")
-    return {
+    extra: dict[str, float] = {"return_auc": float(result.returns_RE.mean())}
+    if threshold is not None:
+        hit = episodes_to_threshold(result.returns_RE.mean(axis=0), threshold, min(final_episodes, result.returns_RE.shape[1]))
+        if hit is not None:
+            extra["episodes_to_threshold"] = float(hit)
+    return extra | {
         "final_return_mean": float(final_R.mean()),
         "final_return_ci_low": float(low[0]),
         "final_return_ci_high": float(high[0]),

@@ -16,11 +16,32 @@ from omegaconf import DictConfig, OmegaConf
 
 from rl_lab.agents.base import DivergenceError
 from rl_lab.config import ConfigError, register_configs, to_object
-from rl_lab.registry import RegistryError
+from rl_lab.registry import PluginLoadError, RegistryError
 
 log = logging.getLogger("rl_lab")
 
 register_configs()
+
+
+def job_threads(requested: int | None) -> int:
+    """Threads for this job: as asked, else the cores shared among parallel jobs.
+
+    Parallel launchers (joblib ``n_jobs``) run several jobs at once; each one
+    using every core would oversubscribe the machine.
+    """
+    import os
+
+    if requested is not None:
+        return requested
+    from hydra.core.hydra_config import HydraConfig
+
+    n_jobs = 1
+    try:
+        n_jobs = int(HydraConfig.get().launcher.get("n_jobs", 1) or 1)
+    except Exception:
+        pass
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return max(1, cores // max(n_jobs, 1)) if n_jobs > 0 else 1
 
 
 def _hydra_context() -> tuple[Path, list[str], dict[str, str]]:
@@ -45,6 +66,8 @@ def format_summary(report, cfg) -> str:
         f"{s['final_return_ci_high']:.1f}], IQM {s['final_return_iqm']:.1f}",
         f"  wall time {s['wall_time_s']:.1f} s, {s['env_steps']:.0f} env steps ({s['env_steps_per_s']:.0f}/s)",
     ]
+    if "episodes_to_threshold" in s:
+        lines.append(f"  the {min(cfg.runner.final_episodes, cfg.runner.episodes)}-episode average of the mean first reached the threshold at episode {s['episodes_to_threshold']:.0f}")
     if "eval_return_mean" in s:
         lines.append(
             f"  greedy evaluation ({cfg.runner.eval_episodes} episodes per run, epsilon 0, fresh seeds): "
@@ -75,6 +98,13 @@ def main(cfg: DictConfig) -> float:
     try:
         cfg_obj = to_object(cfg)
         output_dir, overrides, tags = _hydra_context()
+        threads = job_threads(cfg_obj.runner.threads)
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(threads)
+        if "torch" in sys.modules:
+            sys.modules["torch"].set_num_threads(threads)
+        tags["rl_lab.threads"] = str(threads)
         report = run_experiment(
             cfg_obj,
             output_dir=output_dir,
@@ -82,8 +112,8 @@ def main(cfg: DictConfig) -> float:
             overrides=overrides,
             extra_tags=tags,
         )
-    except (ConfigError, RegistryError) as exc:
-        # bad input: one clear line, non-zero exit, no traceback
+    except (ConfigError, RegistryError, PluginLoadError) as exc:
+        # bad input or a broken plugin: one clear line, non-zero exit, no traceback
         print(f"rl-lab: error: {exc}", file=sys.stderr)
         sys.exit(2)
     except DivergenceError as exc:  # the runs are marked FAILED in MLflow with their history

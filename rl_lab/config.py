@@ -111,11 +111,15 @@ class EnvConfig:
     time_limit_field: ClassVar[Optional[str]] = None
     # which observation index is the pole/lower-rod angle (the heuristic agent's input)
     angle_index: ClassVar[Optional[int]] = None
+    observation_names: ClassVar[tuple[str, ...]] = ()  # for plot labels
+    reward_threshold: ClassVar[Optional[float]] = None  # "solved" return (runner.threshold's default)
 
     name: str = MISSING  # registry name of the env (== the config option name)
     # typical [low, high] of each observation dimension; discretising and
     # normalising agents use these when their own bounds are null
     bounds: Optional[list[list[float]]] = None
+    # default bins per dimension for discretising agents (tabular_q with agent.bins null)
+    bins: Optional[list[int]] = field(None, ge=1)
 
     def check(self) -> list[tuple[str, str]]:
         return _check_bounds("bounds", self.bounds)
@@ -125,6 +129,9 @@ class EnvConfig:
 class CartPoleConfig(EnvConfig):
     time_limit_field: ClassVar[Optional[str]] = "max_episode_steps"
     angle_index: ClassVar[Optional[int]] = 2
+    reward_threshold: ClassVar[Optional[float]] = 475.0  # Gymnasium's CartPole-v1 spec
+    observation_names: ClassVar[tuple[str, ...]] = (
+        "cart position x (m)", "cart velocity (m/s)", "pole angle theta (rad)", "pole angular velocity (rad/s)")
 
     name: str = "cartpole"
     max_episode_steps: int = field(500, ge=1)  # time limit; CartPole-v1 uses 500
@@ -137,6 +144,10 @@ class DPOACConfig(EnvConfig):
 
     time_limit_field: ClassVar[Optional[str]] = "max_steps"
     angle_index: ClassVar[Optional[int]] = 1
+    reward_threshold: ClassVar[Optional[float]] = 475.0  # as CartPole-v1: 95% of the 500-step episode
+    observation_names: ClassVar[tuple[str, ...]] = (
+        "cart position x (m)", "lower rod angle theta1 (rad)", "upper rod angle theta2 (rad)",
+        "cart velocity (m/s)", "theta1' (rad/s)", "theta2' (rad/s)")
 
     name: str = "dpoac"
     m_cart: float = field(1.5, gt=0.0)  # cart mass, kg (Bogdanov 2004)
@@ -169,8 +180,8 @@ class TabularQConfig(AgentConfig):
     name: str = "tabular_q"
     alpha: float = field(0.1, gt=0.0, le=1.0)  # step size in Q <- (1-alpha) Q + alpha target
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
-    # bins per observation dimension (one value is used for every dimension)
-    bins: list[int] = field(factory=lambda: [3, 3, 8, 10], ge=1)
+    # bins per observation dimension (one value is used for every dimension); null: the env's `bins`
+    bins: Optional[list[int]] = field(None, ge=1)
     # [low, high] clip bounds per dimension; null takes the env's `bounds`
     bounds: Optional[list[list[float]]] = None
     init_q: float = 0.0  # initial Q value; > 0 is optimistic and explores more
@@ -254,11 +265,16 @@ class RunnerConfig:
     episodes: int = field(1000, ge=1)  # E episodes per run; a run stops at exactly E
     seed: int = field(0, ge=0)  # run k uses seed + k
     final_episodes: int = field(100, ge=1)  # last episodes averaged for the final return
+    # return that counts as solved, for `episodes_to_threshold` (first episode whose
+    # final_episodes-moving average of the mean curve reaches it); null: the env's
+    threshold: Optional[float] = None
     ci: float = field(0.95, gt=0.0, lt=1.0)  # confidence level of bootstrap intervals
     bootstrap_resamples: int = field(2000, ge=100)  # scipy.stats.bootstrap n_resamples
     window: int = field(1, ge=1)  # moving-average window of the plot (display only)
     log_every: int = field(100, ge=1)  # flush per-episode metrics to MLflow this often
     progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
+    # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher
+    threads: Optional[int] = field(None, ge=1)
     eval_episodes: int = field(100, ge=0)  # greedy (epsilon = 0) episodes per run after training, fresh seeds; 0: none
     save_agents: bool = True  # save each run's learned state (agents/run-<k>.npz) and log it
     value_slice: bool = True  # plot V(s) = max_a Q(s, a) along one state component (agents with Q values)

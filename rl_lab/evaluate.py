@@ -79,9 +79,10 @@ def resolve_source(source: str, tracking_uri: str, workdir: Path) -> Source:
         run_id = run_id_file.read_text().strip() if run_id_file.is_file() else None
         return Source(training_config(path / "config.yaml"), _agent_files(path / "agents"), run_id)
     from mlflow.exceptions import MlflowException
-    from mlflow.tracking import MlflowClient
 
-    client = MlflowClient(tracking_uri)
+    from rl_lab.tracking import RetryingClient, prepare_uri
+
+    client = RetryingClient(prepare_uri(tracking_uri))
     try:
         client.get_run(source)
     except MlflowException:
@@ -191,11 +192,10 @@ def run_evaluation(app: EvaluateAppConfig, *, output_dir: Path) -> dict[str, Any
 
 def _log(app, cfg, source, pooled, artifacts) -> None:
     from mlflow.entities import Metric
-    from mlflow.tracking import MlflowClient
 
-    from rl_lab.tracking import MlflowTracker, prepare_uri
+    from rl_lab.tracking import MlflowTracker, RetryingClient, prepare_uri
 
-    client = MlflowClient(prepare_uri(app.tracking.uri))
+    client = RetryingClient(prepare_uri(app.tracking.uri))
     run_id = source.run_id if source is not None else None
     finish = False
     if run_id is None:

@@ -111,11 +111,12 @@ def _value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | Non
         low, high = float(space.low.flat[index]), float(space.high.flat[index])
         if not (np.isfinite(low) and np.isfinite(high)):
             return None
+    names = getattr(cfg.env, "observation_names", ())
     grid, v_RN = aggregate.value_slice(built.agent, n_dims=int(np.prod(space.shape)), index=index, low=low, high=high)
     return aggregate.plot_value_slice(
         grid, v_RN, output_dir / "value_slice.png",
-        xlabel=f"observation[{index}] (others 0)",
-        title=f"{cfg.agent.name} on {cfg.env.name}: V along observation {index}",
+        xlabel=f"{names[index] if index < len(names) else f'observation[{index}]'} (other components 0)",
+        title=f"{cfg.agent.name} on {cfg.env.name}: value-function slice, {cfg.runner.runs} runs",
     )
 
 
@@ -182,7 +183,8 @@ def run_experiment(
         result = runner.run()
         stats = dict(confidence=rc.ci, n_resamples=rc.bootstrap_resamples, seed=rc.seed)
         curve = aggregate.aggregate_curve(result.returns_RE, **stats)
-        summary = aggregate.summarize(result, final_episodes=rc.final_episodes, **stats)
+        threshold = rc.threshold if rc.threshold is not None else getattr(cfg.env, "reward_threshold", None)
+        summary = aggregate.summarize(result, final_episodes=rc.final_episodes, threshold=threshold, **stats)
         final_R = result.returns_RE[:, -rc.final_episodes :].mean(axis=1)
         child_summaries = [{"final_return_mean": float(v)} for v in final_R]
         eval_result = None

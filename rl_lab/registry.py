@@ -24,6 +24,11 @@ class RegistryError(KeyError):
         return str(self.args[0])
 
 
+class PluginLoadError(ImportError):
+    """A registered entry point failed to import; the message names the name,
+    the package that registered it and the import error (one line)."""
+
+
 def load_entry_point(spec: str | Callable[..., Any]) -> Any:
     """Import ``"package.module:attr"`` (or return a callable unchanged)."""
     if callable(spec):
@@ -122,7 +127,7 @@ class Registry:
         try:
             return entry.load()
         except Exception as exc:  # a broken plugin must name itself
-            raise ImportError(
+            raise PluginLoadError(
                 f"{self.kind} {name!r} from {entry.provider!r} failed to load "
                 f"({entry.entry_point}): {type(exc).__name__}: {exc}"
             ) from exc

@@ -14,6 +14,7 @@ runs end FAILED (KILLED on Ctrl-C) rather than staying RUNNING.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import subprocess
 import time
@@ -68,6 +69,68 @@ def prepare_uri(uri: str) -> str:
     return uri
 
 
+# Parallel Hydra jobs (joblib, submitit_local) may share one sqlite store.
+# sqlite serialises writers: a writer that waits past the busy timeout gets
+# "database is locked", and two processes creating a new store race on its
+# tables. Both are transient: the transaction was rolled back, so retrying is safe.
+TRANSIENT_ERRORS = ("database is locked", "already exists", "database table is locked")
+
+
+def is_transient(exc: BaseException) -> bool:
+    text = str(exc)
+    return any(t in text for t in TRANSIENT_ERRORS)
+
+
+def with_retries(fn: Any, *args: Any, attempts: int = 12, first_wait: float = 0.05, **kwargs: Any) -> Any:
+    """Call ``fn``, retrying transient sqlite errors with exponential backoff (~60 s in all)."""
+    wait = first_wait
+    for attempt in range(attempts):
+        try:
+            return fn(*args, **kwargs)
+        except Exception as exc:
+            if attempt == attempts - 1 or not is_transient(exc):
+                raise
+            log.debug("transient MLflow store error (%s), retrying in %.2fs", exc, wait)
+            time.sleep(wait)
+            wait = min(wait * 2, 10.0)
+
+
+@contextlib.contextmanager
+def _store_lock(uri: str):
+    if not uri.startswith("sqlite:///"):
+        yield
+        return
+    import fcntl
+
+    lock_path = Path(uri[len("sqlite:///") :]).expanduser().with_suffix(".lock")
+    with open(lock_path, "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+class RetryingClient:
+    """An ``MlflowClient`` whose every call retries transient sqlite errors."""
+
+    def __init__(self, uri: str):
+        from mlflow.tracking import MlflowClient
+
+        # MLflow creates and migrates a new sqlite store on first use; two
+        # processes doing it at once corrupt the migration ("duplicate
+        # column"), so the first use of a local store runs under a file lock
+        with _store_lock(uri):
+            self._client = MlflowClient(tracking_uri=uri)
+            with_retries(self._client.search_experiments, max_results=1)
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._client, name)
+        if not callable(attr):
+            return attr
+        return lambda *a, **k: with_retries(attr, *a, **k)
+
+
 class NullTracker:
     """Tracking disabled (``tracking.enabled=false``): every call is a no-op."""
 
@@ -85,11 +148,9 @@ class MlflowTracker:
     """Writes one experiment (parent + R children) into an MLflow store."""
 
     def __init__(self, config: TrackingConfig, log_every: int):
-        from mlflow.tracking import MlflowClient
-
         self.config = config
         self.log_every = log_every
-        self.client = MlflowClient(tracking_uri=prepare_uri(config.uri))
+        self.client = RetryingClient(prepare_uri(config.uri))
         self.parent_run_id: str | None = None
         self.run_ids: list[str] = []
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
@@ -103,7 +164,7 @@ class MlflowTracker:
             return exp.experiment_id
         location = Path(self.config.artifact_location).expanduser().resolve()
         try:
-            return self.client.create_experiment(self.config.experiment, artifact_location=location.as_uri())
+            return self.client._client.create_experiment(self.config.experiment, artifact_location=location.as_uri())
         except Exception:
             # another job of a parallel sweep created it between our two calls
             exp = self.client.get_experiment_by_name(self.config.experiment)

@@ -90,6 +90,25 @@ def test_out_of_range_value_names_key_and_range(override, key):
     assert "allowed" in message or "low < high" in message
 
 
+@pytest.mark.parametrize(
+    "override,key",
+    [
+        ("env.force_levels=1", "env.force_levels"),
+        ("env.dt=0", "env.dt"),
+        ("env.m1=-0.5", "env.m1"),
+        ("env.L2=0", "env.L2"),
+        ("env.force_max=0", "env.force_max"),
+        ("env.substeps=0", "env.substeps"),
+        ("env.integrator=euler", "env.integrator"),
+        ("env.reward=bonus", "env.reward"),
+    ],
+)
+def test_dpoac_bad_parameters_name_key_and_range(override, key):
+    with pytest.raises(ConfigError) as info:
+        make_cfg("env=dpoac", override)
+    assert str(info.value).startswith(key) and "allowed" in str(info.value)
+
+
 def test_constant_schedule_range_checked():
     with pytest.raises(ConfigError, match=r"schedule\.value=1\.2 .*0\.0 <= value <= 1\.0"):
         make_cfg("schedule=constant", "schedule.value=1.2")

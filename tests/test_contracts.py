@@ -74,8 +74,6 @@ def test_env_sub_env_depends_only_on_its_seed(name):
 @pytest.mark.parametrize("agent,env", PAIRS)
 def test_agent_tiny_run_is_reproducible(agent, env):
     overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=3", "schedule.horizon=100"]
-    if agent == "tabular_q" and env == "dpoac":
-        overrides.append("agent.bins=[4]")
     res_a = train(build(make_cfg(*overrides)), 3)
     res_b = train(build(make_cfg(*overrides)), 3)
     assert res_a.returns_RE.shape == (2, 3) and not np.isnan(res_a.returns_RE).any()
@@ -85,8 +83,6 @@ def test_agent_tiny_run_is_reproducible(agent, env):
 @pytest.mark.parametrize("agent,env", PAIRS)
 def test_agent_state_dict_is_numpy_and_round_trips(agent, env):
     overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=2"]
-    if agent == "tabular_q" and env == "dpoac":
-        overrides.append("agent.bins=[4]")
     built = build(make_cfg(*overrides))
     train(built, 2)
     state = built.agent.state_dict()

@@ -38,7 +38,7 @@ def test_parent_children_params_metrics_artifacts(tmp_path, sqlite_uri):
 
     p = parent.data.params
     assert p["agent.alpha"] == "0.1" and p["schedule.end"] == "0.0" and p["runner.runs"] == str(R)
-    assert p["env.name"] == "cartpole" and p["agent.bins"] == "[3, 3, 8, 10]"
+    assert p["env.name"] == "cartpole" and p["env.bins"] == "[3, 3, 8, 10]"
     tags = parent.data.tags
     assert tags["rl_lab.env"] == "cartpole" and tags["rl_lab.agent"] == "tabular_q"
     assert f"runner.runs={R}" in tags["rl_lab.overrides"]

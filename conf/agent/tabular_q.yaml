@@ -6,6 +6,6 @@ defaults:
 
 alpha: 0.1
 gamma: 0.99
-bins: [3, 3, 8, 10]   # [x, x_dot, theta, theta_dot]: tuned for CartPole-v1 (README, Figures)
+bins: null       # null: the env's bins (CartPole [3, 3, 8, 10], DPOAC [3, 6, 6, 3, 6, 6])
 bounds: null     # null: the env's bounds
 init_q: 0.0

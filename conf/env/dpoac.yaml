@@ -11,3 +11,5 @@ integrator: rk4
 substeps: 2
 # typical ranges of [x, th1, th2, x', th1', th2'] for discretising/normalising agents
 bounds: [[-2.4, 2.4], [-0.5, 0.5], [-0.5, 0.5], [-3.0, 3.0], [-5.0, 5.0], [-8.0, 8.0]]
+# default grid of discretising agents (tabular_q): 3 x 6^4 x 3 = 11664 cells
+bins: [3, 6, 6, 3, 6, 6]

@@ -55,7 +55,10 @@ class TabularQ(Agent):
         )
         n_actions = require_discrete(action_space, "tabular_q")
         n_dims = int(np.prod(observation_space.shape))
-        bins = list(config.bins)
+        bins = config.bins if config.bins is not None else getattr(env_config, "bins", None)
+        if bins is None:
+            raise ConfigError("agent.bins is null and the env gives no default bins; set agent.bins")
+        bins = list(bins)
         if len(bins) == 1:
             bins = bins * n_dims
         if len(bins) != n_dims:

@@ -1072,7 +1072,7 @@ class DPOACVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
 
 # ---------------------------------------------------- rl-lab registry hook
 _KWARGS = tuple(_DEFAULTS) + ("render_mode",)
-_CONFIG_ONLY = {"name", "bounds"}  # rl-lab EnvConfig fields that are not env arguments
+_CONFIG_ONLY = {"name", "bounds", "bins"}  # rl-lab EnvConfig fields that are not env arguments
 
 
 def make_vector(config: Any, num_envs: int, render_mode: str | None = None) -> DPOACVectorEnv:

@@ -1,0 +1,16 @@
+# @package _global_
+# "tabular vs linear (vs DQN, once it lands) on CartPole": one multirun, one MLflow sweep.
+#   rl-lab -m experiment=compare_cartpole
+#   rl-lab-compare sweep=<the sweep dir it prints>
+defaults:
+  - override /env: cartpole
+  - override /schedule: linear
+
+runner:
+  runs: 20
+  episodes: 1000
+
+hydra:
+  sweeper:
+    params:
+      agent: tabular_q,linear_q,random,heuristic

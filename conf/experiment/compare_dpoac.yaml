@@ -1,0 +1,15 @@
+# @package _global_
+# "tabular vs linear vs the references on DPOAC": one multirun, one MLflow sweep.
+#   rl-lab -m experiment=compare_dpoac
+defaults:
+  - override /env: dpoac
+  - override /schedule: linear
+
+runner:
+  runs: 20
+  episodes: 2000
+
+hydra:
+  sweeper:
+    params:
+      agent: tabular_q,linear_q,random,heuristic,lqr
