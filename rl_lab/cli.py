@@ -15,6 +15,8 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from rl_lab.agents.base import DivergenceError
+from rl_lab.checkpoint import CheckpointError
+from rl_lab.runner import Interrupted
 from rl_lab.config import ConfigError, register_configs, to_object
 from rl_lab.registry import PluginLoadError, RegistryError
 
@@ -119,6 +121,12 @@ def main(cfg: DictConfig) -> float:
     except DivergenceError as exc:  # the runs are marked FAILED in MLflow with their history
         print(f"rl-lab: diverged: {exc}", file=sys.stderr)
         sys.exit(1)
+    except Interrupted as exc:  # checkpointed; the MLflow runs are KILLED and a re-run resumes
+        print(f"rl-lab: {exc}. Re-run the same command to resume.", file=sys.stderr)
+        sys.exit(128 + exc.signum)
+    except CheckpointError as exc:
+        print(f"rl-lab: error: {exc}", file=sys.stderr)
+        sys.exit(2)
     print(format_summary(report, cfg_obj))
     return report.summary["final_return_mean"]
 

@@ -196,7 +196,7 @@ class LinearQConfig(AgentConfig):
 
     name: str = "linear_q"
     # step size alpha of w_a <- w_a + alpha delta phi(s) (Fourier: alpha / ||c|| per feature)
-    alpha: float = field(0.01, gt=0.0)
+    alpha: float = field(0.0005, gt=0.0)
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
     # feature map phi: fourier (Konidaris et al. 2011), raw (obs + bias), paper (DPOAC's vector + bias)
     features: str = field("fourier", choices=("fourier", "raw", "paper"))
@@ -233,6 +233,31 @@ class LQRConfig(AgentConfig):
     # diagonal of the state weight Q (Bogdanov 2004): [x, th1, th2, x', th1', th2']
     q_diag: list[float] = field(factory=lambda: [5.0, 50.0, 50.0, 20.0, 700.0, 700.0], ge=0.0)
     r: float = field(1.0, gt=0.0)  # control weight R
+
+
+@dataclass
+class DQNConfig(AgentConfig):
+    """DQN (the CartPole article, 000 seed; options from the overview, 001 seed, sec. 16)."""
+
+    name: str = "dqn"
+    hidden: list[int] = field(factory=lambda: [128, 128], ge=1)  # hidden layer widths (ReLU); the article: 2 x 128
+    dueling: bool = False  # dueling head Q = V + A - mean_a A (Wang et al. 2016)
+    double: bool = False  # Double DQN target: online argmax_a' evaluated by the target net (van Hasselt et al.)
+    loss: str = field("mse", choices=("mse", "huber"))  # TD loss per sample; the article: MSE
+    huber_delta: float = field(1.0, gt=0.0)  # loss=huber: quadratic within |delta|, linear beyond
+    gamma: float = field(0.98, ge=0.0, le=1.0)  # discount factor (the article: 0.98)
+    lr: float = field(5e-4, gt=0.0)  # Adam step size (the article: 5e-4); the start value of a linear schedule
+    lr_schedule: str = field("constant", choices=("constant", "linear"))  # linear: lr -> lr_end over lr_horizon
+    lr_end: float = field(0.0, ge=0.0)  # lr_schedule=linear: the step size from lr_horizon updates on
+    lr_horizon: int = field(100_000, ge=1)  # lr_schedule=linear: decay length, in gradient steps of that run
+    adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default)
+    buffer_size: int = field(10_000, ge=1)  # replay capacity per run (the article: 10,000)
+    batch_size: int = field(32, ge=1)  # minibatch per gradient step; updates start once the buffer holds one
+    # when the target net follows the online net: every `target_every` finished episodes or env steps of that run
+    target_update: str = field("episodes", choices=("episodes", "steps"))
+    target_every: int = field(20, ge=1)  # the article: every 20 episodes
+    tau: float = field(1.0, gt=0.0, le=1.0)  # 1: copy; < 1: soft (Polyak) update target <- tau online + (1-tau) target
+    device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of networks and replay (the env stays numpy)
 
 
 # ---------------------------------------------------------------- schedules
@@ -272,6 +297,10 @@ class RunnerConfig:
     bootstrap_resamples: int = field(2000, ge=100)  # scipy.stats.bootstrap n_resamples
     window: int = field(1, ge=1)  # moving-average window of the plot (display only)
     log_every: int = field(100, ge=1)  # flush per-episode metrics to MLflow this often
+    checkpoint_every: int = field(100, ge=0)  # checkpoint every N episodes of the slowest run; 0: only on signals
+    # auto: continue the newest unfinished experiment with the same config (same command);
+    # never: always start a new one; or a checkpoint path / an MLflow parent run id
+    resume: str = "auto"
     progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
     # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher
     threads: Optional[int] = field(None, ge=1)
@@ -331,6 +360,7 @@ SCHEMAS: dict[str, dict[str, type]] = {
         "random": RandomAgentConfig,
         "heuristic": HeuristicConfig,
         "lqr": LQRConfig,
+        "dqn": DQNConfig,
     },
     "schedule": {"linear": LinearScheduleConfig, "constant": ConstantScheduleConfig},
     "runner": {"default": RunnerConfig},

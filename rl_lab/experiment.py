@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,6 +16,8 @@ from rl_lab.agents.base import Agent
 from rl_lab.config import ConfigError, RLLabConfig
 from rl_lab.runner import Runner, eval_seeds, evaluate, run_seeds, run_streams
 from rl_lab.schedules import make_schedule
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -120,6 +124,101 @@ def _value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | Non
     )
 
 
+def _hold_lock(directory: Path):
+    """An exclusive lock on ``directory/.rl_lab.lock`` held while the experiment runs."""
+    import fcntl
+
+    handle = open(directory / ".rl_lab.lock", "a")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.close()
+        raise ConfigError(f"another rl-lab process is running the experiment in {directory}") from None
+    return handle
+
+
+def _is_running(directory: Path) -> bool:
+    import fcntl
+
+    path = directory / ".rl_lab.lock"
+    if not path.exists():
+        return False
+    with open(path, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        fcntl.flock(handle, fcntl.LOCK_UN)
+    return False
+
+
+@contextlib.contextmanager
+def _stop_on_signals(runner: Runner):
+    """SIGTERM (schedulers, SLURM preemption) and SIGINT (Ctrl-C) stop the loop at the
+    next step boundary, after a checkpoint; a second SIGINT interrupts at once."""
+    import signal
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum, frame):
+        if signum == signal.SIGINT and runner.stop_requested is not None:
+            raise KeyboardInterrupt
+        runner.stop_requested = signum
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def find_resume(cfg: RLLabConfig, resolved: dict, identity: str, tracker) -> dict | None:
+    """The checkpoint this experiment continues from, per ``runner.resume``.
+
+    ``never``: none. A path (a run's output dir or its checkpoint file) or an
+    MLflow parent run id: that one, refused if its config differs (the keys
+    are listed). ``auto``: the newest unfinished MLflow parent run with the
+    same config identity whose checkpoint exists and whose process is gone.
+    """
+    from rl_lab import checkpoint as ckpt
+
+    mode = cfg.runner.resume
+    if mode == "never":
+        return None
+    if mode == "auto":
+        for directory in tracker.unfinished_output_dirs(identity):
+            directory = Path(directory)
+            if (directory / ckpt.NAME).exists() or (directory / ckpt.PREVIOUS).exists():
+                if not _is_running(directory):
+                    payload = ckpt.load_latest(directory)
+                    return {"output_dir": directory, "payload": payload}
+        return None
+    path = Path(mode).expanduser()
+    if not path.exists():
+        directory = tracker.output_dir_of(mode)
+        if directory is None:
+            raise ConfigError(f"runner.resume={mode} is neither a checkpoint path nor an MLflow run id in {cfg.tracking.uri}")
+        path = Path(directory)
+    directory = path.parent if path.is_file() else path
+    payload = ckpt.load_file(path) if path.is_file() else ckpt.load_latest(directory)
+    if payload["config_hash"] != identity:
+        diff = ckpt.config_diff(payload["config"], resolved)
+        diff = [d for d in diff if not d.split(":")[0].startswith(("runner.progress", "runner.threads", "runner.resume",
+                                                                  "runner.checkpoint_every", "runner.log_every",
+                                                                  "tracking.uri", "tracking.run_name", "tracking.artifact"))]
+        raise ConfigError(
+            f"runner.resume={mode}: the config differs from the checkpoint's ({'; '.join(diff)}); MLflow params "
+            f"cannot change, so resume with the same config or pass runner.resume=never to start a new experiment"
+        )
+    if _is_running(directory):
+        raise ConfigError(f"runner.resume={mode}: another rl-lab process is still running it")
+    return {"output_dir": directory, "payload": payload}
+
+
 def run_experiment(
     cfg: RLLabConfig,
     *,
@@ -139,10 +238,29 @@ def run_experiment(
     from rl_lab.saving import save_agents
     from rl_lab.tracking import flatten, git_commit, make_tracker
 
-    output_dir = Path(output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
+    from rl_lab import checkpoint as ckpt
+
     built = build(cfg)
     rc = cfg.runner
+    try:
+        tracker = make_tracker(cfg.tracking, rc.log_every)
+        identity = ckpt.config_hash(resolved)
+        resume = find_resume(cfg, resolved, identity, tracker)
+    except Exception:
+        built.env.close()
+        raise
+    # a resumed experiment keeps its first home: outputs, checkpoints, MLflow runs
+    output_dir = Path(resume["output_dir"] if resume else output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    alive = _hold_lock(output_dir)  # tells a later auto-resume that this experiment is running
+
+    def save_checkpoint() -> str:
+        tracker.flush()  # MLflow up to date with the checkpoint
+        return str(ckpt.save(output_dir, {
+            "config_hash": identity, "config": resolved, "runner": runner.checkpoint_state(),
+            "mlflow": {"parent": tracker.parent_run_id, "children": list(tracker.run_ids)},
+        }))
+
     runner = Runner(
         env=built.env,
         agent=built.agent,
@@ -151,12 +269,9 @@ def run_experiment(
         seeds=built.seeds,
         env_seeds=built.env_seeds,
         progress=rc.progress,
+        checkpoint=save_checkpoint,
+        checkpoint_every=rc.checkpoint_every,
     )
-    try:
-        tracker = make_tracker(cfg.tracking, rc.log_every)
-    except Exception:
-        built.env.close()
-        raise
     runner.on_episodes = tracker.log_episodes
     run_name = cfg.tracking.run_name or f"{cfg.env.name}-{cfg.agent.name}-{cfg.schedule.name}"
     tags = {
@@ -167,6 +282,7 @@ def run_experiment(
         "rl_lab.episodes": str(rc.episodes),
         "rl_lab.overrides": " ".join(overrides or []),
         "rl_lab.output_dir": str(output_dir.resolve()),
+        "rl_lab.config_hash": identity,
         **(extra_tags or {}),
     }
     commit = git_commit(Path.cwd(), Path(__file__).resolve().parent)
@@ -175,12 +291,20 @@ def run_experiment(
     config_path = output_dir / "config.yaml"
     config_path.write_text(yaml.safe_dump(resolved, sort_keys=False))
     try:
-        tracker.start(
-            params=flatten(resolved), tags=tags, run_name=run_name, seeds=built.seeds, result_arrays=runner
-        )
+        if resume:
+            runner.restore(resume["payload"]["runner"])
+            tracker.resume(parent_run_id=resume["payload"]["mlflow"]["parent"],
+                           run_ids=resume["payload"]["mlflow"]["children"], result_arrays=runner)
+            log.info("resuming %s from its checkpoint at episode %d of the slowest run",
+                     output_dir, int(runner.episodes_R.min()))
+        else:
+            tracker.start(
+                params=flatten(resolved), tags=tags, run_name=run_name, seeds=built.seeds, result_arrays=runner
+            )
         if tracker.parent_run_id:
             (output_dir / "mlflow_run_id").write_text(tracker.parent_run_id + "\n")
-        result = runner.run()
+        with _stop_on_signals(runner):
+            result = runner.run()
         stats = dict(confidence=rc.ci, n_resamples=rc.bootstrap_resamples, seed=rc.seed)
         curve = aggregate.aggregate_curve(result.returns_RE, **stats)
         threshold = rc.threshold if rc.threshold is not None else getattr(cfg.env, "reward_threshold", None)
@@ -222,6 +346,10 @@ def run_experiment(
     except BaseException as exc:
         tracker.fail(exc)
         raise
+    finally:
+        alive.close()
+    for name in (ckpt.NAME, ckpt.PREVIOUS):  # finished: the saved agents are what stays
+        (output_dir / name).unlink(missing_ok=True)
     return Report(
         result=result,
         curve=curve,

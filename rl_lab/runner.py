@@ -117,8 +117,21 @@ class Progress:
             self._bar.close()
 
 
+class Interrupted(Exception):
+    """Training stopped on a signal (SIGTERM from a scheduler, SIGINT from Ctrl-C) after a checkpoint."""
+
+    def __init__(self, signum: int, checkpoint: Optional[str]):
+        self.signum, self.checkpoint = signum, checkpoint
+        super().__init__(f"stopped by signal {signum}" + (f"; checkpoint at {checkpoint}" if checkpoint else ""))
+
+
 class Runner:
-    """Trains R runs of ``agent`` on the vector ``env`` for E episodes each."""
+    """Trains R runs of ``agent`` on the vector ``env`` for E episodes each.
+
+    The loop's state (counters, the current observations, the results so far)
+    lives on the runner, so :meth:`checkpoint_state` can capture it between
+    two steps and :meth:`restore` can continue from it, bit for bit.
+    """
 
     def __init__(
         self,
@@ -132,6 +145,8 @@ class Runner:
         on_episodes: Optional[EpisodeCallback] = None,
         progress: str = "none",
         greedy: bool = False,
+        checkpoint: Optional[Callable[[], Optional[str]]] = None,
+        checkpoint_every: int = 0,
     ):
         self.env, self.agent, self.schedule = env, agent, schedule
         self.episodes = episodes
@@ -140,25 +155,60 @@ class Runner:
         self.on_episodes = on_episodes
         self.progress_mode = progress
         self.greedy = greedy  # evaluation: agent.greedy, no learning, no schedule
+        self.checkpoint = checkpoint  # called every `checkpoint_every` episodes of the slowest run
+        self.checkpoint_every = checkpoint_every
+        self.stop_requested: Optional[int] = None  # a signal number, set by a handler
         runs = len(self.seeds)
         if getattr(env, "num_envs", runs) != runs:
             raise ValueError(f"env has {env.num_envs} sub-envs for {runs} runs")
         self.returns_RE = np.full((runs, episodes), np.nan)
         self.lengths_RE = np.zeros((runs, episodes), dtype=np.int64)
         self.epsilon_RE = np.full((runs, episodes), np.nan)
+        self.obs_RO: Optional[np.ndarray] = None  # None until reset
+        self.episodes_R = np.zeros(runs, dtype=np.int64)  # finished episodes per run
+        self.steps_R = np.zeros(runs, dtype=np.int64)  # transitions per run (the schedule's n)
+        self.ep_return_R = np.zeros(runs)
+        self.ep_length_R = np.zeros(runs, dtype=np.int64)
+        self.live_R = np.ones(runs, dtype=bool)  # run still has episodes to play
+        self.autoreset_R = np.zeros(runs, dtype=bool)  # the next step only resets that sub-env
+        self.vector_steps = 0
+        self.elapsed_s = 0.0  # training time before a resume
 
-    def _recent_return(self, episodes_R: np.ndarray, window: int = 100) -> float:
-        vals = [self.returns_RE[k, max(0, e - window) : e].mean() for k, e in enumerate(episodes_R) if e > 0]
+    _LOOP_ARRAYS = ("returns_RE", "lengths_RE", "epsilon_RE", "obs_RO", "episodes_R", "steps_R",
+                    "ep_return_R", "ep_length_R", "live_R", "autoreset_R")
+
+    def checkpoint_state(self) -> dict:
+        """Loop, env and agent state between two steps (see rl_lab.checkpoint)."""
+        return {
+            **{name: getattr(self, name).copy() for name in self._LOOP_ARRAYS},
+            "vector_steps": self.vector_steps,
+            "elapsed_s": self.elapsed_s + (time.perf_counter() - self._start if hasattr(self, "_start") else 0.0),
+            "env": self.env.get_state(),
+            "agent": self.agent.checkpoint_state(),
+        }
+
+    def restore(self, state: dict) -> None:
+        """Continue from :meth:`checkpoint_state` (call before :meth:`run`)."""
+        self.env.reset(seed=self.env_seeds)  # creates the per-sub-env RNGs that set_state overwrites
+        self.env.set_state(state["env"])
+        self.agent.load_checkpoint_state(state["agent"])
+        for name in self._LOOP_ARRAYS:
+            setattr(self, name, np.array(state[name], dtype=getattr(self, name).dtype if getattr(self, name) is not None else None))
+        self.vector_steps = int(state["vector_steps"])
+        self.elapsed_s = float(state["elapsed_s"])
+
+    def _recent_return(self, window: int = 100) -> float:
+        vals = [self.returns_RE[k, max(0, e - window) : e].mean() for k, e in enumerate(self.episodes_R) if e > 0]
         return float(np.mean(vals)) if vals else float("nan")
 
-    def _learn(self, batch: Transitions, episodes_R: np.ndarray) -> None:
+    def _learn(self, batch: Transitions) -> None:
         try:
             self.agent.learn(batch)
         except DivergenceError as exc:
             if exc.episodes is not None:
                 raise
             # the agent knows the runs, the runner knows their episodes
-            raise DivergenceError(exc.runs, exc.quantity, episodes_R[exc.runs]) from None
+            raise DivergenceError(exc.runs, exc.quantity, self.episodes_R[exc.runs]) from None
 
     def run(self) -> RunResult:
         runs, E = len(self.seeds), self.episodes
@@ -166,18 +216,23 @@ class Runner:
         greedy = self.greedy
         zeros_R = np.zeros(runs)
         progress = Progress(runs * E, self.progress_mode, runs)
+        if self.episodes_R.any():  # resumed: the bar starts where the checkpoint was
+            progress.update(int(self.episodes_R.sum()), lambda: float("nan"))
 
-        obs_RO, _ = self.env.reset(seed=self.env_seeds)
-        episodes_R = np.zeros(runs, dtype=np.int64)  # finished episodes per run
-        steps_R = np.zeros(runs, dtype=np.int64)  # transitions per run (schedule's n)
-        ep_return_R = np.zeros(runs)
-        ep_length_R = np.zeros(runs, dtype=np.int64)
-        live_R = np.ones(runs, dtype=bool)  # run still has episodes to play
-        autoreset_R = np.zeros(runs, dtype=bool)  # this step only resets the sub-env
-        vector_steps = 0
-        start = time.perf_counter()
+        if self.obs_RO is None:
+            self.obs_RO, _ = self.env.reset(seed=self.env_seeds)
+        # the loop's arrays are updated in place; obs_RO is rebound each step
+        episodes_R, steps_R = self.episodes_R, self.steps_R
+        ep_return_R, ep_length_R, live_R = self.ep_return_R, self.ep_length_R, self.live_R
+        next_checkpoint = (int(episodes_R.min()) // self.checkpoint_every + 1) * self.checkpoint_every \
+            if self.checkpoint_every else None
+        self._start = time.perf_counter()
         try:
             while live_R.any():
+                if self.stop_requested is not None:
+                    path = self.checkpoint() if self.checkpoint is not None else None
+                    raise Interrupted(self.stop_requested, path)
+                obs_RO = self.obs_RO
                 if greedy:
                     epsilon_R = zeros_R
                     action_R = self.agent.greedy(obs_RO)
@@ -185,15 +240,16 @@ class Runner:
                     epsilon_R = self.schedule(episodes_R if by_episode else steps_R)
                     action_R = self.agent.act(obs_RO, epsilon_R)
                 next_obs_RO, reward_R, term_R, trunc_R, _ = self.env.step(action_R)
-                vector_steps += 1
-                mask_R = live_R & ~autoreset_R
+                self.vector_steps += 1
+                mask_R = live_R & ~self.autoreset_R
                 if not greedy:
-                    self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R),
-                                episodes_R)
+                    self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R))
                 ep_return_R += np.where(mask_R, reward_R, 0.0)
                 ep_length_R += mask_R
                 steps_R += mask_R
                 done_R = (term_R | trunc_R) & mask_R
+                self.autoreset_R = term_R | trunc_R
+                self.obs_RO = next_obs_RO
                 if done_R.any():
                     k = np.flatnonzero(done_R)
                     e = episodes_R[k]
@@ -208,9 +264,10 @@ class Runner:
                         self.agent.end_episodes(done_R)
                     if self.on_episodes is not None:
                         self.on_episodes(k, e)
-                    progress.update(k.size, lambda: self._recent_return(episodes_R))
-                autoreset_R = term_R | trunc_R
-                obs_RO = next_obs_RO
+                    progress.update(k.size, self._recent_return)
+                    if next_checkpoint is not None and episodes_R.min() >= next_checkpoint and live_R.any():
+                        self.checkpoint()
+                        next_checkpoint += self.checkpoint_every
         finally:
             progress.close()
             self.env.close()
@@ -220,6 +277,6 @@ class Runner:
             lengths_RE=self.lengths_RE,
             epsilon_RE=self.epsilon_RE,
             env_steps=int(steps_R.sum()),
-            vector_steps=vector_steps,
-            wall_time_s=time.perf_counter() - start,
+            vector_steps=self.vector_steps,
+            wall_time_s=self.elapsed_s + time.perf_counter() - self._start,
         )

@@ -138,6 +138,11 @@ class NullTracker:
     run_ids: list[str] = []
 
     def start(self, **_: Any) -> None: ...
+    def resume(self, **_: Any) -> None: ...
+    def unfinished_output_dirs(self, identity: str) -> list[str]:
+        return []
+    def output_dir_of(self, run_id: str) -> None:
+        return None
     def log_episodes(self, *_: Any) -> None: ...
     def flush(self) -> None: ...
     def finish(self, **_: Any) -> None: ...
@@ -156,6 +161,7 @@ class MlflowTracker:
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_count = 0
         self._result: Any = None
+        self._logged_R: np.ndarray | None = None  # episodes already in MLflow per run (resume)
 
     # ------------------------------------------------------------ set-up
     def _experiment_id(self) -> str:
@@ -204,6 +210,45 @@ class MlflowTracker:
             )
             self.run_ids.append(child.info.run_id)
 
+    # ------------------------------------------------------------ resume
+    def unfinished_output_dirs(self, identity: str) -> list[str]:
+        """Output dirs of unfinished parent runs with this config identity, newest first."""
+        exp = self.client.get_experiment_by_name(self.config.experiment)
+        if exp is None:
+            return []
+        runs = self.client.search_runs(
+            [exp.experiment_id], filter_string=f"tags.rl_lab.config_hash = '{identity}'",
+            order_by=["attributes.start_time DESC"], max_results=100,
+        )
+        return [
+            r.data.tags["rl_lab.output_dir"]
+            for r in runs
+            if PARENT_TAG not in r.data.tags and r.info.status != "FINISHED" and "rl_lab.output_dir" in r.data.tags
+        ]
+
+    def output_dir_of(self, run_id: str) -> str | None:
+        try:
+            return self.client.get_run(run_id).data.tags.get("rl_lab.output_dir")
+        except Exception:
+            return None
+
+    def resume(self, *, parent_run_id: str, run_ids: Sequence[str], result_arrays: Any) -> None:
+        """Continue logging into the same parent and children, without duplicate points.
+
+        Episodes that finished after the checkpoint may already be in MLflow
+        (they were flushed before the crash); the resumed run replays them
+        bit for bit, so they are skipped rather than logged twice.
+        """
+        self._result = result_arrays
+        self.parent_run_id = parent_run_id
+        self.run_ids = list(run_ids)
+        self._logged_R = np.array(
+            [len(self.client.get_metric_history(r, "episode_return")) for r in self.run_ids], dtype=np.int64
+        )
+        for run_id in [*self.run_ids, parent_run_id]:
+            self.client.update_run(run_id, status="RUNNING")
+        self.client.set_tag(parent_run_id, "rl_lab.resumed", str(int(self._logged_R.min())))
+
     # ------------------------------------------------------------ metrics
     def log_episodes(self, runs: np.ndarray, episodes: np.ndarray) -> None:
         """Runner callback: these (run, episode) pairs just finished."""
@@ -224,6 +269,10 @@ class MlflowTracker:
         now = int(time.time() * 1000)
         for k in np.unique(runs):
             eps = episodes[runs == k]
+            if self._logged_R is not None:
+                eps = eps[eps >= self._logged_R[k]]
+                if eps.size == 0:
+                    continue
             metrics = [
                 Metric(name, float(values[k, e]), now, int(e))
                 for e in eps
@@ -274,7 +323,9 @@ class MlflowTracker:
         """Keep what was logged, record the error, end every run FAILED/KILLED."""
         if self.parent_run_id is None:
             return
-        status = "KILLED" if isinstance(exc, KeyboardInterrupt) else "FAILED"
+        from rl_lab.runner import Interrupted
+
+        status = "KILLED" if isinstance(exc, (KeyboardInterrupt, Interrupted)) else "FAILED"
         try:
             self.flush()
         except Exception:  # the store itself may be what failed; still try to mark runs

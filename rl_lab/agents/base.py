@@ -19,6 +19,8 @@ and answers:
 * ``state_dict() / load_state_dict()``: the learned state as numpy arrays with
   the run axis first (saved per run as ``agents/run-<k>.npz``); other entries
   (exploration stream positions) are optional and only restore a full batch;
+* ``checkpoint_state() / load_checkpoint_state()``: everything needed to
+  continue training bit for bit (default: ``state_dict``);
 * optionally ``q_values(obs_RNO) -> q_RNA``: action values at N states per run
   (value-function plots); agents without Q values leave it unimplemented.
 
@@ -170,6 +172,18 @@ class Agent:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         pass
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """Everything needed to continue training bit for bit (checkpoints).
+
+        The default is :meth:`state_dict`, which must then include exploration
+        streams (tabular_q does); agents with optimizers or replay buffers
+        override this to add them.
+        """
+        return self.state_dict()
+
+    def load_checkpoint_state(self, state: dict[str, Any]) -> None:
+        self.load_state_dict(state)
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         raise NotImplementedError(f"{type(self).__name__} has no Q values")

@@ -76,6 +76,23 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         return obs, reward, terminated, truncated, info
 
 
+    def get_state(self) -> dict[str, Any]:
+        """Everything the next steps depend on (rl-lab checkpoints): plain arrays and RNG states."""
+        return {
+            "state": np.array(self.state, dtype=np.float64),
+            "steps": self.steps.copy(),
+            "prev_done": self.prev_done.copy(),
+            "sub_rngs": [rng.bit_generator.state for rng in self.sub_rngs],
+        }
+
+    def set_state(self, saved: dict[str, Any]) -> None:
+        self.state = np.array(saved["state"], dtype=np.float64)
+        self.steps = np.array(saved["steps"], dtype=np.int32)
+        self.prev_done = np.array(saved["prev_done"], dtype=np.bool_)
+        for rng, st in zip(self.sub_rngs, saved["sub_rngs"], strict=True):
+            rng.bit_generator.state = st
+
+
 def make_vector(config: CartPoleConfig, num_envs: int, render_mode: str | None = None) -> PerRunCartPoleVectorEnv:
     """The registry's factory: one sub-env per run."""
     return PerRunCartPoleVectorEnv(

@@ -1047,6 +1047,24 @@ class DPOACVectorEnv(VectorEnv[np.ndarray, np.ndarray, np.ndarray]):
         self._prev_done = terminated | truncated
         return self._state.astype(np.float32), reward, terminated, truncated, {}
 
+    def get_state(self) -> dict[str, Any]:
+        """Everything the next steps depend on (rl-lab checkpoints): plain arrays and RNG states."""
+        return {
+            "state": self._state.copy(),
+            "steps": self._steps.copy(),
+            "prev_done": self._prev_done.copy(),
+            "last_force": self._last_force.copy(),
+            "sub_rngs": [rng.bit_generator.state for rng in self.sub_rngs],
+        }
+
+    def set_state(self, saved: dict[str, Any]) -> None:
+        self._state = np.array(saved["state"], dtype=np.float64)
+        self._steps = np.array(saved["steps"], dtype=np.int64)
+        self._prev_done = np.array(saved["prev_done"], dtype=bool)
+        self._last_force = np.array(saved["last_force"], dtype=np.float64)
+        for rng, st in zip(self.sub_rngs, saved["sub_rngs"], strict=True):
+            rng.bit_generator.state = st
+
     def render(self) -> tuple[np.ndarray, ...] | None:
         if self.render_mode is None:
             gym.logger.warn(

@@ -1,0 +1,212 @@
+"""Checkpoints and resume: crash-safe writes, identical results, one set of MLflow runs."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from mlflow.tracking import MlflowClient
+
+from rl_lab import checkpoint as ckpt
+from rl_lab.config import ConfigError
+from rl_lab.experiment import build
+from rl_lab.runner import Runner
+from tests.conftest import make_cfg
+
+EXE = str(Path(sys.executable).with_name("rl-lab"))
+
+
+def runner_for(cfg, **kw):
+    built = build(cfg)
+    return Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=cfg.runner.episodes,
+                  seeds=built.seeds, env_seeds=built.env_seeds, **kw)
+
+
+@pytest.mark.parametrize("agent,env", [("tabular_q", "cartpole"), ("tabular_q", "dpoac"), ("random", "dpoac")])
+def test_restore_continues_bit_for_bit(agent, env):
+    cfg = make_cfg(f"agent={agent}", f"env={env}", "runner.runs=3", "runner.episodes=40", "schedule.horizon=1500")
+    reference = runner_for(cfg).run()
+    saved = []
+    first = runner_for(cfg, checkpoint=lambda: saved.append(ckpt.from_safe(ckpt.to_safe(first.checkpoint_state()))),
+                       checkpoint_every=15)
+    first.run()
+    assert len(saved) == 2  # at 15 and 30 episodes of the slowest run
+    resumed = runner_for(cfg)
+    resumed.restore(saved[0])
+    assert resumed.episodes_R.min() == 15
+    result = resumed.run()
+    np.testing.assert_array_equal(result.returns_RE, reference.returns_RE)
+    np.testing.assert_array_equal(result.lengths_RE, reference.lengths_RE)
+    np.testing.assert_array_equal(result.epsilon_RE, reference.epsilon_RE)
+    assert result.env_steps == reference.env_steps
+
+
+def test_checkpoint_file_is_weights_only_and_round_trips(tmp_path):
+    payload = {"a": np.arange(5, dtype=np.int32), "b": {"c": 1.5, "rng": np.random.default_rng(0).bit_generator.state},
+               "t": torch.ones(2), "flags": np.array([True, False])}
+    path = ckpt.save(tmp_path, payload)
+    raw = torch.load(path, weights_only=True)  # no pickled code objects
+    assert raw["format"] == "rl-lab-checkpoint"
+    back = ckpt.load_file(path)
+    assert back["a"].dtype == np.int32 and back["a"].tolist() == [0, 1, 2, 3, 4]
+    assert back["flags"].dtype == bool and back["b"]["rng"] == payload["b"]["rng"]
+    assert torch.equal(back["t"], torch.ones(2))
+
+
+def test_truncated_checkpoint_falls_back_to_previous_or_fails_clearly(tmp_path):
+    ckpt.save(tmp_path, {"n": 1})
+    ckpt.save(tmp_path, {"n": 2})
+    good = (tmp_path / ckpt.NAME).read_bytes()
+    rng = np.random.default_rng(0)
+    for cut in sorted(rng.integers(1, len(good) - 1, size=6)):
+        (tmp_path / ckpt.NAME).write_bytes(good[:cut])
+        with pytest.raises(ckpt.CheckpointError, match="truncated or not a checkpoint"):
+            ckpt.load_file(tmp_path / ckpt.NAME)
+        assert ckpt.load_latest(tmp_path)["n"] == 1  # the previous checkpoint
+    prev = (tmp_path / ckpt.PREVIOUS).read_bytes()
+    (tmp_path / ckpt.PREVIOUS).write_bytes(prev[: len(prev) // 3])
+    with pytest.raises(ckpt.CheckpointError, match="no usable checkpoint"):
+        ckpt.load_latest(tmp_path)
+    (tmp_path / "x.pt").write_bytes(b"hello")
+    with pytest.raises(ckpt.CheckpointError, match="x.pt is truncated or not a checkpoint"):
+        ckpt.load_file(tmp_path / "x.pt")
+
+
+def test_save_is_atomic_old_files_survive_a_failed_write(tmp_path, monkeypatch):
+    ckpt.save(tmp_path, {"n": 1})
+    def boom(*a, **k):
+        raise OSError("disk full (test)")
+    monkeypatch.setattr(torch, "save", boom)
+    with pytest.raises(OSError):
+        ckpt.save(tmp_path, {"n": 2})
+    assert ckpt.load_file(tmp_path / ckpt.NAME)["n"] == 1
+
+
+ARGS = ["runner.runs=2", "runner.episodes=400", "runner.checkpoint_every=10", "schedule.horizon=6000",
+        "env.max_episode_steps=100",
+        "runner.eval_episodes=0", "runner.progress=none", "runner.log_every=5"]
+
+
+def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
+    deadline = time.time() + timeout
+    while not path.exists():
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.time() < deadline, "no checkpoint appeared"
+        time.sleep(0.05)
+
+
+def store(tmp_path):
+    return f"sqlite:///{tmp_path / 'm.db'}"
+
+
+def uninterrupted(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("reference")
+    proc = subprocess.run([EXE, *ARGS, f"tracking.uri={store(tmp)}"], cwd=tmp, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return pd.read_csv(next(tmp.rglob("curves.csv")))
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    return uninterrupted(tmp_path_factory)
+
+
+def checkpoints_under(tmp_path):
+    return list((tmp_path / "outputs" / "runs").rglob(ckpt.NAME))
+
+
+def test_sigkill_then_same_command_resumes_to_identical_results(tmp_path, reference):
+    cmd = [EXE, *ARGS, f"tracking.uri={store(tmp_path)}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not checkpoints_under(tmp_path):
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()[1][-3000:]
+        time.sleep(0.05)
+    time.sleep(0.5)  # let it run on past the checkpoint: those episodes are replayed, not duplicated
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    curves = pd.read_csv(next(tmp_path.rglob("curves.csv")))
+    pd.testing.assert_frame_equal(curves, reference)
+    client = MlflowClient(store(tmp_path))
+    runs = client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id])
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    children = [r for r in runs if "mlflow.parentRunId" in r.data.tags]
+    assert len(parents) == 1 and len(children) == 2
+    assert "rl_lab.resumed" in parents[0].data.tags
+    for run in parents + children:
+        assert run.info.status == "FINISHED"
+    for child in children:
+        for name in ("episode_return", "episode_length", "epsilon"):
+            steps = [m.step for m in client.get_metric_history(child.info.run_id, name)]
+            assert sorted(steps) == list(range(400)), name  # exactly E points, none twice
+    assert len(client.get_metric_history(parents[0].info.run_id, "return_mean")) == 400
+    assert not checkpoints_under(tmp_path)  # a finished experiment drops its checkpoints
+
+
+def test_sigterm_checkpoints_marks_killed_and_rerun_resumes(tmp_path, reference):
+    cmd = [EXE, *ARGS, f"tracking.uri={store(tmp_path)}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not checkpoints_under(tmp_path):
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM
+    assert "Re-run the same command to resume" in err
+    client = MlflowClient(store(tmp_path))
+    runs = client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id])
+    assert {r.info.status for r in runs} == {"KILLED"}
+    saved = ckpt.load_latest(checkpoints_under(tmp_path)[0].parent)
+    episodes_at_stop = saved["runner"]["episodes_R"]
+    assert 10 <= episodes_at_stop.min() < 400
+    logged = [len(client.get_metric_history(r.info.run_id, "episode_return")) for r in runs
+              if "mlflow.parentRunId" in r.data.tags]
+    assert sorted(logged) == sorted(episodes_at_stop.tolist())  # history kept up to the stop
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    pd.testing.assert_frame_equal(pd.read_csv(next(tmp_path.rglob("curves.csv"))), reference)
+    runs = client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id])
+    assert len(runs) == 3 and {r.info.status for r in runs} == {"FINISHED"}
+
+
+def test_resume_with_changed_config_is_refused_listing_keys(tmp_path):
+    cmd = [EXE, *ARGS, f"tracking.uri={store(tmp_path)}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not checkpoints_under(tmp_path):
+        assert proc.poll() is None and time.time() < deadline
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    run_dir = checkpoints_under(tmp_path)[0].parent
+    changed = subprocess.run([*cmd, "agent.alpha=0.2", f"runner.resume={run_dir}"], cwd=tmp_path,
+                             capture_output=True, text=True, timeout=120)
+    assert changed.returncode == 2
+    assert "agent.alpha: 0.1 -> 0.2" in changed.stderr and "runner.resume=never" in changed.stderr
+    fresh = subprocess.run([*cmd, "runner.resume=never", "runner.episodes=20"], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=120)
+    assert fresh.returncode == 0, fresh.stderr[-2000:]
+    client = MlflowClient(store(tmp_path))
+    parents = [r for r in client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id])
+               if "mlflow.parentRunId" not in r.data.tags]
+    assert len(parents) == 2  # the override flag started a new experiment
+
+
+def test_bad_resume_target_is_a_clear_error(tmp_path):
+    with pytest.raises(ConfigError, match="neither a checkpoint path nor an MLflow run id"):
+        from rl_lab.experiment import run_experiment
+
+        cfg = make_cfg("runner.runs=1", "runner.episodes=2", f"tracking.uri={store(tmp_path)}",
+                       "runner.resume=/no/such/place")
+        run_experiment(cfg, output_dir=tmp_path / "o", resolved={})
