@@ -68,6 +68,8 @@ def format_summary(report, cfg) -> str:
         f"{s['final_return_ci_high']:.1f}], IQM {s['final_return_iqm']:.1f}",
         f"  wall time {s['wall_time_s']:.1f} s, {s['env_steps']:.0f} env steps ({s['env_steps_per_s']:.0f}/s)",
     ]
+    if report.result.failed:
+        lines.append(f"  {len(report.result.failed)} run(s) stopped, not averaged: " + "; ".join(report.result.failed.values()))
     if "episodes_to_threshold" in s:
         lines.append(f"  the {min(cfg.runner.final_episodes, cfg.runner.episodes)}-episode average of the mean first reached the threshold at episode {s['episodes_to_threshold']:.0f}")
     if "eval_return_mean" in s:

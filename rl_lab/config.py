@@ -301,6 +301,9 @@ class RunnerConfig:
     # auto: continue the newest unfinished experiment with the same config (same command);
     # never: always start a new one; or a checkpoint path / an MLflow parent run id
     resume: str = "auto"
+    # a run whose numbers stop being finite: stop_run masks it (its child run ends FAILED with its
+    # history, the others go on); stop_experiment fails the whole experiment
+    on_divergence: str = field("stop_run", choices=("stop_run", "stop_experiment"))
     progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
     # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher
     threads: Optional[int] = field(None, ge=1)

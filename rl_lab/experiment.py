@@ -271,6 +271,7 @@ def run_experiment(
         progress=rc.progress,
         checkpoint=save_checkpoint,
         checkpoint_every=rc.checkpoint_every,
+        on_divergence=rc.on_divergence,
     )
     runner.on_episodes = tracker.log_episodes
     run_name = cfg.tracking.run_name or f"{cfg.env.name}-{cfg.agent.name}-{cfg.schedule.name}"
@@ -305,22 +306,29 @@ def run_experiment(
             (output_dir / "mlflow_run_id").write_text(tracker.parent_run_id + "\n")
         with _stop_on_signals(runner):
             result = runner.run()
+        # statistics over the runs that completed; a diverged run keeps its own
+        # logged history (and FAILED status) but does not enter the averages
+        ok = result.ok_R
+        completed = dataclasses.replace(result, seeds=result.seeds[ok], returns_RE=result.returns_RE[ok],
+                                        lengths_RE=result.lengths_RE[ok], epsilon_RE=result.epsilon_RE[ok])
         stats = dict(confidence=rc.ci, n_resamples=rc.bootstrap_resamples, seed=rc.seed)
-        curve = aggregate.aggregate_curve(result.returns_RE, **stats)
+        curve = aggregate.aggregate_curve(completed.returns_RE, **stats)
         threshold = rc.threshold if rc.threshold is not None else getattr(cfg.env, "reward_threshold", None)
-        summary = aggregate.summarize(result, final_episodes=rc.final_episodes, threshold=threshold, **stats)
+        summary = aggregate.summarize(completed, final_episodes=rc.final_episodes, threshold=threshold, **stats)
+        summary["runs_failed"] = float(len(result.failed))
         final_R = result.returns_RE[:, -rc.final_episodes :].mean(axis=1)
-        child_summaries = [{"final_return_mean": float(v)} for v in final_R]
+        child_summaries = [{"final_return_mean": float(v)} if ok[k] else {} for k, v in enumerate(final_R)]
         eval_result = None
         if rc.eval_episodes > 0:
             eval_result = evaluate(built.agent, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
                                    env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
             eval_R = eval_result.returns_RE.mean(axis=1)
-            low, high = aggregate.bootstrap_ci(eval_R, method="BCa", **stats)
-            summary |= {"eval_return_mean": float(eval_R.mean()), "eval_return_ci_low": float(low[0]),
+            low, high = aggregate.bootstrap_ci(eval_R[ok], method="BCa", **stats)
+            summary |= {"eval_return_mean": float(eval_R[ok].mean()), "eval_return_ci_low": float(low[0]),
                         "eval_return_ci_high": float(high[0])}
-            for child, value in zip(child_summaries, eval_R):
-                child["eval_return_mean"] = float(value)
+            for k, (child, value) in enumerate(zip(child_summaries, eval_R)):
+                if ok[k]:
+                    child["eval_return_mean"] = float(value)
         artifacts = []
         agent_paths = []
         if rc.save_agents:
@@ -330,7 +338,7 @@ def run_experiment(
         aggregate.curves_frame(result).to_csv(curves_path, index=False)
         curve.to_csv(output_dir / "curve_aggregate.csv", index=False)
         plot_path = aggregate.plot_learning_curve(
-            result.returns_RE,
+            completed.returns_RE,
             curve,
             output_dir / "learning_curve.png",
             window=rc.window,
@@ -342,7 +350,7 @@ def run_experiment(
         if value_slice_path is not None:
             artifacts.append(value_slice_path)
         tracker.finish(curve=curve, summary=summary, child_summaries=child_summaries, artifacts=artifacts,
-                       output_dir=output_dir)
+                       output_dir=output_dir, failed=result.failed)
     except BaseException as exc:
         tracker.fail(exc)
         raise

@@ -15,6 +15,7 @@ but is masked the same way, so it logs exactly E episodes.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import sys
 import time
@@ -77,6 +78,14 @@ class RunResult:
     env_steps: int  # transitions over all runs (autoreset and finished-run steps excluded)
     vector_steps: int  # calls to the vector env's step
     wall_time_s: float  # time in the training loop
+    failed: dict = dataclasses.field(default_factory=dict)  # run index -> why it was stopped (divergence)
+
+    @property
+    def ok_R(self) -> np.ndarray:
+        """Runs that completed (not stopped by a divergence)."""
+        ok = np.ones(len(self.seeds), dtype=bool)
+        ok[list(self.failed)] = False
+        return ok
 
 
 class Progress:
@@ -147,6 +156,7 @@ class Runner:
         greedy: bool = False,
         checkpoint: Optional[Callable[[], Optional[str]]] = None,
         checkpoint_every: int = 0,
+        on_divergence: str = "stop_experiment",
     ):
         self.env, self.agent, self.schedule = env, agent, schedule
         self.episodes = episodes
@@ -158,6 +168,8 @@ class Runner:
         self.checkpoint = checkpoint  # called every `checkpoint_every` episodes of the slowest run
         self.checkpoint_every = checkpoint_every
         self.stop_requested: Optional[int] = None  # a signal number, set by a handler
+        self.on_divergence = on_divergence  # "stop_run": mask a diverged run, the others go on
+        self.failed: dict[int, str] = {}
         runs = len(self.seeds)
         if getattr(env, "num_envs", runs) != runs:
             raise ValueError(f"env has {env.num_envs} sub-envs for {runs} runs")
@@ -185,6 +197,7 @@ class Runner:
             "elapsed_s": self.elapsed_s + (time.perf_counter() - self._start if hasattr(self, "_start") else 0.0),
             "env": self.env.get_state(),
             "agent": self.agent.checkpoint_state(),
+            "failed": [[k, why] for k, why in self.failed.items()],
         }
 
     def restore(self, state: dict) -> None:
@@ -196,6 +209,7 @@ class Runner:
             setattr(self, name, np.array(state[name], dtype=getattr(self, name).dtype if getattr(self, name) is not None else None))
         self.vector_steps = int(state["vector_steps"])
         self.elapsed_s = float(state["elapsed_s"])
+        self.failed = {int(k): why for k, why in state.get("failed", [])}
 
     def _recent_return(self, window: int = 100) -> float:
         vals = [self.returns_RE[k, max(0, e - window) : e].mean() for k, e in enumerate(self.episodes_R) if e > 0]
@@ -205,10 +219,16 @@ class Runner:
         try:
             self.agent.learn(batch)
         except DivergenceError as exc:
-            if exc.episodes is not None:
-                raise
             # the agent knows the runs, the runner knows their episodes
-            raise DivergenceError(exc.runs, exc.quantity, self.episodes_R[exc.runs]) from None
+            err = exc if exc.episodes is not None else DivergenceError(exc.runs, exc.quantity, self.episodes_R[exc.runs])
+            if self.on_divergence != "stop_run":
+                raise err from None
+            for k, e in zip(err.runs, err.episodes):
+                self.failed[k] = f"{err.quantity} is not finite in run {k} (episode {e})"
+                log.error("run %d stopped: %s", k, self.failed[k])
+            self.live_R[err.runs] = False  # masked from now on, like a finished run
+            if not self.live_R.any() and len(self.failed) == len(self.seeds):
+                raise DivergenceError(sorted(self.failed), err.quantity, [int(self.episodes_R[k]) for k in sorted(self.failed)]) from None
 
     def run(self) -> RunResult:
         runs, E = len(self.seeds), self.episodes
@@ -279,4 +299,5 @@ class Runner:
             env_steps=int(steps_R.sum()),
             vector_steps=self.vector_steps,
             wall_time_s=self.elapsed_s + time.perf_counter() - self._start,
+            failed=dict(self.failed),
         )

@@ -297,6 +297,7 @@ class MlflowTracker:
         child_summaries: Sequence[Mapping[str, float]],
         artifacts: Iterable[Path],
         output_dir: Path | None = None,
+        failed: Mapping[int, str] | None = None,
     ) -> None:
         from mlflow.entities import Metric
 
@@ -316,8 +317,14 @@ class MlflowTracker:
             # keep sub-folders (agents/run-0.npz) as they are on disk
             rel = path.parent.relative_to(output_dir) if output_dir and path.parent != output_dir else None
             self.client.log_artifact(self.parent_run_id, str(path), artifact_path=str(rel) if rel else None)
-        for run_id in [*self.run_ids, self.parent_run_id]:
-            self.client.set_terminated(run_id, "FINISHED")
+        failed = dict(failed or {})
+        for k, run_id in enumerate(self.run_ids):
+            if k in failed:  # a diverged run: FAILED, its history kept, the reason on it
+                self.client.set_tag(run_id, "rl_lab.error", failed[k])
+            self.client.set_terminated(run_id, "FAILED" if k in failed else "FINISHED")
+        if failed:
+            self.client.set_tag(self.parent_run_id, "rl_lab.failed_runs", ",".join(str(k) for k in sorted(failed)))
+        self.client.set_terminated(self.parent_run_id, "FINISHED")
 
     def fail(self, exc: BaseException) -> None:
         """Keep what was logged, record the error, end every run FAILED/KILLED."""

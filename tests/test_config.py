@@ -141,3 +141,24 @@ def test_configs_ship_with_the_package():
         f"{o}.yaml" for o in options("agent")
     ]
     assert Path(str(root)).resolve() == (REPO / "conf").resolve() or "site-packages" in str(root)
+
+
+@pytest.mark.parametrize(
+    "overrides,message",
+    [
+        (["agent.bins=[3,3]"], "agent.bins has 2 entries but the observation has 4 dimensions"),
+        (["agent.bounds=[[0.0,1.0]]"], "agent.bounds has 1 entries, the observation has 4 dimensions"),
+        (["agent=lqr"], "agent 'lqr' controls env=dpoac only"),
+        (["agent=heuristic", "agent.angle_index=9"], "agent.angle_index=9 is out of range"),
+        (["env.name=dpoak"], "unknown env 'dpoak'; known envs: "),
+        (["agent.name=tabular"], "Did you mean 'tabular_q'?"),
+        (["schedule.name=linaer"], "unknown schedule 'linaer'"),
+    ],
+)
+def test_contradictory_or_unknown_settings_fail_at_build_naming_the_key(overrides, message):
+    from rl_lab.experiment import build
+    from rl_lab.registry import RegistryError
+
+    with pytest.raises((ConfigError, RegistryError)) as info:
+        build(make_cfg(*overrides))
+    assert message in str(info.value)
