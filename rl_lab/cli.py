@@ -78,6 +78,17 @@ def format_summary(report, cfg) -> str:
             f"{s['eval_return_mean']:.1f}  [{cfg.runner.ci:.0%} CI {s['eval_return_ci_low']:.1f}, "
             f"{s['eval_return_ci_high']:.1f}]"
         )
+    if "best_periodic_eval_mean" in s:
+        lines.append(
+            f"  periodic greedy evaluation every {cfg.runner.eval_every} episodes: best per run, averaged "
+            f"{s['best_periodic_eval_mean']:.1f}  [CI {s['best_periodic_eval_ci_low']:.1f}, {s['best_periodic_eval_ci_high']:.1f}]"
+        )
+    if "best_agent_eval_return_mean" in s:
+        lines.append(
+            f"  best agents on the final evaluation's seeds: {s['best_agent_eval_return_mean']:.1f}  "
+            f"[CI {s['best_agent_eval_return_ci_low']:.1f}, {s['best_agent_eval_return_ci_high']:.1f}]"
+            + ("  (saved as agents/; final agents in agents_final/)" if cfg.runner.keep_best else "")
+        )
     lines += [f"  plot:   {report.plot_path}", f"  curves: {report.curves_path}"]
     if report.value_slice_path is not None:
         lines.append(f"  value slice: {report.value_slice_path}")

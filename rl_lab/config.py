@@ -307,6 +307,11 @@ class RunnerConfig:
     progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
     # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher
     threads: Optional[int] = field(None, ge=1)
+    # greedy evaluation during training: every N episodes of each run, eval_every_episodes
+    # greedy episodes on fresh seeds, logged per run (0: off)
+    eval_every: int = field(0, ge=0)
+    eval_every_episodes: int = field(10, ge=1)
+    keep_best: bool = True  # with eval_every: the saved agent is each run's best by periodic evaluation
     eval_episodes: int = field(100, ge=0)  # greedy (epsilon = 0) episodes per run after training, fresh seeds; 0: none
     save_agents: bool = True  # save each run's learned state (agents/run-<k>.npz) and log it
     value_slice: bool = True  # plot V(s) = max_a Q(s, a) along one state component (agents with Q values)

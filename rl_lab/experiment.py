@@ -55,18 +55,22 @@ def build(cfg: RLLabConfig, *, runs: int | None = None) -> Built:
     env_seeds, agent_rngs = run_streams(seeds)
     env = make_env(cfg.env, runs)
     try:
-        agent = agent_cls(
-            config=cfg.agent,
-            observation_space=env.single_observation_space,
-            action_space=env.single_action_space,
-            num_runs=runs,
-            rngs=agent_rngs,
-            env_config=cfg.env,
-        )
+        agent = make_agent(cfg, env, agent_rngs)
     except Exception:
         env.close()
         raise
     return Built(env, agent, schedule, seeds, env_seeds)
+
+
+def make_agent(cfg: RLLabConfig, env, rngs: list) -> Any:
+    return registry.agents.load(cfg.agent.name)(
+        config=cfg.agent,
+        observation_space=env.single_observation_space,
+        action_space=env.single_action_space,
+        num_runs=len(rngs),
+        rngs=rngs,
+        env_config=cfg.env,
+    )
 
 
 def train(built: Built, episodes: int, *, on_episodes=None, progress: str = "none"):
@@ -261,6 +265,18 @@ def run_experiment(
             "mlflow": {"parent": tracker.parent_run_id, "children": list(tracker.run_ids)},
         }))
 
+    periodic = None
+    if rc.eval_every > 0:
+        from rl_lab.periodic import PeriodicEval
+
+        periodic = PeriodicEval(
+            agent=built.agent,
+            # greedy evaluation draws no randomness; these generators are never used
+            make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0) for _ in range(rc.runs)]),
+            make_env=lambda: make_env(cfg.env, rc.runs),
+            seeds=built.seeds, every=rc.eval_every, episodes=rc.eval_every_episodes, total_episodes=rc.episodes,
+            on_check=lambda check, count, returns_RM: tracker.log_check(count, returns_RM),
+        )
     runner = Runner(
         env=built.env,
         agent=built.agent,
@@ -272,6 +288,7 @@ def run_experiment(
         checkpoint=save_checkpoint,
         checkpoint_every=rc.checkpoint_every,
         on_divergence=rc.on_divergence,
+        periodic=periodic,
     )
     runner.on_episodes = tracker.log_episodes
     run_name = cfg.tracking.run_name or f"{cfg.env.name}-{cfg.agent.name}-{cfg.schedule.name}"
@@ -329,11 +346,40 @@ def run_experiment(
             for k, (child, value) in enumerate(zip(child_summaries, eval_R)):
                 if ok[k]:
                     child["eval_return_mean"] = float(value)
+        saved_agent = built.agent
+        if periodic is not None:
+            best = make_agent(cfg, built.env, [np.random.default_rng(0) for _ in range(rc.runs)])
+            best.load_state_dict(periodic.best_state())
+            valid = np.isfinite(periodic.best_score_R) & ok
+            if valid.any():
+                low, high = aggregate.bootstrap_ci(periodic.best_score_R[valid], method="BCa", **stats)
+                summary |= {"best_periodic_eval_mean": float(periodic.best_score_R[valid].mean()),
+                            "best_periodic_eval_ci_low": float(low[0]), "best_periodic_eval_ci_high": float(high[0])}
+            for k, child in enumerate(child_summaries):
+                if ok[k] and np.isfinite(periodic.best_score_R[k]):
+                    child["best_periodic_eval"] = float(periodic.best_score_R[k])
+                    child["best_check_episode"] = float((periodic.best_check_R[k] + 1) * rc.eval_every)
+            if rc.eval_episodes > 0:  # the best agents on the same fresh seeds as the final ones
+                best_eval = evaluate(best, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
+                                     env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
+                best_R = best_eval.returns_RE.mean(axis=1)
+                low, high = aggregate.bootstrap_ci(best_R[ok], method="BCa", **stats)
+                summary |= {"best_agent_eval_return_mean": float(best_R[ok].mean()),
+                            "best_agent_eval_return_ci_low": float(low[0]),
+                            "best_agent_eval_return_ci_high": float(high[0])}
+                for k, child in enumerate(child_summaries):
+                    if ok[k]:
+                        child["best_agent_eval_return_mean"] = float(best_R[k])
+            if rc.keep_best:
+                saved_agent = best
         artifacts = []
         agent_paths = []
         if rc.save_agents:
-            agent_paths = save_agents(built.agent, output_dir / "agents", agent_name=cfg.agent.name, seeds=built.seeds)
+            agent_paths = save_agents(saved_agent, output_dir / "agents", agent_name=cfg.agent.name, seeds=built.seeds)
             artifacts += agent_paths
+            if saved_agent is not built.agent:  # the final agents too, beside the best
+                artifacts += save_agents(built.agent, output_dir / "agents_final", agent_name=cfg.agent.name,
+                                         seeds=built.seeds)
         curves_path = output_dir / "curves.csv"
         aggregate.curves_frame(result).to_csv(curves_path, index=False)
         curve.to_csv(output_dir / "curve_aggregate.csv", index=False)

@@ -20,7 +20,7 @@ import logging
 import sys
 import time
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -157,6 +157,7 @@ class Runner:
         checkpoint: Optional[Callable[[], Optional[str]]] = None,
         checkpoint_every: int = 0,
         on_divergence: str = "stop_experiment",
+        periodic: Any = None,
     ):
         self.env, self.agent, self.schedule = env, agent, schedule
         self.episodes = episodes
@@ -170,6 +171,7 @@ class Runner:
         self.stop_requested: Optional[int] = None  # a signal number, set by a handler
         self.on_divergence = on_divergence  # "stop_run": mask a diverged run, the others go on
         self.failed: dict[int, str] = {}
+        self.periodic = periodic  # rl_lab.periodic.PeriodicEval, or None
         runs = len(self.seeds)
         if getattr(env, "num_envs", runs) != runs:
             raise ValueError(f"env has {env.num_envs} sub-envs for {runs} runs")
@@ -198,6 +200,7 @@ class Runner:
             "env": self.env.get_state(),
             "agent": self.agent.checkpoint_state(),
             "failed": [[k, why] for k, why in self.failed.items()],
+            "periodic": self.periodic.state() if self.periodic is not None else None,
         }
 
     def restore(self, state: dict) -> None:
@@ -210,6 +213,13 @@ class Runner:
         self.vector_steps = int(state["vector_steps"])
         self.elapsed_s = float(state["elapsed_s"])
         self.failed = {int(k): why for k, why in state.get("failed", [])}
+        if self.periodic is not None and state.get("periodic") is not None:
+            self.periodic.load_state(state["periodic"])
+
+    def _failed_R(self) -> np.ndarray:
+        failed = np.zeros(len(self.seeds), dtype=bool)
+        failed[list(self.failed)] = True
+        return failed
 
     def _recent_return(self, window: int = 100) -> float:
         vals = [self.returns_RE[k, max(0, e - window) : e].mean() for k, e in enumerate(self.episodes_R) if e > 0]
@@ -227,6 +237,8 @@ class Runner:
                 self.failed[k] = f"{err.quantity} is not finite in run {k} (episode {e})"
                 log.error("run %d stopped: %s", k, self.failed[k])
             self.live_R[err.runs] = False  # masked from now on, like a finished run
+            if self.periodic is not None:  # checks that waited for this run can go ahead
+                self.periodic.evaluate_ready(self._failed_R())
             if not self.live_R.any() and len(self.failed) == len(self.seeds):
                 raise DivergenceError(sorted(self.failed), err.quantity, [int(self.episodes_R[k]) for k in sorted(self.failed)]) from None
 
@@ -284,6 +296,8 @@ class Runner:
                         self.agent.end_episodes(done_R)
                     if self.on_episodes is not None:
                         self.on_episodes(k, e)
+                    if self.periodic is not None:
+                        self.periodic.on_episodes(k, episodes_R[k], self._failed_R())
                     progress.update(k.size, self._recent_return)
                     if next_checkpoint is not None and episodes_R.min() >= next_checkpoint and live_R.any():
                         self.checkpoint()

@@ -144,6 +144,7 @@ class NullTracker:
     def output_dir_of(self, run_id: str) -> None:
         return None
     def log_episodes(self, *_: Any) -> None: ...
+    def log_check(self, *_: Any) -> None: ...
     def flush(self) -> None: ...
     def finish(self, **_: Any) -> None: ...
     def fail(self, exc: BaseException) -> None: ...
@@ -283,6 +284,19 @@ class MlflowTracker:
                 )
             ]
             self._log_metrics(self.run_ids[k], metrics)
+
+    def log_check(self, count: int, returns_RM: np.ndarray) -> None:
+        """Periodic greedy evaluation at episode ``count``: per run, and the mean over runs."""
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        mean_R = returns_RM.mean(axis=1)
+        for k, run_id in enumerate(self.run_ids):
+            if np.isfinite(mean_R[k]):
+                self._log_metrics(run_id, [Metric("periodic_eval_return", float(mean_R[k]), now, int(count))])
+        finite = mean_R[np.isfinite(mean_R)]
+        if finite.size:
+            self._log_metrics(self.parent_run_id, [Metric("periodic_eval_mean", float(finite.mean()), now, int(count))])
 
     def _log_metrics(self, run_id: str, metrics: list) -> None:
         for i in range(0, len(metrics), MAX_METRICS_PER_BATCH):

@@ -1,0 +1,108 @@
+"""Greedy evaluation during training and best-agent selection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+from rl_lab.experiment import build, make_agent, make_env, run_experiment
+from rl_lab.periodic import check_seeds
+from rl_lab.runner import evaluate
+from rl_lab.saving import load_agents
+from tests.conftest import make_cfg
+
+OVR = ["runner.episodes=120", "schedule.horizon=3000", "runner.eval_every=30", "runner.eval_every_episodes=4",
+       "runner.eval_episodes=5", "runner.progress=none"]
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("periodic")
+    uri = f"sqlite:///{tmp / 'm.db'}"
+    cfg = make_cfg("runner.runs=3", *OVR, f"tracking.uri={uri}", f"tracking.artifact_location={tmp / 'art'}")
+    return cfg, uri, run_experiment(cfg, output_dir=tmp / "out", resolved={"runner": {"runs": 3}})
+
+
+def test_checks_are_logged_per_run_at_their_episode(report):
+    cfg, uri, rep = report
+    client = MlflowClient(uri)
+    for run_id in rep.child_run_ids:
+        hist = client.get_metric_history(run_id, "periodic_eval_return")
+        assert sorted(m.step for m in hist) == [30, 60, 90, 120]
+    parent_hist = client.get_metric_history(rep.parent_run_id, "periodic_eval_mean")
+    assert sorted(m.step for m in parent_hist) == [30, 60, 90, 120]
+
+
+def test_saved_agent_is_each_runs_best_snapshot(report):
+    cfg, uri, rep = report
+    client = MlflowClient(uri)
+    best_scores, best_checks = [], []
+    for run_id in rep.child_run_ids:
+        hist = sorted(client.get_metric_history(run_id, "periodic_eval_return"), key=lambda m: m.step)
+        values = [m.value for m in hist]
+        best_scores.append(max(values))
+        best_checks.append(int(np.argmax(values)))  # first maximum: ties keep the earlier snapshot
+        assert client.get_run(run_id).data.metrics["best_check_episode"] == 30 * (best_checks[-1] + 1)
+    # re-evaluating the saved (best) agents on each run's best check seeds reproduces the best scores
+    built = build(cfg)
+    agent = make_agent(cfg, built.env, [np.random.default_rng(0) for _ in range(3)])
+    agent.load_state_dict(load_agents(rep.agent_paths, agent_name="tabular_q"))
+    for k in range(3):
+        seeds = check_seeds(built.seeds, best_checks[k])
+        res = evaluate(agent, make_env(cfg.env, 3), episodes=4, env_seeds=seeds, seeds=built.seeds)
+        assert res.returns_RE[k].mean() == pytest.approx(best_scores[k])
+    assert rep.summary["best_periodic_eval_mean"] == pytest.approx(np.mean(best_scores))
+    assert {p.name for p in (rep.output_dir / "agents_final").iterdir()} == {"run-0.npz", "run-1.npz", "run-2.npz"}
+    assert "best_agent_eval_return_mean" in rep.summary and "eval_return_mean" in rep.summary
+
+
+def test_periodic_scores_are_batch_invariant(tmp_path):
+    def scores(runs, seed):
+        cfg = make_cfg(f"runner.runs={runs}", f"runner.seed={seed}", *OVR, "tracking.enabled=false",
+                       "runner.save_agents=false", "runner.value_slice=false")
+        return run_experiment(cfg, output_dir=tmp_path / f"{runs}-{seed}", resolved={}).summary
+
+    # the best periodic score of run 2 alone equals run 2 in a batch of 3
+    alone = scores(1, 2)["best_periodic_eval_mean"]
+    cfg = make_cfg("runner.runs=3", *OVR, "tracking.enabled=false", "runner.save_agents=false")
+    built = build(cfg)
+    from rl_lab.periodic import PeriodicEval
+    from rl_lab.runner import Runner
+
+    periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
+                            make_env=lambda: make_env(cfg.env, 3), seeds=built.seeds, every=30, episodes=4,
+                            total_episodes=120)
+    Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
+           env_seeds=built.env_seeds, periodic=periodic).run()
+    assert periodic.best_score_R[2] == pytest.approx(alone)
+    assert np.isfinite(periodic.scores_RC).all()
+
+
+def test_periodic_state_survives_a_checkpoint():
+    from rl_lab import checkpoint as ckpt
+    from rl_lab.periodic import PeriodicEval
+    from rl_lab.runner import Runner
+
+    cfg = make_cfg("runner.runs=2", *OVR, "tracking.enabled=false")
+
+    def fresh(**kw):
+        built = build(cfg)
+        periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 2),
+                                make_env=lambda: make_env(cfg.env, 2), seeds=built.seeds, every=30, episodes=4,
+                                total_episodes=120)
+        runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
+                        env_seeds=built.env_seeds, periodic=periodic, **kw)
+        return runner, periodic
+
+    reference_runner, reference = fresh()
+    reference_runner.run()
+    saved = []
+    first, _ = fresh(checkpoint=lambda: saved.append(ckpt.from_safe(ckpt.to_safe(first.checkpoint_state()))),
+                     checkpoint_every=45)
+    first.run()
+    resumed, periodic = fresh()
+    resumed.restore(saved[0])
+    resumed.run()
+    np.testing.assert_array_equal(periodic.scores_RC, reference.scores_RC)
+    np.testing.assert_array_equal(periodic.best_state()["q_RSA"], reference.best_state()["q_RSA"])
