@@ -63,7 +63,7 @@ def training_config(path: Path) -> RLLabConfig:
 
 
 def _agent_files(directory: Path) -> list[Path]:
-    paths = sorted(directory.glob("run-*.npz"), key=lambda p: int(p.stem.split("-")[1]))
+    paths = sorted([*directory.glob("run-*.npz"), *directory.glob("run-*.pt")], key=lambda p: int(p.stem.split("-")[1]))
     if not paths:
         raise AgentFileError(f"no saved agents (run-<k>.npz) in {directory}")
     return paths

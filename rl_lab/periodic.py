@@ -25,8 +25,9 @@ def check_seeds(seeds: np.ndarray, check: int) -> list[int]:
 
 
 def run_rows(state: dict[str, Any], k: int, runs: int) -> dict[str, Any]:
-    """Run k's slice of every run-axis array in a state dict (copies)."""
-    return {name: np.array(v[k]) for name, v in state.items() if _is_run_array(v, runs)}
+    """Run k's slice of every run-axis array (numpy or torch) in a state dict (copies)."""
+    return {name: (v[k].clone() if hasattr(v, "clone") else np.array(v[k]))
+            for name, v in state.items() if _is_run_array(v, runs)}
 
 
 def _is_run_array(v: Any, runs: int) -> bool:
@@ -37,7 +38,13 @@ def stack_rows(rows: list[dict[str, Any]], template: dict[str, Any]) -> dict[str
     """Full-batch state from per-run rows; entries that are not per-run come from ``template``."""
     out = dict(template)
     for name in rows[0]:
-        out[name] = np.stack([np.asarray(r[name]) for r in rows])
+        values = [r[name] for r in rows]
+        if hasattr(values[0], "clone"):  # torch tensors stay tensors
+            import torch
+
+            out[name] = torch.stack(values)
+        else:
+            out[name] = np.stack([np.asarray(v) for v in values])
     return out
 
 

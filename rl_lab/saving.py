@@ -1,14 +1,15 @@
-"""Saved agents: each run's learned state as ``agents/run-<k>.npz``.
+"""Saved agents: each run's learned state as ``agents/run-<k>.npz`` (or ``.pt``).
 
-Only arrays go in (numpy ``.npz``, loadable with ``allow_pickle=False``): the
-entries of ``agent.state_dict()`` whose leading axis is the run axis, sliced
-to run k, plus a few marker entries that identify the file as an rl-lab
-agent. Loading stacks the chosen runs back onto a run axis.
+Only arrays go in: the entries of ``agent.state_dict()`` whose leading axis
+is the run axis, sliced to run k, plus marker entries that identify the file
+as an rl-lab agent. numpy state goes to ``.npz`` (loadable with
+``allow_pickle=False``); torch state (DQN weights) to ``.pt``, a plain
+state_dict loadable with ``torch.load(weights_only=True)``. Loading stacks the
+chosen runs back onto a run axis.
 """
 
 from __future__ import annotations
 
-import zipfile
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -26,19 +27,27 @@ def save_agents(agent: Any, directory: str | Path, *, agent_name: str, seeds: Se
     directory.mkdir(parents=True, exist_ok=True)
     runs = len(seeds)
     state = {
-        k: np.asarray(v)
-        for k, v in agent.state_dict().items()
-        if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == runs
+        k: v for k, v in agent.state_dict().items()
+        if hasattr(v, "shape") and len(v.shape) >= 1 and v.shape[0] == runs
     }
+    use_torch = any(hasattr(v, "clone") for v in state.values())
     paths = []
     for k, seed in enumerate(seeds):
-        path = directory / f"run-{k}.npz"
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(
-            tmp,
-            **{name: arr[k] for name, arr in state.items()},
-            **{MARKER: np.array(agent_name), "__run_index__": np.array(k), "__seed__": np.array(int(seed))},
-        )
+        if use_torch:
+            import torch
+
+            path = directory / f"run-{k}.pt"
+            tmp = directory / f".run-{k}.tmp.pt"
+            torch.save({**{name: torch.as_tensor(arr[k]).detach().cpu().clone() for name, arr in state.items()},
+                        MARKER: agent_name, "__run_index__": k, "__seed__": int(seed)}, tmp)
+        else:
+            path = directory / f"run-{k}.npz"
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(
+                tmp,
+                **{name: np.asarray(arr[k]) for name, arr in state.items()},
+                **{MARKER: np.array(agent_name), "__run_index__": np.array(k), "__seed__": np.array(int(seed))},
+            )
         tmp.replace(path)  # atomic: a crash never leaves half a file under the final name
         paths.append(path)
     return paths
@@ -48,11 +57,18 @@ def load_run_state(path: str | Path, *, agent_name: str | None = None) -> dict[s
     """One run's arrays; clear errors for a foreign, truncated or mismatched file."""
     path = Path(path)
     try:
-        with np.load(path, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
+        if path.suffix == ".pt":
+            import torch
+
+            arrays = torch.load(path, weights_only=True, map_location="cpu")
+            if not isinstance(arrays, dict):
+                raise ValueError("not a state dict")
+        else:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
     except FileNotFoundError:
         raise AgentFileError(f"{path}: no such saved agent") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+    except Exception as exc:  # numpy and torch raise many kinds on a damaged file
         raise AgentFileError(f"{path} is not a readable rl-lab agent file ({type(exc).__name__}: {exc})") from None
     if MARKER not in arrays:
         raise AgentFileError(f"{path} is not an rl-lab agent file (no {MARKER} entry)")
@@ -71,4 +87,12 @@ def load_agents(paths: Sequence[str | Path], *, agent_name: str | None = None) -
     for p, st in zip(paths, states):
         if set(st) != keys:
             raise AgentFileError(f"{p} has entries {sorted(st)}, expected {sorted(keys)}")
-    return {k: np.stack([st[k] for st in states]) for k in keys}
+    out = {}
+    for k in keys:
+        if hasattr(states[0][k], "clone"):
+            import torch
+
+            out[k] = torch.stack([st[k] for st in states])
+        else:
+            out[k] = np.stack([st[k] for st in states])
+    return out

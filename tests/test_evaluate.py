@@ -185,3 +185,21 @@ def test_evaluate_bad_source_is_a_clear_error(tmp_path):
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "is neither a directory nor an MLflow run id" in proc.stderr
+
+
+def test_torch_state_is_saved_as_weights_only_pt(tmp_path):
+    import torch
+
+    class TorchAgent:
+        def state_dict(self):
+            return {"w": torch.arange(6.0).reshape(3, 2), "step": 5}
+
+    paths = save_agents(TorchAgent(), tmp_path, agent_name="dqn", seeds=[0, 1, 2])
+    assert [p.name for p in paths] == ["run-0.pt", "run-1.pt", "run-2.pt"]
+    raw = torch.load(paths[2], weights_only=True)
+    assert torch.equal(raw["w"], torch.tensor([4.0, 5.0])) and raw["__rl_lab_agent__"] == "dqn"
+    stacked = load_agents(paths, agent_name="dqn")
+    assert torch.equal(stacked["w"], torch.arange(6.0).reshape(3, 2))
+    (tmp_path / "bad.pt").write_bytes(paths[0].read_bytes()[:40])
+    with pytest.raises(AgentFileError, match="bad.pt is not a readable rl-lab agent file"):
+        load_run_state(tmp_path / "bad.pt")
