@@ -15,7 +15,8 @@ hydra:
   job:
     chdir: false
   run:
-    dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    # microseconds: two commands started in the same second must not share a folder
+    dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
   sweep:
-    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: outputs/multirun/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
     subdir: ${hydra.job.num}

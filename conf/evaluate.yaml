@@ -14,4 +14,4 @@ hydra:
   job:
     chdir: false
   run:
-    dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}

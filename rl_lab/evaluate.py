@@ -25,7 +25,7 @@ import pandas as pd
 from omegaconf import DictConfig, OmegaConf
 
 from rl_lab.config import ConfigError, EvaluateAppConfig, EvaluateConfig, RLLabConfig, register_configs, to_object
-from rl_lab.registry import RegistryError
+from rl_lab.registry import PluginLoadError, RegistryError
 from rl_lab.saving import AgentFileError
 
 log = logging.getLogger("rl_lab.evaluate")
@@ -220,7 +220,7 @@ def main(cfg: DictConfig) -> float:
     try:
         app = to_object(cfg)
         pooled = run_evaluation(app, output_dir=Path(HydraConfig.get().runtime.output_dir))
-    except (ConfigError, RegistryError, AgentFileError) as exc:
+    except (ConfigError, RegistryError, AgentFileError, PluginLoadError) as exc:
         print(f"rl-lab-evaluate: error: {exc}", file=sys.stderr)
         sys.exit(2)
     return pooled["mean"]

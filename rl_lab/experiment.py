@@ -258,7 +258,14 @@ def run_experiment(
     output_dir.mkdir(parents=True, exist_ok=True)
     alive = _hold_lock(output_dir)  # tells a later auto-resume that this experiment is running
 
-    def save_checkpoint() -> str:
+    resumable = hasattr(built.env, "get_state") and hasattr(built.env, "set_state")
+    if not resumable and (rc.checkpoint_every or rc.resume not in ("auto", "never")):
+        log.warning("env %r has no get_state()/set_state(): no checkpoints, so this experiment cannot resume",
+                    cfg.env.name)
+
+    def save_checkpoint() -> str | None:
+        if not resumable:
+            return None
         tracker.flush()  # MLflow up to date with the checkpoint
         return str(ckpt.save(output_dir, {
             "config_hash": identity, "config": resolved, "runner": runner.checkpoint_state(),

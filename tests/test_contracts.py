@@ -15,6 +15,18 @@ AGENTS = registry.agents.names()
 # pairs that are refused by design, with the reason the agent gives
 INCOMPATIBLE = {("lqr", "cartpole"): "controls env=dpoac only"}
 PAIRS = [(a, e) for a in AGENTS for e in ENVS if (a, e) not in INCOMPATIBLE]
+BUILTIN = {e.name for e in registry.envs.entries() if e.provider == "rl-lab"} | {
+    a.name for a in registry.agents.entries() if a.provider == "rl-lab"}
+
+
+def build_or_skip(agent, env, overrides):
+    """Built-in pairs must build; a plugin's pair may refuse with a ConfigError (printed as the skip reason)."""
+    try:
+        return build(make_cfg(*overrides))
+    except ConfigError as exc:
+        if agent in BUILTIN and env in BUILTIN:
+            raise
+        pytest.skip(f"{agent} on {env} refused by design: {exc}")
 
 
 def make_env(name, n):
@@ -74,7 +86,7 @@ def test_env_sub_env_depends_only_on_its_seed(name):
 @pytest.mark.parametrize("agent,env", PAIRS)
 def test_agent_tiny_run_is_reproducible(agent, env):
     overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=3", "schedule.horizon=100"]
-    res_a = train(build(make_cfg(*overrides)), 3)
+    res_a = train(build_or_skip(agent, env, overrides), 3)
     res_b = train(build(make_cfg(*overrides)), 3)
     assert res_a.returns_RE.shape == (2, 3) and not np.isnan(res_a.returns_RE).any()
     np.testing.assert_array_equal(res_a.returns_RE, res_b.returns_RE)
@@ -83,7 +95,7 @@ def test_agent_tiny_run_is_reproducible(agent, env):
 @pytest.mark.parametrize("agent,env", PAIRS)
 def test_agent_state_dict_is_numpy_and_round_trips(agent, env):
     overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=2"]
-    built = build(make_cfg(*overrides))
+    built = build_or_skip(agent, env, overrides)
     train(built, 2)
     state = built.agent.state_dict()
     built2 = build(make_cfg(*overrides))

@@ -7,3 +7,4 @@ agents.register("linear_q", "rl_lab.agents.linear_q:LinearQ", description="linea
 agents.register("random", "rl_lab.agents.baselines:RandomAgent", description="uniform random actions")
 agents.register("heuristic", "rl_lab.agents.baselines:HeuristicAgent", description="push towards the lean (001 seed)")
 agents.register("lqr", "rl_lab.agents.baselines:LQRAgent", description="DPOAC LQR controller (reference)")
+agents.register("dqn", "rl_lab.agents.dqn:DQN", description="DQN, all runs batched in torch (Double, dueling, Huber, soft target options)")

@@ -3,6 +3,9 @@
 An env entry point is a factory ``make_vector(config, num_envs, render_mode=None) -> VectorEnv``
 returning a Gymnasium 1.x vector env with next-step autoreset and one RNG per
 sub-env (``reset(seed=[...])`` seeds each), so run k depends only on its seed.
+Optionally ``get_state() -> dict`` and ``set_state(dict)`` (arrays, numbers and
+RNG states only) make its experiments checkpointable and resumable; an env
+without them trains normally but takes no checkpoints (a warning says so).
 """
 
 import gymnasium

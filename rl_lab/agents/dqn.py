@@ -1,0 +1,400 @@
+"""DQN for all R runs at once: R networks, R replay buffers, one batched update.
+
+The CartPole article (000 seed, "Practical Implementation of Learning Using
+the DQN Algorithm") trains a Q-network Q(s, a; theta) with
+
+    L(theta) = E[(y - Q(s, a; theta))^2],   y = r + gamma max_a' Q(s', a'; theta^-)
+
+one gradient step per environment step on a minibatch of 32 from a replay
+buffer of 10,000, Adam with lr 5e-4, gamma 0.98, a 2 x 128 ReLU MLP, and the
+target network theta^- synced after every 20th episode. Its update is fed
+``terminated`` only, so a time-limit truncation bootstraps. The overview
+document (001 seed, sec. 16) adds the options implemented here:
+
+* Double DQN: y = r + gamma Q(s', argmax_a' Q(s', a'; theta); theta^-)
+* dueling:    Q(s, a) = V(s) + A(s, a) - (1/|A|) sum_a' A(s, a')
+
+plus a Huber loss, soft (Polyak) target updates and a linear step-size decay.
+
+**Batching.** The network is an ordinary module (:class:`QNetwork`); the agent
+keeps R copies of its parameters in one flat ``(R, P)`` tensor (named views
+per parameter) and evaluates all R networks with ``torch.baddbmm`` over the
+run axis, so a step costs a handful of kernels whatever R is. The stacked loss
+is the *sum* of the per-run mean losses, so run k's gradient is exactly its
+own loss's gradient (no 1/R, no cross terms). Adam is applied by hand on the
+flat tensors with a per-run step count and per-run coefficients: its state is
+elementwise, so this is R independent Adams, and a run that does not update at
+a step (masked, or its buffer not yet holding a batch) keeps its parameters,
+moments and step count bit for bit.
+
+**Randomness.** Each run's generator is split (``Generator.spawn``) into an
+init stream (weights drawn in numpy as torch's default ``nn.Linear`` init,
+U(-1/sqrt(fan_in), 1/sqrt(fan_in))), an exploration stream and a replay
+sampling stream, each read in per-run blocks (:class:`UniformStreams`), so run
+k's numbers never depend on the other runs, nor on the device.
+
+**Replay.** One preallocated ``(R, capacity, 2 O + 3)`` tensor per agent: each
+row packs (s, a, r, s', terminated), so a step writes one row per run and a
+minibatch is one ``index_select``. Sampling is uniform with replacement over
+the filled slots (the article's ``random.sample`` draws without replacement;
+at 32 of up to 10,000 the difference is a duplicate in ~5% of batches).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from rl_lab.agents.base import Agent, DivergenceError, Transitions, UniformStreams, epsilon_greedy, require_discrete
+from rl_lab.agents.networks import QNetwork
+from rl_lab.config import ConfigError, DQNConfig
+
+ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults (the article uses the defaults)
+SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            "agent.device=cuda but torch finds no CUDA device "
+            f"(torch {torch.__version__}, built {'with' if torch.version.cuda else 'without'} CUDA); "
+            "use agent.device=cpu"
+        )
+    return torch.device(name)
+
+
+class StackedNetwork:
+    """R copies of a :class:`QNetwork`'s parameters on a leading run axis.
+
+    ``flat`` is ``(R, P)``; :meth:`views` gives each named parameter as an
+    ``(R, ...)`` view of it, and :meth:`forward` is the module's forward for
+    all runs at once (one ``baddbmm`` per layer). Weights are stored transposed,
+    ``(R, in, out)``: ``x @ W^T`` is then a plain batched matmul on contiguous
+    memory (about twice as fast here as through a transposed view) and the
+    weight gradients come out contiguous. :meth:`module_views` gives them back
+    in the module's own ``(out, in)`` layout.
+    """
+
+    def __init__(self, module: QNetwork, num_runs: int, device: torch.device, dtype=torch.float32):
+        self.module = module
+        self.names, self.shapes, self.stored, self.offsets = [], [], [], [0]
+        for name, p in module.named_parameters():
+            self.names.append(name)
+            self.shapes.append(tuple(p.shape))
+            self.stored.append(tuple(p.shape[::-1]) if p.ndim == 2 else tuple(p.shape))
+            self.offsets.append(self.offsets[-1] + p.numel())
+        self.size = self.offsets[-1]
+        self.num_runs = num_runs
+        self.n_trunk = len(module.trunk)
+        self.dueling = module.dueling
+        self.device, self.dtype = device, dtype
+
+    def zeros(self) -> torch.Tensor:
+        return torch.zeros(self.num_runs, self.size, device=self.device, dtype=self.dtype)
+
+    def views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Stored layout: weights ``(R, in, out)``, biases ``(R, out)``."""
+        R = flat.shape[0]
+        return {
+            n: flat[:, a:b].view(R, *s)
+            for n, s, a, b in zip(self.names, self.stored, self.offsets[:-1], self.offsets[1:])
+        }
+
+    def module_views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The module's layout (``nn.Linear``: weight ``(out, in)``), run axis first."""
+        return {n: v.transpose(1, 2) if v.ndim == 3 else v for n, v in self.views(flat).items()}
+
+    def init_flat(self, rngs: list[np.random.Generator]) -> torch.Tensor:
+        """Torch's default Linear init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and
+        bias, drawn from each run's own generator (device-independent numbers)."""
+        out = np.empty((len(rngs), self.size), dtype=np.float64)
+        fan_in = {n.rsplit(".", 1)[0]: s[1] for n, s in zip(self.names, self.shapes) if len(s) == 2}
+        for k, rng in enumerate(rngs):
+            for n, a, b in zip(self.names, self.offsets[:-1], self.offsets[1:]):
+                bound = 1.0 / np.sqrt(fan_in[n.rsplit(".", 1)[0]])
+                out[k, a:b] = rng.uniform(-bound, bound, size=b - a)
+        return torch.as_tensor(out, dtype=self.dtype, device=self.device)
+
+    @staticmethod
+    def _linear(x_RBI: torch.Tensor, wt_RIO: torch.Tensor, b_RO: torch.Tensor) -> torch.Tensor:
+        # x W^T + b for every run: (R, B, I) @ (R, I, O) + (R, 1, O)
+        return torch.baddbmm(b_RO.unsqueeze(1), x_RBI, wt_RIO)
+
+    def forward(self, p: dict[str, torch.Tensor], x_RBI: torch.Tensor) -> torch.Tensor:
+        """Q values ``(R, B, A)`` from stored-layout params; mirrors :meth:`QNetwork.forward`."""
+        h = x_RBI
+        for i in range(self.n_trunk):
+            h = torch.relu(self._linear(h, p[f"trunk.{i}.weight"], p[f"trunk.{i}.bias"]))
+        if self.dueling:
+            v = self._linear(h, p["value.weight"], p["value.bias"])
+            adv = self._linear(h, p["advantage.weight"], p["advantage.bias"])
+            return v + adv - adv.mean(dim=-1, keepdim=True)
+        return self._linear(h, p["head.weight"], p["head.bias"])
+
+
+class DQN(Agent):
+    """DQN (article defaults), R runs trained together; see the module docstring."""
+
+    def __init__(self, *, config: DQNConfig, observation_space, action_space, num_runs, rngs, env_config=None):
+        super().__init__(config=config, observation_space=observation_space, action_space=action_space,
+                         num_runs=num_runs, rngs=rngs, env_config=env_config)
+        self.device = resolve_device(config.device)
+        self.n_actions = require_discrete(action_space, "dqn")
+        self.n_obs = int(np.prod(observation_space.shape))
+        self.cfg = config
+        R, C, O = num_runs, config.buffer_size, self.n_obs
+        if R * C * (2 * O + 3) > 500_000_000:
+            raise ConfigError(f"agent.buffer_size={C} over {R} runs needs {R * C * (2 * O + 3) * 4 / 1e9:.1f} GB "
+                              "of replay; lower agent.buffer_size")
+        self.net = StackedNetwork(QNetwork(O, self.n_actions, config.hidden, config.dueling), R, self.device)
+        # three independent child streams per run: weights, exploration, replay sampling
+        children = [rng.spawn(3) for rng in self.rngs]
+        self.online = self.net.init_flat([ch[0] for ch in children])
+        self.target = self.online.clone()  # theta^- starts as theta
+        self.adam_m = self.net.zeros()
+        self.adam_v = self.net.zeros()
+        self.adam_t = torch.zeros(R, device=self.device)  # Adam's step count t per run (a tensor for the fused kernel)
+        self.grad = self.net.zeros()  # d(sum of per-run losses)/d(online), filled each update
+        # per-run (P,) views for torch's fused Adam kernel, which keeps one step count per tensor
+        self._adam_lists = [list(t.unbind(0)) for t in (self.online, self.grad, self.adam_m, self.adam_v, self.adam_t)]
+        self._fused = hasattr(torch, "_fused_adam_")
+        self._explore = UniformStreams([ch[1] for ch in children], per_step=2)
+        self._sample = UniformStreams([ch[2] for ch in children], per_step=config.batch_size, block=SAMPLE_BLOCK)
+        # replay rows: [s (O), a, r, s' (O), terminated]
+        self.width = 2 * O + 3
+        self.replay = torch.zeros(R * C, self.width, device=self.device)
+        self.pos_R = np.zeros(R, dtype=np.int64)  # next slot to write
+        self.size_R = np.zeros(R, dtype=np.int64)  # filled slots
+        self.updates_R = np.zeros(R, dtype=np.int64)  # gradient steps taken (Adam's t)
+        self.env_steps_R = np.zeros(R, dtype=np.int64)  # transitions stored
+        self.episodes_R = np.zeros(R, dtype=np.int64)  # finished episodes
+        self._row0_R = np.arange(R, dtype=np.int64) * C
+        self.last_loss_R = np.full(R, np.nan)  # the latest loss of each run (diagnostics)
+
+    # ---------------------------------------------------------------- acting
+    def _q(self, flat: torch.Tensor, obs: np.ndarray) -> torch.Tensor:
+        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        with torch.no_grad():
+            return self.net.forward(self.net.views(flat), x)
+
+    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
+        q_RA = self._q(self.online, obs_RO.reshape(self.num_runs, 1, self.n_obs))[:, 0]
+        return epsilon_greedy(q_RA.cpu().numpy(), epsilon_R, self._explore.next())
+
+    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
+        # deterministic: the first maximiser, no exploration stream consumed (the article's argmax)
+        q_RA = self._q(self.online, obs_RO.reshape(self.num_runs, 1, self.n_obs))[:, 0]
+        return q_RA.argmax(dim=1).cpu().numpy()
+
+    def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
+        return self._q(self.online, obs_RNO).cpu().numpy().astype(np.float64)
+
+    # -------------------------------------------------------------- learning
+    def _store(self, batch: Transitions, rows: np.ndarray) -> None:
+        O = self.n_obs
+        packed = np.empty((rows.size, self.width), dtype=np.float32)
+        packed[:, :O] = batch.obs_RO[rows].reshape(rows.size, O)
+        packed[:, O] = batch.action_R[rows]
+        packed[:, O + 1] = batch.reward_R[rows]
+        packed[:, O + 2 : 2 * O + 2] = batch.next_obs_RO[rows].reshape(rows.size, O)
+        packed[:, 2 * O + 2] = batch.terminated_R[rows]
+        slot = torch.as_tensor(self._row0_R[rows] + self.pos_R[rows], device=self.device)
+        self.replay.index_copy_(0, slot, torch.as_tensor(packed, device=self.device))
+        self.pos_R[rows] = (self.pos_R[rows] + 1) % self.cfg.buffer_size
+        self.size_R[rows] = np.minimum(self.size_R[rows] + 1, self.cfg.buffer_size)
+
+    def _targets(self, r, s2, term) -> torch.Tensor:
+        """y = r + gamma (1 - terminated) max_a' Q(s', a'; theta^-)  (Double: the online argmax)."""
+        q_next_RBA = self.net.forward(self.net.views(self.target), s2)
+        if self.cfg.double:
+            a_star = self.net.forward(self.net.views(self.online), s2).argmax(dim=-1, keepdim=True)
+            q_next = q_next_RBA.gather(-1, a_star).squeeze(-1)
+        else:
+            q_next = q_next_RBA.max(dim=-1).values
+        return r + self.cfg.gamma * (1.0 - term) * q_next
+
+    def losses(self, s, a, r, s2, term) -> torch.Tensor:
+        """Per-run mean losses ``(R,)`` on minibatches ``(R, B, ...)``; fills ``self.grad``
+        with d(sum_k loss_k)/d(online), so row k is run k's own gradient."""
+        with torch.no_grad():
+            y = self._targets(r, s2, term)
+        leaves = [v.detach().requires_grad_(True) for v in self.net.views(self.online).values()]
+        q_sa = self.net.forward(dict(zip(self.net.names, leaves)), s).gather(-1, a.unsqueeze(-1)).squeeze(-1)
+        if self.cfg.loss == "huber":
+            per_sample = torch.nn.functional.huber_loss(q_sa, y, reduction="none", delta=self.cfg.huber_delta)
+        else:  # the article's MSE, (y - Q(s, a))^2
+            per_sample = (q_sa - y).square()
+        loss_R = per_sample.mean(dim=1)
+        # the sum of per-run means: run k's gradient is that of its own mean loss
+        grads = torch.autograd.grad(loss_R.sum(), leaves)
+        torch.cat([g.reshape(self.num_runs, -1) for g in grads], dim=1, out=self.grad)
+        return loss_R.detach()
+
+    def _lr(self, t_R: np.ndarray) -> np.ndarray:
+        """Step size at each run's update number t (0-based)."""
+        c = self.cfg
+        if c.lr_schedule == "linear":
+            return c.lr + (c.lr_end - c.lr) * np.minimum(t_R / c.lr_horizon, 1.0)
+        return np.full(t_R.shape, c.lr)
+
+    def _adam(self, active_R: np.ndarray) -> None:
+        """One Adam step (Kingma & Ba; torch.optim.Adam's update) for the active runs only.
+
+        Adam's state is elementwise, so R runs on one flat tensor are R
+        independent optimizers as long as each run has its own step count t
+        (bias corrections) and inactive runs are left out. Torch's fused kernel
+        takes one step count per tensor, so it gets each run's (P,) row; with a
+        linear step-size schedule the runs' step sizes differ and each group of
+        equal step size is one call.
+        """
+        b1, b2 = ADAM_BETAS
+        lr_R = self._lr(self.updates_R)
+        self.updates_R = self.updates_R + active_R
+        idx = np.flatnonzero(active_R)
+        self.adam_t.add_(torch.as_tensor(active_R, dtype=self.adam_t.dtype, device=self.device))
+        if self._fused:
+            groups = [idx] if self.cfg.lr_schedule == "constant" else [idx[lr_R[idx] == v] for v in np.unique(lr_R[idx])]
+            for g in groups:
+                p, grad, m, v, t = ([lst[k] for k in g] for lst in self._adam_lists)
+                torch._fused_adam_(p, grad, m, v, [], t, amsgrad=False, lr=float(lr_R[g[0]]), beta1=b1, beta2=b2,
+                                   weight_decay=0.0, eps=self.cfg.adam_eps, maximize=False)
+            return
+        # fallback without the fused kernel: the same update with per-run coefficients
+        # (coefficient 0 leaves an inactive run's parameters and moments as they are)
+        t_R = np.maximum(self.updates_R, 1)
+        coef = np.stack([np.where(active_R, 1.0 - b1, 0.0), np.where(active_R, 1.0 - b2, 0.0),
+                         1.0 / np.sqrt(1.0 - b2**t_R), np.where(active_R, lr_R / (1.0 - b1**t_R), 0.0)],
+                        axis=1).astype(np.float32)
+        w1, w2, inv_sqrt_bc2, step = torch.as_tensor(coef, device=self.device).split(1, dim=1)
+        self.adam_m.lerp_(self.grad, w1)
+        self.adam_v.lerp_(self.grad * self.grad, w2)
+        denom = (self.adam_v.sqrt() * inv_sqrt_bc2).add_(self.cfg.adam_eps)
+        self.online.addcdiv_(self.adam_m * step, denom, value=-1.0)
+
+    def _sync_target(self, runs_R: np.ndarray) -> None:
+        if not runs_R.any():
+            return
+        if self.cfg.tau == 1.0:
+            idx = torch.as_tensor(np.flatnonzero(runs_R), device=self.device)
+            self.target.index_copy_(0, idx, self.online.index_select(0, idx))
+        else:  # Polyak: theta^- <- tau theta + (1 - tau) theta^-; weight 0 leaves a run as it is
+            w = torch.as_tensor((self.cfg.tau * runs_R).astype(np.float32)[:, None], device=self.device)
+            self.target.lerp_(self.online, w)
+
+    def learn(self, batch: Transitions) -> None:
+        # drawn every call, whatever the masks: run k's stream position depends on its own steps only
+        u_RB = self._sample.next()
+        mask_R = np.asarray(batch.mask_R, dtype=bool)
+        rows = np.flatnonzero(mask_R)
+        if rows.size == 0:
+            return
+        self._store(batch, rows)
+        self.env_steps_R[rows] += 1
+        # the article: one gradient step per env step once the buffer holds a batch
+        active_R = mask_R & (self.size_R >= self.cfg.batch_size)
+        if active_R.any():
+            self._update(u_RB, active_R)
+        if self.cfg.target_update == "steps":
+            self._sync_target(mask_R & (self.env_steps_R % self.cfg.target_every == 0))
+
+    def _update(self, u_RB: np.ndarray, active_R: np.ndarray) -> None:
+        R, B, O = self.num_runs, self.cfg.batch_size, self.n_obs
+        # uniform indices over each run's filled slots, from that run's own stream
+        idx_RB = np.minimum((u_RB * self.size_R[:, None]).astype(np.int64), np.maximum(self.size_R - 1, 0)[:, None])
+        rows = torch.as_tensor((idx_RB + self._row0_R[:, None]).reshape(-1), device=self.device)
+        mb = self.replay.index_select(0, rows).view(R, B, self.width)
+        self.update_minibatch(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
+                              mb[..., 2 * O + 2], active_R)
+
+    def update_minibatch(self, s, a, r, s2, term, active_R: np.ndarray) -> np.ndarray:
+        """One gradient step of every active run on its minibatch ``(R, B, ...)``
+        (``a`` int64, ``term`` 1.0 where the episode terminated). Inactive runs (buffer
+        short of a batch, masked) are computed too, for fixed shapes, and then left out
+        of the Adam step, so nothing reaches their parameters. Returns the losses ``(R,)``."""
+        loss_np = self.losses(s, a, r, s2, term).cpu().numpy()
+        bad = active_R & ~np.isfinite(loss_np)
+        if bad.any():
+            raise DivergenceError(runs=np.flatnonzero(bad), quantity="dqn loss")
+        self.last_loss_R = np.where(active_R, loss_np, self.last_loss_R)
+        self._adam(active_R)
+        return loss_np
+
+    def end_episodes(self, done_R: np.ndarray) -> None:
+        done_R = np.asarray(done_R, dtype=bool)
+        self.episodes_R += done_R
+        if self.cfg.target_update == "episodes":
+            # the article syncs after every 20th episode of the run
+            self._sync_target(done_R & (self.episodes_R % self.cfg.target_every == 0))
+        runs = np.flatnonzero(done_R)
+        bad = ~torch.isfinite(self.online.index_select(0, torch.as_tensor(runs, device=self.device))).all(dim=1)
+        if bad.any():
+            raise DivergenceError(runs=runs[bad.cpu().numpy()], quantity="dqn weights")
+
+    # ---------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, Any]:
+        """Arrays with the run axis first: online (``q.<param>``) and target
+        (``target.<param>``) weights under the module's parameter names, Adam's
+        moments and step counts, the per-run counters; plus the exploration and
+        replay-sampling stream positions (full batch only). The replay buffer is
+        not included."""
+        out: dict[str, Any] = {}
+        for prefix, flat in (("q", self.online), ("target", self.target), ("adam_m", self.adam_m),
+                             ("adam_v", self.adam_v)):
+            for name, v in self.net.module_views(flat).items():
+                out[f"{prefix}.{name}"] = v.detach().cpu().numpy().copy()
+        out |= {"updates_R": self.updates_R.copy(), "env_steps_R": self.env_steps_R.copy(),
+                "episodes_R": self.episodes_R.copy(),
+                "explore": self._explore.state_dict(), "sample": self._sample.state_dict()}
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Loads a full-batch state (arrays with R rows). ``q.*`` is required; a
+        missing ``target.*`` is taken from ``q.*`` and missing Adam state or
+        counters are left as they are (so a weights-only file also loads)."""
+        def flat_of(prefix: str) -> torch.Tensor | None:
+            keys = [f"{prefix}.{n}" for n in self.net.names]
+            if not all(k in state for k in keys):
+                return None
+            parts = []
+            for k, n, shape in zip(keys, self.net.names, self.net.shapes):
+                arr = np.asarray(state[k])
+                if arr.shape != (self.num_runs, *shape):
+                    raise ValueError(f"{k} has shape {arr.shape}, expected {(self.num_runs, *shape)} "
+                                     f"({self.num_runs} runs of parameter {n!r})")
+                # stored layout: 2-d weights transposed (see StackedNetwork)
+                parts.append((arr.transpose(0, 2, 1) if arr.ndim == 3 else arr).reshape(self.num_runs, -1))
+            return torch.as_tensor(np.concatenate(parts, axis=1), dtype=torch.float32, device=self.device)
+
+        online = flat_of("q")
+        if online is None:
+            raise ValueError(f"not a dqn state: needs q.<param> entries for {', '.join(self.net.names)}")
+        self.online.copy_(online)
+        target = flat_of("target")
+        self.target.copy_(online if target is None else target)
+        for prefix, buf in (("adam_m", self.adam_m), ("adam_v", self.adam_v)):
+            loaded = flat_of(prefix)
+            if loaded is not None:
+                buf.copy_(loaded)
+        for key in ("updates_R", "env_steps_R", "episodes_R"):
+            if key in state:
+                getattr(self, key)[...] = np.asarray(state[key])
+        self.adam_t.copy_(torch.as_tensor(self.updates_R, dtype=self.adam_t.dtype))
+        if "explore" in state:
+            self._explore.load_state_dict(state["explore"])
+        if "sample" in state:
+            self._sample.load_state_dict(state["sample"])
+
+    # ------------------------------------------------------------ per run
+    def module(self, k: int, target: bool = False) -> QNetwork:
+        """Run k's network as a plain :class:`QNetwork` (CPU), e.g. to deploy or export."""
+        net = QNetwork(self.n_obs, self.n_actions, self.cfg.hidden, self.cfg.dueling)
+        net.load_state_dict(self.torch_state_dict(k, target=target))
+        return net
+
+    def torch_state_dict(self, k: int, target: bool = False) -> dict[str, torch.Tensor]:
+        """Run k's weights as a :class:`QNetwork` state_dict (``torch.save`` it; it loads
+        back with ``torch.load(path, weights_only=True)``)."""
+        views = self.net.module_views((self.target if target else self.online)[k : k + 1])
+        return {n: v[0].detach().cpu().contiguous().clone() for n, v in views.items()}

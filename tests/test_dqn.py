@@ -1,0 +1,335 @@
+"""DQN: the batched update against a hand-written single-network update, run
+independence, target syncs, bootstrapping, options, masks, device, learning."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from rl_lab.agents.base import DivergenceError, Transitions
+from rl_lab.agents.dqn import DQN
+from rl_lab.agents.networks import QNetwork
+from rl_lab.config import ConfigError, DQNConfig
+from rl_lab.experiment import build, train
+from tests.conftest import make_cfg
+
+OBS = 3
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_torch_thread():
+    """These are tiny ops: on the shared 2-core CI machine a second intra-op thread
+    mostly waits for a busy core (a 10x slowdown measured under load). The CLI sets
+    threads per job; the tests pick one, and restore the setting afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def make_agent(runs=2, seeds=None, n_actions=2, **overrides):
+    cfg = DQNConfig(**{"hidden": [16, 16], "batch_size": 4, "buffer_size": 50, **overrides})
+    seeds = range(runs) if seeds is None else seeds
+    return DQN(config=cfg, observation_space=gymnasium.spaces.Box(-1.0, 1.0, shape=(OBS,)),
+               action_space=gymnasium.spaces.Discrete(n_actions), num_runs=len(seeds),
+               rngs=[np.random.default_rng(s) for s in seeds])
+
+
+def minibatch(R, B, seed=0, n_actions=2):
+    g = torch.Generator().manual_seed(seed)
+    return dict(s=torch.randn(R, B, OBS, generator=g), a=torch.randint(0, n_actions, (R, B), generator=g),
+                r=torch.randn(R, B, generator=g), s2=torch.randn(R, B, OBS, generator=g),
+                term=(torch.rand(R, B, generator=g) < 0.3).float())
+
+
+def perturb_target(agent, seed=1, scale=0.2):
+    g = torch.Generator().manual_seed(seed)
+    agent.target.add_(scale * torch.randn(agent.target.shape, generator=g))
+
+
+def transitions(rng, R, mask=None, terminated=None, truncated=None):
+    return Transitions(
+        rng.normal(size=(R, OBS)).astype(np.float32), rng.integers(2, size=R), rng.normal(size=R),
+        rng.normal(size=(R, OBS)).astype(np.float32),
+        rng.random(R) < 0.2 if terminated is None else np.asarray(terminated),
+        np.zeros(R, bool) if truncated is None else np.asarray(truncated),
+        np.ones(R, bool) if mask is None else np.asarray(mask),
+    )
+
+
+# ------------------------------------------------------------------ the update
+@pytest.mark.parametrize("loss,double,dueling", [("mse", False, False), ("huber", True, True), ("mse", True, False)])
+def test_one_update_equals_hand_written_single_network_update(loss, double, dueling):
+    """Loss, gradients and parameters after one Adam step, for every run in the stack."""
+    R, B, gamma = 3, 5, 0.9
+    agent = make_agent(runs=R, gamma=gamma, loss=loss, double=double, dueling=dueling, huber_delta=0.5)
+    perturb_target(agent)
+    mb = minibatch(R, B)
+    nets = [agent.module(k) for k in range(R)]
+    targets = [agent.module(k, target=True) for k in range(R)]
+    losses = agent.update_minibatch(**mb, active_R=np.ones(R, bool))
+    grads = {n: v.detach().clone() for n, v in agent.net.module_views(agent.grad).items()}
+    for k in range(R):
+        net, tgt = nets[k], targets[k]
+        opt = torch.optim.Adam(net.parameters(), lr=agent.cfg.lr)
+        s, a, r, s2, term = (mb[x][k] for x in ("s", "a", "r", "s2", "term"))
+        with torch.no_grad():
+            if double:  # y = r + gamma Q(s', argmax_a' Q(s', a'; theta); theta^-)
+                q_next = tgt(s2).gather(1, net(s2).argmax(1, keepdim=True)).squeeze(1)
+            else:  # y = r + gamma max_a' Q(s', a'; theta^-)
+                q_next = tgt(s2).max(1).values
+            y = r + gamma * (1 - term) * q_next
+        q = net(s).gather(1, a[:, None]).squeeze(1)
+        ref = F.huber_loss(q, y, delta=0.5) if loss == "huber" else F.mse_loss(q, y)
+        opt.zero_grad()
+        ref.backward()
+        assert losses[k] == pytest.approx(ref.item(), rel=1e-5)
+        for name, p in net.named_parameters():
+            torch.testing.assert_close(grads[name][k], p.grad, rtol=1e-5, atol=1e-7)
+        opt.step()
+        after = agent.torch_state_dict(k)
+        for name, p in net.named_parameters():
+            torch.testing.assert_close(after[name], p.detach(), rtol=1e-5, atol=1e-7)
+
+
+def test_stacked_runs_equal_separately_trained_runs_for_100_updates():
+    """R runs in one agent == R one-run agents with the same generators (masks,
+    episode ends and target syncs included), within float tolerance."""
+    seeds = [10, 11, 12]
+    kw = dict(batch_size=4, buffer_size=30, target_every=3)
+    stacked = make_agent(seeds=seeds, **kw)
+    singles = [make_agent(seeds=[s], **kw) for s in seeds]
+    rng = np.random.default_rng(0)
+    while stacked.updates_R.min() < 100:
+        batch = transitions(rng, 3, mask=rng.random(3) < 0.9)
+        obs = rng.normal(size=(3, OBS)).astype(np.float32)
+        acts = stacked.act(obs, np.full(3, 0.3))
+        stacked.learn(batch)
+        done = batch.mask_R & (rng.random(3) < 0.15)
+        stacked.end_episodes(done)
+        for k, single in enumerate(singles):
+            assert single.act(obs[k : k + 1], np.full(1, 0.3))[0] == acts[k]
+            single.learn(Transitions(*(np.asarray(f)[k : k + 1] for f in batch.__dict__.values())))
+            single.end_episodes(done[k : k + 1])
+    for k, single in enumerate(singles):
+        assert single.updates_R[0] == stacked.updates_R[k] >= 100
+        torch.testing.assert_close(stacked.online[k], single.online[0], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(stacked.target[k], single.target[0], rtol=1e-4, atol=1e-6)
+        torch.testing.assert_close(stacked.adam_v[k], single.adam_v[0], rtol=1e-4, atol=1e-10)
+        np.testing.assert_allclose(stacked.last_loss_R[k], single.last_loss_R[0], rtol=1e-4)
+
+
+def test_runner_batch_invariance_run_alone_equals_run_in_batch():
+    """Through the runner: run k of a batch of 4 is run k alone (same seed)."""
+    k, common = 2, ["agent=dqn", "agent.hidden=[32,32]", "schedule=constant", "runner.episodes=20"]
+    batch = build(make_cfg(*common, "runner.runs=4", "runner.seed=0"))
+    res4 = train(batch, 20)
+    alone = build(make_cfg(*common, "runner.runs=1", f"runner.seed={k}"))
+    res1 = train(alone, 20)
+    assert batch.agent.updates_R[k] > 100
+    np.testing.assert_array_equal(res4.returns_RE[k], res1.returns_RE[0])
+    torch.testing.assert_close(batch.agent.online[k], alone.agent.online[0], rtol=1e-4, atol=1e-6)
+
+
+# ------------------------------------------------------------------ targets
+def test_target_syncs_exactly_at_each_runs_20th_and_40th_episode():
+    agent = make_agent(runs=2)
+    synced = {0: [], 1: []}
+    for i in range(50):
+        agent.online.add_(1.0)  # the online net moves between episode ends
+        done = np.array([True, i % 2 == 0])  # run 1 finishes half as often
+        before = agent.target.clone()
+        agent.end_episodes(done)
+        for k in range(2):
+            if torch.equal(agent.target[k], agent.online[k]):
+                synced[k].append(int(agent.episodes_R[k]))
+            else:
+                assert torch.equal(agent.target[k], before[k])
+    assert synced == {0: [20, 40], 1: [20]}
+
+
+def test_step_interval_and_soft_polyak_updates():
+    # batch larger than the buffer: no gradient steps, so only the target rule moves anything
+    agent = make_agent(runs=2, target_update="steps", target_every=3, tau=0.25, batch_size=100, buffer_size=50)
+    rng = np.random.default_rng(0)
+    for step in range(1, 10):
+        agent.online.add_(1.0)
+        before = agent.target.clone()
+        agent.learn(transitions(rng, 2, mask=[True, step != 3]))  # run 1 skips a step
+        for k in range(2):
+            n = agent.env_steps_R[k]
+            if n % 3 == 0 and (k == 0 or step != 3):
+                torch.testing.assert_close(agent.target[k], 0.25 * agent.online[k] + 0.75 * before[k])
+            else:
+                assert torch.equal(agent.target[k], before[k])
+    assert agent.env_steps_R.tolist() == [9, 8]
+
+
+def test_terminal_transitions_do_not_bootstrap_truncated_ones_do():
+    agent = make_agent(runs=2, gamma=0.5)
+    perturb_target(agent)
+    mb = minibatch(2, 4)
+    term = torch.tensor([[1.0, 1.0, 0.0, 0.0]] * 2)
+    y = agent._targets(mb["r"], mb["s2"], term)
+    q_next = agent.net.forward(agent.net.views(agent.target), mb["s2"]).max(-1).values
+    torch.testing.assert_close(y[:, :2], mb["r"][:, :2])
+    torch.testing.assert_close(y[:, 2:], mb["r"][:, 2:] + 0.5 * q_next[:, 2:])
+    # the runner's flags reach the replay rows: terminated -> no bootstrap, truncated -> bootstrap
+    rng = np.random.default_rng(0)
+    agent.learn(transitions(rng, 2, terminated=[True, False], truncated=[False, True]))
+    flag = 2 * OBS + 2
+    assert agent.replay[0, flag].item() == 1.0  # run 0, slot 0: terminated
+    assert agent.replay[agent.cfg.buffer_size, flag].item() == 0.0  # run 1, slot 0: truncated only
+
+
+# ------------------------------------------------------------------ options
+def test_double_dqn_uses_online_argmax_evaluated_by_target():
+    vanilla = make_agent(runs=2, gamma=0.9)
+    double = make_agent(runs=2, gamma=0.9, double=True)
+    for agent in (vanilla, double):
+        perturb_target(agent, scale=1.0)
+    mb = minibatch(2, 64)
+    term = torch.zeros(2, 64)
+    q_t = double.net.forward(double.net.views(double.target), mb["s2"])
+    q_o = double.net.forward(double.net.views(double.online), mb["s2"])
+    expected = mb["r"] + 0.9 * q_t.gather(-1, q_o.argmax(-1, keepdim=True)).squeeze(-1)
+    y_double = double._targets(mb["r"], mb["s2"], term)
+    torch.testing.assert_close(y_double, expected)
+    y_vanilla = vanilla._targets(mb["r"], mb["s2"], term)
+    torch.testing.assert_close(y_vanilla, mb["r"] + 0.9 * q_t.max(-1).values)
+    assert (y_double < y_vanilla - 1e-6).any()  # the argmaxes disagree somewhere: the switch matters
+
+
+def test_dueling_head_is_value_plus_centred_advantage():
+    agent = make_agent(runs=2, n_actions=3, dueling=True)
+    obs = np.random.default_rng(0).normal(size=(2, 7, OBS)).astype(np.float32)
+    q = agent.q_values(obs)
+    assert "q.value.weight" in agent.state_dict() and "q.head.weight" not in agent.state_dict()
+    for k in range(2):
+        net = agent.module(k)
+        x = torch.as_tensor(obs[k])
+        for layer in net.trunk:
+            x = torch.relu(layer(x))
+        v = net.value(x).detach().numpy()[:, 0]
+        adv = net.advantage(x).detach().numpy()
+        np.testing.assert_allclose(q[k].mean(axis=1), v, rtol=1e-5, atol=1e-6)  # mean_a Q = V
+        np.testing.assert_allclose(q[k], v[:, None] + adv - adv.mean(1, keepdims=True), rtol=1e-5, atol=1e-6)
+
+
+def test_huber_loss_differs_from_mse_on_large_errors():
+    mb = minibatch(2, 8)
+    mb["r"] = mb["r"] * 50  # TD errors far beyond delta
+    mse = make_agent(runs=2).update_minibatch(**mb, active_R=np.ones(2, bool))
+    huber = make_agent(runs=2, loss="huber").update_minibatch(**mb, active_R=np.ones(2, bool))
+    assert (huber < 0.2 * mse).all()
+
+
+def test_linear_learning_rate_schedule_decays_to_lr_end():
+    mb = minibatch(2, 4)
+    active = np.ones(2, bool)
+    const, decay = make_agent(runs=2), make_agent(runs=2, lr_schedule="linear", lr_end=0.0, lr_horizon=1)
+    for agent in (const, decay):
+        start = agent.online.clone()
+        agent.update_minibatch(**mb, active_R=active)  # update 0: lr = 5e-4 for both
+        assert not torch.equal(agent.online, start)
+    np.testing.assert_allclose(decay._lr(np.array([0, 1, 5])), [5e-4, 0.0, 0.0])
+    np.testing.assert_allclose(make_agent(lr_schedule="linear", lr_end=1e-4, lr_horizon=4)._lr(np.array([2])), [3e-4])
+    before_c, before_d = const.online.clone(), decay.online.clone()
+    for agent in (const, decay):
+        agent.update_minibatch(**mb, active_R=active)  # update 1: lr = 0 for the decayed one
+    assert not torch.equal(const.online, before_c)
+    assert torch.equal(decay.online, before_d)
+
+
+# ------------------------------------------------------------------ masks, errors
+def test_masked_rows_neither_store_nor_learn():
+    agent = make_agent(runs=2, batch_size=2)
+    rng = np.random.default_rng(0)
+    for _ in range(3):
+        agent.learn(transitions(rng, 2))
+    state = {k: v.copy() for k, v in agent.state_dict().items() if isinstance(v, np.ndarray)}
+    size = agent.size_R.copy()
+    agent.learn(transitions(rng, 2, mask=[True, False]))
+    after = agent.state_dict()
+    assert agent.size_R.tolist() == [size[0] + 1, size[1]]
+    assert agent.updates_R.tolist() == [state["updates_R"][0] + 1, state["updates_R"][1]]
+    for key in ("q.trunk.0.weight", "q.head.bias", "adam_m.trunk.1.weight", "adam_v.head.weight"):
+        np.testing.assert_array_equal(after[key][1], state[key][1])
+        assert not np.array_equal(after[key][0], state[key][0])
+
+
+def test_non_finite_loss_raises_divergence_naming_the_run():
+    agent = make_agent(runs=3, batch_size=2)
+    rng = np.random.default_rng(0)
+    agent.learn(transitions(rng, 3))
+    with torch.no_grad():
+        agent.online[1] = float("inf")
+    with pytest.raises(DivergenceError, match="dqn loss") as info:
+        agent.learn(transitions(rng, 3))
+    assert info.value.runs == [1]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device exists here")
+def test_cuda_without_a_device_is_a_config_error_at_build():
+    with pytest.raises(ConfigError, match="agent.device=cuda"):
+        build(make_cfg("agent=dqn", "agent.device=cuda"))
+
+
+def test_out_of_range_settings_are_refused():
+    with pytest.raises(ConfigError, match="agent.tau"):
+        make_cfg("agent=dqn", "agent.tau=0")
+    with pytest.raises(ConfigError, match="agent.device"):
+        make_cfg("agent=dqn", "agent.device=tpu")
+
+
+# ------------------------------------------------------------------ state
+def test_state_round_trips_and_per_run_torch_state_dicts_load_weights_only(tmp_path):
+    from rl_lab.saving import load_agents, save_agents
+
+    agent = make_agent(runs=3, batch_size=2)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        agent.learn(transitions(rng, 3))
+    obs = rng.normal(size=(3, 5, OBS)).astype(np.float32)
+    state = agent.state_dict()
+    assert state["q.trunk.0.weight"].shape == (3, 16, OBS)  # the module's layout, run axis first
+    fresh = make_agent(runs=3, seeds=[7, 8, 9], batch_size=2)
+    fresh.load_state_dict(state)
+    np.testing.assert_array_equal(fresh.q_values(obs), agent.q_values(obs))
+    torch.testing.assert_close(fresh.adam_t, agent.adam_t)
+    # saved per run (npz), chosen runs stacked back: a full-batch state of 2 runs
+    paths = save_agents(agent, tmp_path, agent_name="dqn", seeds=[0, 1, 2])
+    two = make_agent(runs=2, batch_size=2)
+    two.load_state_dict(load_agents([paths[2], paths[0]], agent_name="dqn"))
+    np.testing.assert_array_equal(two.q_values(obs[[2, 0]]), agent.q_values(obs)[[2, 0]])
+    # one run as a plain QNetwork state_dict through torch.save / torch.load(weights_only=True)
+    torch.save(agent.torch_state_dict(1), tmp_path / "run-1.pt")
+    net = QNetwork(OBS, 2, [16, 16])
+    net.load_state_dict(torch.load(tmp_path / "run-1.pt", weights_only=True))
+    np.testing.assert_allclose(net(torch.as_tensor(obs[1])).detach().numpy(), agent.q_values(obs)[1], rtol=1e-6)
+    assert agent.greedy(obs[:, 0]).tolist() == agent.q_values(obs[:, :1])[:, 0].argmax(1).tolist()
+
+
+def test_init_is_per_run_and_torch_default_range():
+    a = make_agent(seeds=[3, 4])
+    b = make_agent(seeds=[4])
+    torch.testing.assert_close(a.online[1], b.online[0], rtol=0, atol=0)
+    assert not torch.equal(a.online[0], a.online[1])
+    w = a.state_dict()["q.trunk.1.weight"]
+    assert np.abs(w).max() <= 1 / np.sqrt(16) and np.abs(w).max() > 0.9 / np.sqrt(16)
+    torch.testing.assert_close(a.target, a.online)
+
+
+# ------------------------------------------------------------------ learning
+def test_short_cartpole_run_beats_random():
+    """A short run clearly above the random policy's ~22 (twice it). The article's own
+    settings take ~130 episodes to start (too long for a test), so this uses a faster
+    learning configuration; the article preset itself is the benchmark's business."""
+    cfg = make_cfg("experiment=cartpole_dqn_article", "runner.runs=2", "runner.episodes=70", "agent.lr=2e-3",
+                   "agent.hidden=[64,64]", "agent.gamma=0.99", "agent.target_update=steps", "agent.target_every=100")
+    res = train(build(cfg), 70)
+    assert res.returns_RE[:, :10].mean() < 22  # the untrained greedy-ish policy is worse than random
+    assert res.returns_RE[:, -10:].mean() > 45
