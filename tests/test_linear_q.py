@@ -217,12 +217,15 @@ def test_greedy_is_deterministic_and_consumes_no_stream():
     assert before["pos"] == after["pos"] and before["rngs"] == after["rngs"]
 
 
-def test_divergence_names_the_run():
+def test_divergence_names_the_run_and_the_others_still_learn():
     agent = make_agent(runs=3, features="raw", alpha=0.5)
     agent.w_RAF[1] = 1e308
     with pytest.raises(DivergenceError) as info:
         agent.learn(batch([1.0] * 3, [0, 0, 0], [1.0] * 3, [1.0] * 3))
     assert info.value.runs == [1] and info.value.quantity == "linear_q weights"
+    # runs 0 and 2: delta = 1 from zero weights, w_0 = 0.5 * 1 * [1, 1]; run 1 keeps finite weights
+    np.testing.assert_array_equal(agent.w_RAF[[0, 2], 0], [[0.5, 0.5], [0.5, 0.5]])
+    assert np.isfinite(agent.w_RAF[1]).all()
 
 
 def test_divergence_through_the_runner_names_run_and_episode():

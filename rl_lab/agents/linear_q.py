@@ -178,11 +178,16 @@ class LinearQ(Agent):
             delta = reward + self.gamma * np.where(terminated, 0.0, q_next) - q_sa
             w_a = w[rows, a] + (delta[:, None] * self.step_F) * phi_F
         bad = ~(np.isfinite(delta) & np.isfinite(w_a).all(axis=1))
+        self._q_cache = None
         if bad.any():
+            # the healthy runs still take this step's update (the runner may
+            # stop only the diverged ones, and they must match a run alone);
+            # a diverged run keeps its last finite weights
+            ok = ~bad
+            self.w_RAF[run[ok], a[ok]] = w_a[ok]
             raise DivergenceError(runs=run[bad], quantity="linear_q weights")
         # one transition per run, so (run, a) never repeats within a step
         self.w_RAF[run, a] = w_a
-        self._q_cache = None
 
     def state_dict(self) -> dict[str, Any]:
         return {"w_RAF": self.w_RAF.copy(), "explore": self._explore.state_dict()}
