@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -95,14 +94,6 @@ ARGS = ["runner.runs=2", "runner.episodes=400", "runner.checkpoint_every=10", "s
         "runner.eval_episodes=0", "runner.progress=none", "runner.log_every=5"]
 
 
-def wait_for(path: Path, proc: subprocess.Popen, timeout: float = 120) -> None:
-    deadline = time.time() + timeout
-    while not path.exists():
-        assert proc.poll() is None, proc.communicate()[1][-3000:]
-        assert time.time() < deadline, "no checkpoint appeared"
-        time.sleep(0.05)
-
-
 def store(tmp_path):
     return f"sqlite:///{tmp_path / 'm.db'}"
 
@@ -123,13 +114,19 @@ def checkpoints_under(tmp_path):
     return list((tmp_path / "outputs" / "runs").rglob(ckpt.NAME))
 
 
-def test_sigkill_then_same_command_resumes_to_identical_results(tmp_path, reference):
+def start_until_checkpoint(tmp_path):
+    """Start the experiment as a real process and wait until it has written a checkpoint."""
     cmd = [EXE, *ARGS, f"tracking.uri={store(tmp_path)}"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not checkpoints_under(tmp_path):
         assert proc.poll() is None and time.time() < deadline, proc.communicate()[1][-3000:]
         time.sleep(0.05)
+    return cmd, proc
+
+
+def test_sigkill_then_same_command_resumes_to_identical_results(tmp_path, reference):
+    cmd, proc = start_until_checkpoint(tmp_path)
     time.sleep(0.5)  # let it run on past the checkpoint: those episodes are replayed, not duplicated
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
@@ -154,12 +151,7 @@ def test_sigkill_then_same_command_resumes_to_identical_results(tmp_path, refere
 
 
 def test_sigterm_checkpoints_marks_killed_and_rerun_resumes(tmp_path, reference):
-    cmd = [EXE, *ARGS, f"tracking.uri={store(tmp_path)}"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while not checkpoints_under(tmp_path):
-        assert proc.poll() is None and time.time() < deadline
-        time.sleep(0.05)
+    cmd, proc = start_until_checkpoint(tmp_path)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + signal.SIGTERM
@@ -181,12 +173,7 @@ def test_sigterm_checkpoints_marks_killed_and_rerun_resumes(tmp_path, reference)
 
 
 def test_resume_with_changed_config_is_refused_listing_keys(tmp_path):
-    cmd = [EXE, *ARGS, f"tracking.uri={store(tmp_path)}"]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while not checkpoints_under(tmp_path):
-        assert proc.poll() is None and time.time() < deadline
-        time.sleep(0.05)
+    cmd, proc = start_until_checkpoint(tmp_path)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=30)
     run_dir = checkpoints_under(tmp_path)[0].parent

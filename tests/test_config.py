@@ -147,7 +147,7 @@ def test_configs_ship_with_the_package():
     "overrides,message",
     [
         (["agent.bins=[3,3]"], "agent.bins has 2 entries but the observation has 4 dimensions"),
-        (["agent.bounds=[[0.0,1.0]]"], "agent.bounds has 1 entries, the observation has 4 dimensions"),
+        (["agent.bounds=[[0.0,1.0]]"], "agent.bounds has 1 entries but the observation has 4 dimensions"),
         (["agent=lqr"], "agent 'lqr' controls env=dpoac only"),
         (["agent=heuristic", "agent.angle_index=9"], "agent.angle_index=9 is out of range"),
         (["env.name=dpoak"], "unknown env 'dpoak'; known envs: "),

@@ -201,7 +201,7 @@ def test_fourier_basis_too_large_is_refused():
 
 
 def test_bounds_must_match_observation():
-    with pytest.raises(ConfigError, match="agent.bounds has 1 entries, the observation has 4"):
+    with pytest.raises(ConfigError, match="agent.bounds has 1 entries but the observation has 4"):
         make_agent(n_dims=4, features="fourier", bounds=[[0.0, 1.0]])
 
 

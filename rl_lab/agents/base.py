@@ -36,6 +36,8 @@ from typing import Any, Sequence
 import gymnasium
 import numpy as np
 
+from rl_lab.config import ConfigError
+
 
 @dataclass(frozen=True)
 class Transitions:
@@ -187,6 +189,26 @@ class Agent:
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         raise NotImplementedError(f"{type(self).__name__} has no Q values")
+
+
+def per_dimension(key: str, own: Any, env_config: Any, n_dims: int, *, broadcast: bool = False) -> list:
+    """An agent setting given per observation dimension, or null to take the env's.
+
+    ``key`` is the agent's field (``bins``, ``bounds``); the env config's field
+    of the same name is the default. Errors name ``agent.<key>``.
+    """
+    value = own if own is not None else getattr(env_config, key, None)
+    if value is None:
+        raise ConfigError(f"agent.{key} is null and the env gives no default {key}; set agent.{key}")
+    value = list(value)
+    if broadcast and len(value) == 1:
+        value = value * n_dims
+    if len(value) != n_dims:
+        one = "give one value, or one per dimension" if broadcast else "give one per dimension"
+        raise ConfigError(
+            f"agent.{key} has {len(value)} entries but the observation has {n_dims} dimensions; {one}"
+        )
+    return value
 
 
 def require_discrete(action_space: gymnasium.Space, agent: str) -> int:

@@ -34,6 +34,7 @@ from rl_lab.agents.base import (
     Transitions,
     UniformStreams,
     epsilon_greedy,
+    per_dimension,
     require_discrete,
 )
 from rl_lab.agents.features import FourierFeatures, PaperFeatures, RawFeatures, fourier_size
@@ -56,11 +57,7 @@ def make_features(config: LinearQConfig, n_dims: int, env_config: Any):
             )
         return PaperFeatures(L1=env_config.L1, L2=env_config.L2)
     # fourier
-    bounds = config.bounds if config.bounds is not None else getattr(env_config, "bounds", None)
-    if bounds is None:
-        raise ConfigError("agent.bounds is null and the env gives no bounds; set agent.bounds for the Fourier basis")
-    if len(bounds) != n_dims:
-        raise ConfigError(f"agent.bounds has {len(bounds)} entries, the observation has {n_dims} dimensions")
+    bounds = per_dimension("bounds", config.bounds, env_config, n_dims)  # the Fourier basis maps them to [0, 1]
     n_features = fourier_size(n_dims, config.order, config.max_coupling)
     if n_features > MAX_FEATURES:
         raise ConfigError(

@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from rl_lab.agents.base import Agent, Transitions, UniformStreams, epsilon_greedy, require_discrete
+from rl_lab.agents.base import Agent, Transitions, UniformStreams, epsilon_greedy, per_dimension, require_discrete
 from rl_lab.config import ConfigError, TabularQConfig
 
 
@@ -36,6 +36,14 @@ class Discretizer:
         self.strides = np.concatenate([np.cumprod(self.bins[::-1])[::-1][1:], [1]])
         self.n_states = int(np.prod(self.bins))
 
+    @classmethod
+    def for_agent(cls, config: Any, env_config: Any, observation_space) -> "Discretizer":
+        """From an agent config's ``bins``/``bounds`` (null: the env's), checked against the observation."""
+        n_dims = int(np.prod(observation_space.shape))
+        bins = per_dimension("bins", config.bins, env_config, n_dims, broadcast=True)
+        low, high = zip(*per_dimension("bounds", config.bounds, env_config, n_dims))
+        return cls(bins=bins, low=list(low), high=list(high))
+
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         cell = np.floor((obs - self.low) / self.width * self.bins).astype(np.int64)
         return np.clip(cell, 0, self.bins - 1) @ self.strides
@@ -44,41 +52,20 @@ class Discretizer:
 class TabularQ(Agent):
     """Q table ``q_RSA`` (runs x states x actions) over a discretised state."""
 
-    def __init__(self, *, config: TabularQConfig, observation_space, action_space, num_runs, rngs, env_config=None):
-        super().__init__(
-            config=config,
-            observation_space=observation_space,
-            action_space=action_space,
-            num_runs=num_runs,
-            rngs=rngs,
-            env_config=env_config,
-        )
-        n_actions = require_discrete(action_space, "tabular_q")
-        n_dims = int(np.prod(observation_space.shape))
-        bins = config.bins if config.bins is not None else getattr(env_config, "bins", None)
-        if bins is None:
-            raise ConfigError("agent.bins is null and the env gives no default bins; set agent.bins")
-        bins = list(bins)
-        if len(bins) == 1:
-            bins = bins * n_dims
-        if len(bins) != n_dims:
-            raise ConfigError(
-                f"agent.bins has {len(bins)} entries but the observation has {n_dims} dimensions; "
-                f"give one value, or one per dimension"
-            )
-        bounds = config.bounds if config.bounds is not None else getattr(env_config, "bounds", None)
-        if bounds is None:
-            raise ConfigError("agent.bounds is null and the env gives no bounds; set agent.bounds")
-        if len(bounds) != n_dims:
-            raise ConfigError(f"agent.bounds has {len(bounds)} entries, the observation has {n_dims} dimensions")
-        low, high = zip(*bounds)
-        self.discretize = Discretizer(bins=bins, low=list(low), high=list(high))
-        n_cells = self.discretize.n_states * n_actions * num_runs
+    def __init__(self, **kwargs):
+        super().__init__(**kwargs)  # keyword-only: config, observation_space, action_space, num_runs, rngs, env_config
+        config: TabularQConfig = self.config
+        self.discretize = Discretizer.for_agent(config, self.env_config, self.observation_space)
+        n_actions = require_discrete(self.action_space, "tabular_q")
+        n_cells = self.discretize.n_states * n_actions * self.num_runs
         if n_cells > 200_000_000:
-            raise ConfigError(f"agent.bins={bins} makes a table of {n_cells:,} entries over {num_runs} runs; use fewer bins")
+            raise ConfigError(
+                f"agent.bins={self.discretize.bins.tolist()} makes a table of {n_cells:,} entries over "
+                f"{self.num_runs} runs; use fewer bins"
+            )
         self.alpha, self.gamma = config.alpha, config.gamma
-        self.q_RSA = np.full((num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
-        self._run_R = np.arange(num_runs)
+        self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
+        self._run_R = np.arange(self.num_runs)
         self._explore = UniformStreams(self.rngs, per_step=2)
 
     def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:

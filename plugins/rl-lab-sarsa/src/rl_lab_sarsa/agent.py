@@ -51,28 +51,11 @@ class Sarsa(Agent):
             env_config=env_config,
         )
         n_actions = require_discrete(action_space, "sarsa")
-        n_dims = int(np.prod(observation_space.shape))
-        bins = config.bins if config.bins is not None else getattr(env_config, "bins", None)
-        if bins is None:
-            raise ConfigError("agent.bins is null and the env gives no default bins; set agent.bins")
-        bins = list(bins)
-        if len(bins) == 1:
-            bins = bins * n_dims
-        if len(bins) != n_dims:
-            raise ConfigError(
-                f"agent.bins has {len(bins)} entries but the observation has {n_dims} dimensions; "
-                f"give one value, or one per dimension"
-            )
-        bounds = config.bounds if config.bounds is not None else getattr(env_config, "bounds", None)
-        if bounds is None:
-            raise ConfigError("agent.bounds is null and the env gives no bounds; set agent.bounds")
-        if len(bounds) != n_dims:
-            raise ConfigError(f"agent.bounds has {len(bounds)} entries, the observation has {n_dims} dimensions")
-        low, high = zip(*bounds)
-        self.discretize = Discretizer(bins=bins, low=list(low), high=list(high))
+        # the same grid as tabular_q: agent.bins / agent.bounds, null taking the env's
+        self.discretize = Discretizer.for_agent(config, env_config, observation_space)
         n_cells = self.discretize.n_states * n_actions * num_runs
         if n_cells > 200_000_000:
-            raise ConfigError(f"agent.bins={bins} makes a table of {n_cells:,} entries over {num_runs} runs; use fewer bins")
+            raise ConfigError(f"agent.bins={self.discretize.bins.tolist()} makes a table of {n_cells:,} entries over {num_runs} runs; use fewer bins")
         self.alpha, self.gamma = config.alpha, config.gamma
         self.q_RSA = np.full((num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
         self._run_R = np.arange(num_runs)
