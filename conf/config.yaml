@@ -13,7 +13,18 @@ defaults:
 
 hydra:
   job:
+    name: rl-lab
     chdir: false
+  help:
+    app_name: rl-lab
+    header: |
+      rl-lab: config-driven reinforcement-learning experiments (R runs trained as one batch, logged to MLflow).
+        rl-lab env=cartpole agent=tabular_q schedule=linear runner.runs=20 runner.episodes=1000
+        rl-lab --cfg job agent=linear_q        rl-lab -m agent=tabular_q,linear_q
+      Groups env/agent/schedule/runner/tracking/experiment are the options; schema/* hold their typed schemas.
+    footer: |
+      Also: rl-lab-evaluate (greedy evaluation, videos), rl-lab-compare (overlaid curves), rl-lab-info (registries).
+      Powered by Hydra (https://hydra.cc); use --hydra-help for Hydra's own flags.
   run:
     # microseconds: two commands started in the same second must not share a folder
     dir: outputs/runs/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}

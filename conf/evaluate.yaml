@@ -12,6 +12,7 @@ defaults:
 
 hydra:
   job:
+    name: rl-lab-evaluate
     chdir: false
   run:
     dir: outputs/evaluate/${now:%Y-%m-%d}/${now:%H-%M-%S-%f}
