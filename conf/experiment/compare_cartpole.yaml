@@ -1,5 +1,5 @@
 # @package _global_
-# "tabular vs linear (vs DQN, once it lands) on CartPole": one multirun, one MLflow sweep.
+# "tabular vs linear vs DQN on CartPole" (with the random and heuristic floors): one multirun, one MLflow sweep.
 #   rl-lab -m experiment=compare_cartpole
 #   rl-lab-compare sweep=<the sweep dir it prints>
 defaults:
@@ -13,4 +13,4 @@ runner:
 hydra:
   sweeper:
     params:
-      agent: tabular_q,linear_q,random,heuristic
+      agent: tabular_q,linear_q,dqn,random,heuristic

@@ -1,5 +1,5 @@
 # @package _global_
-# "tabular vs linear vs the references on DPOAC": one multirun, one MLflow sweep.
+# "tabular vs linear vs DQN vs the references (random, heuristic, LQR) on DPOAC": one multirun, one MLflow sweep.
 #   rl-lab -m experiment=compare_dpoac
 defaults:
   - override /env: dpoac
@@ -12,4 +12,4 @@ runner:
 hydra:
   sweeper:
     params:
-      agent: tabular_q,linear_q,random,heuristic,lqr
+      agent: tabular_q,linear_q,dqn,random,heuristic,lqr
