@@ -29,8 +29,10 @@ def runner_for(cfg, **kw):
                   seeds=built.seeds, env_seeds=built.env_seeds, **kw)
 
 
-@pytest.mark.parametrize("agent,env", [("tabular_q", "cartpole"), ("tabular_q", "dpoac"), ("random", "dpoac")])
+@pytest.mark.parametrize("agent,env", [("tabular_q", "cartpole"), ("tabular_q", "dpoac"), ("random", "dpoac"),
+                                       ("linear_q", "cartpole"), ("dqn", "cartpole")])
 def test_restore_continues_bit_for_bit(agent, env):
+    """Same device and thread settings: DQN's optimizer, replay and streams resume exactly too (no tolerance)."""
     cfg = make_cfg(f"agent={agent}", f"env={env}", "runner.runs=3", "runner.episodes=40", "schedule.horizon=1500")
     reference = runner_for(cfg).run()
     saved = []

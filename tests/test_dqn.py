@@ -95,6 +95,20 @@ def test_one_update_equals_hand_written_single_network_update(loss, double, duel
             torch.testing.assert_close(after[name], p.detach(), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("lr_schedule", ["constant", "linear"])
+def test_fused_adam_and_fallback_agree_and_skip_inactive_runs(lr_schedule):
+    """torch's fused kernel (one call per step size) and the per-run-coefficient fallback."""
+    agents = [make_agent(runs=3, lr_schedule=lr_schedule, lr_end=1e-4, lr_horizon=3) for _ in range(2)]
+    agents[1]._fused = False
+    for step in range(4):
+        active = np.array([True, step % 2 == 0, True])
+        for agent in agents:
+            agent.update_minibatch(**minibatch(3, 4, seed=step), active_R=active)
+    torch.testing.assert_close(agents[0].online, agents[1].online, rtol=1e-5, atol=1e-7)
+    torch.testing.assert_close(agents[0].adam_v, agents[1].adam_v, rtol=1e-5, atol=1e-12)
+    assert agents[0].updates_R.tolist() == agents[1].updates_R.tolist() == [4, 2, 4]
+
+
 def test_stacked_runs_equal_separately_trained_runs_for_100_updates():
     """R runs in one agent == R one-run agents with the same generators (masks,
     episode ends and target syncs included), within float tolerance."""
@@ -207,7 +221,7 @@ def test_dueling_head_is_value_plus_centred_advantage():
     agent = make_agent(runs=2, n_actions=3, dueling=True)
     obs = np.random.default_rng(0).normal(size=(2, 7, OBS)).astype(np.float32)
     q = agent.q_values(obs)
-    assert "q.value.weight" in agent.state_dict() and "q.head.weight" not in agent.state_dict()
+    assert "value.weight" in agent.state_dict() and "head.weight" not in agent.state_dict()
     for k in range(2):
         net = agent.module(k)
         x = torch.as_tensor(obs[k])
@@ -250,13 +264,13 @@ def test_masked_rows_neither_store_nor_learn():
     rng = np.random.default_rng(0)
     for _ in range(3):
         agent.learn(transitions(rng, 2))
-    state = {k: v.copy() for k, v in agent.state_dict().items() if isinstance(v, np.ndarray)}
+    state = {k: v.clone() if hasattr(v, "clone") else v.copy() for k, v in agent.state_dict().items() if hasattr(v, "shape")}
     size = agent.size_R.copy()
     agent.learn(transitions(rng, 2, mask=[True, False]))
     after = agent.state_dict()
     assert agent.size_R.tolist() == [size[0] + 1, size[1]]
     assert agent.updates_R.tolist() == [state["updates_R"][0] + 1, state["updates_R"][1]]
-    for key in ("q.trunk.0.weight", "q.head.bias", "adam_m.trunk.1.weight", "adam_v.head.weight"):
+    for key in ("trunk.0.weight", "head.bias", "adam_m.trunk.1.weight", "adam_v.head.weight"):
         np.testing.assert_array_equal(after[key][1], state[key][1])
         assert not np.array_equal(after[key][0], state[key][0])
 
@@ -286,7 +300,7 @@ def test_out_of_range_settings_are_refused():
 
 
 # ------------------------------------------------------------------ state
-def test_state_round_trips_and_per_run_torch_state_dicts_load_weights_only(tmp_path):
+def test_state_round_trips_and_saved_runs_load_weights_only(tmp_path):
     from rl_lab.saving import load_agents, save_agents
 
     agent = make_agent(runs=3, batch_size=2)
@@ -295,21 +309,29 @@ def test_state_round_trips_and_per_run_torch_state_dicts_load_weights_only(tmp_p
         agent.learn(transitions(rng, 3))
     obs = rng.normal(size=(3, 5, OBS)).astype(np.float32)
     state = agent.state_dict()
-    assert state["q.trunk.0.weight"].shape == (3, 16, OBS)  # the module's layout, run axis first
+    assert state["trunk.0.weight"].shape == (3, 16, OBS)  # the module's layout, run axis first
     fresh = make_agent(runs=3, seeds=[7, 8, 9], batch_size=2)
     fresh.load_state_dict(state)
     np.testing.assert_array_equal(fresh.q_values(obs), agent.q_values(obs))
     torch.testing.assert_close(fresh.adam_t, agent.adam_t)
-    # saved per run (npz), chosen runs stacked back: a full-batch state of 2 runs
+    torch.testing.assert_close(fresh.target, agent.target)
+    # weights only (e.g. numpy rows): the target follows the online weights
+    only = make_agent(runs=3, seeds=[7, 8, 9], batch_size=2)
+    only.load_state_dict({n: state[n].numpy() for n in agent.net.names})
+    torch.testing.assert_close(only.online, agent.online)
+    torch.testing.assert_close(only.target, agent.online)
+    # saved per run (.pt, torch state), chosen runs stacked back: a full-batch state of 2 runs
     paths = save_agents(agent, tmp_path, agent_name="dqn", seeds=[0, 1, 2])
+    assert paths[0].suffix == ".pt"
     two = make_agent(runs=2, batch_size=2)
     two.load_state_dict(load_agents([paths[2], paths[0]], agent_name="dqn"))
     np.testing.assert_array_equal(two.q_values(obs[[2, 0]]), agent.q_values(obs)[[2, 0]])
-    # one run as a plain QNetwork state_dict through torch.save / torch.load(weights_only=True)
-    torch.save(agent.torch_state_dict(1), tmp_path / "run-1.pt")
+    # one saved run is a QNetwork state_dict plus extras: torch.load(weights_only=True)
     net = QNetwork(OBS, 2, [16, 16])
-    net.load_state_dict(torch.load(tmp_path / "run-1.pt", weights_only=True))
+    net.load_state_dict(torch.load(paths[1], weights_only=True), strict=False)
     np.testing.assert_allclose(net(torch.as_tensor(obs[1])).detach().numpy(), agent.q_values(obs)[1], rtol=1e-6)
+    torch.save(agent.torch_state_dict(1), tmp_path / "plain.pt")
+    net.load_state_dict(torch.load(tmp_path / "plain.pt", weights_only=True))  # strict
     assert agent.greedy(obs[:, 0]).tolist() == agent.q_values(obs[:, :1])[:, 0].argmax(1).tolist()
 
 
@@ -318,7 +340,7 @@ def test_init_is_per_run_and_torch_default_range():
     b = make_agent(seeds=[4])
     torch.testing.assert_close(a.online[1], b.online[0], rtol=0, atol=0)
     assert not torch.equal(a.online[0], a.online[1])
-    w = a.state_dict()["q.trunk.1.weight"]
+    w = a.state_dict()["trunk.1.weight"].numpy()
     assert np.abs(w).max() <= 1 / np.sqrt(16) and np.abs(w).max() > 0.9 / np.sqrt(16)
     torch.testing.assert_close(a.target, a.online)
 

@@ -133,6 +133,46 @@ class StackedNetwork:
             return v + adv - adv.mean(dim=-1, keepdim=True)
         return self._linear(h, p["head.weight"], p["head.bias"])
 
+    def forward_cached(self, p: dict[str, torch.Tensor], x_RBI: torch.Tensor):
+        """:meth:`forward` keeping the trunk activations for :meth:`backward`."""
+        hs = [x_RBI]
+        for i in range(self.n_trunk):
+            hs.append(torch.relu(self._linear(hs[-1], p[f"trunk.{i}.weight"], p[f"trunk.{i}.bias"])))
+        h = hs[-1]
+        if self.dueling:
+            v = self._linear(h, p["value.weight"], p["value.bias"])
+            adv = self._linear(h, p["advantage.weight"], p["advantage.bias"])
+            return v + adv - adv.mean(dim=-1, keepdim=True), hs
+        return self._linear(h, p["head.weight"], p["head.bias"]), hs
+
+    def backward(self, p: dict[str, torch.Tensor], hs: list[torch.Tensor], dq_RBA: torch.Tensor,
+                 g: dict[str, torch.Tensor]) -> None:
+        """Backpropagation by hand through :meth:`forward_cached`, each run on its own:
+        writes dL/dparam into the stored-layout views ``g`` (for z = h W + b:
+        dW = h^T dz, db = sum_batch dz, dh = dz W^T; ReLU passes dz where h > 0).
+        Written out rather than through autograd: the same batched matmuls, none
+        of the graph bookkeeping, and the gradients land in the flat buffer directly."""
+        h = hs[-1]
+        if self.dueling:
+            # Q = V + A - mean_a A: dV = sum_a dQ, dA = dQ - mean_a dQ
+            dv = dq_RBA.sum(dim=-1, keepdim=True)
+            dadv = dq_RBA - dq_RBA.mean(dim=-1, keepdim=True)
+            heads = (("value", dv), ("advantage", dadv))
+        else:
+            heads = (("head", dq_RBA),)
+        dh = None
+        for name, d in heads:
+            torch.bmm(h.transpose(1, 2), d, out=g[f"{name}.weight"])
+            torch.sum(d, dim=1, out=g[f"{name}.bias"])
+            part = torch.bmm(d, p[f"{name}.weight"].transpose(1, 2))
+            dh = part if dh is None else dh.add_(part)
+        for i in reversed(range(self.n_trunk)):
+            dz = torch.ops.aten.threshold_backward(dh, hs[i + 1], 0.0)  # dh where h > 0, else 0 (ReLU')
+            torch.bmm(hs[i].transpose(1, 2), dz, out=g[f"trunk.{i}.weight"])
+            torch.sum(dz, dim=1, out=g[f"trunk.{i}.bias"])
+            if i > 0:
+                dh = torch.bmm(dz, p[f"trunk.{i}.weight"].transpose(1, 2))
+
 
 class DQN(Agent):
     """DQN (article defaults), R runs trained together; see the module docstring."""
@@ -217,20 +257,25 @@ class DQN(Agent):
 
     def losses(self, s, a, r, s2, term) -> torch.Tensor:
         """Per-run mean losses ``(R,)`` on minibatches ``(R, B, ...)``; fills ``self.grad``
-        with d(sum_k loss_k)/d(online), so row k is run k's own gradient."""
+        with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the stacked
+        loss is the sum of the per-run means: no 1/R, no cross terms)."""
+        B = s.shape[1]
         with torch.no_grad():
             y = self._targets(r, s2, term)
-        leaves = [v.detach().requires_grad_(True) for v in self.net.views(self.online).values()]
-        q_sa = self.net.forward(dict(zip(self.net.names, leaves)), s).gather(-1, a.unsqueeze(-1)).squeeze(-1)
-        if self.cfg.loss == "huber":
-            per_sample = torch.nn.functional.huber_loss(q_sa, y, reduction="none", delta=self.cfg.huber_delta)
-        else:  # the article's MSE, (y - Q(s, a))^2
-            per_sample = (q_sa - y).square()
-        loss_R = per_sample.mean(dim=1)
-        # the sum of per-run means: run k's gradient is that of its own mean loss
-        grads = torch.autograd.grad(loss_R.sum(), leaves)
-        torch.cat([g.reshape(self.num_runs, -1) for g in grads], dim=1, out=self.grad)
-        return loss_R.detach()
+            p = self.net.views(self.online)
+            q_RBA, hs = self.net.forward_cached(p, s)
+            td = q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
+            if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
+                delta = self.cfg.huber_delta
+                abs_td = td.abs()
+                per_sample = torch.where(abs_td < delta, 0.5 * td.square(), delta * (abs_td - 0.5 * delta))
+                dtd = td.clamp(-delta, delta)
+            else:  # the article's MSE, (y - Q(s, a))^2
+                per_sample = td.square()
+                dtd = 2.0 * td
+            dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / B).unsqueeze(-1))
+            self.net.backward(p, hs, dq, self.net.views(self.grad))
+            return per_sample.mean(dim=1)
 
     def _lr(self, t_R: np.ndarray) -> np.ndarray:
         """Step size at each run's update number t (0-based)."""
@@ -295,7 +340,17 @@ class DQN(Agent):
         # the article: one gradient step per env step once the buffer holds a batch
         active_R = mask_R & (self.size_R >= self.cfg.batch_size)
         if active_R.any():
-            self._update(u_RB, active_R)
+            # Adam's first moment of a parameter whose gradient is 0 (a dead ReLU unit) decays
+            # by 0.9 per step into denormal floats, which this CPU handles ~20x slower: measured
+            # here, the update took 6.2 ms after 6,000 steps against 2.7 ms with denormals
+            # flushed to zero. Flushing changes values below 1.2e-38 only. It is a per-thread
+            # CPU flag, switched on for the update and off again afterwards.
+            flushed = torch.set_flush_denormal(True)
+            try:
+                self._update(u_RB, active_R)
+            finally:
+                if flushed:
+                    torch.set_flush_denormal(False)
         if self.cfg.target_update == "steps":
             self._sync_target(mask_R & (self.env_steps_R % self.cfg.target_every == 0))
 
@@ -333,47 +388,51 @@ class DQN(Agent):
             raise DivergenceError(runs=runs[bad.cpu().numpy()], quantity="dqn weights")
 
     # ---------------------------------------------------------------- state
+    PREFIXES = ("", "target.", "adam_m.", "adam_v.")  # online weights keep the module's own names
+
     def state_dict(self) -> dict[str, Any]:
-        """Arrays with the run axis first: online (``q.<param>``) and target
-        (``target.<param>``) weights under the module's parameter names, Adam's
-        moments and step counts, the per-run counters; plus the exploration and
-        replay-sampling stream positions (full batch only). The replay buffer is
-        not included."""
+        """CPU torch tensors with the run axis first, in the module's layout: the online
+        weights under :class:`QNetwork`'s own parameter names (``trunk.0.weight``: ``(R,
+        128, 4)``), the target's as ``target.<name>``, Adam's moments as
+        ``adam_m.<name>``/``adam_v.<name>``; numpy per-run counters (``updates_R`` is
+        Adam's t); and the exploration and replay-sampling stream positions (full batch
+        only). Run k's rows are a QNetwork state_dict plus extras, so a saved run loads
+        with ``QNetwork(...).load_state_dict(torch.load(path, weights_only=True),
+        strict=False)``. The replay buffer is not included."""
         out: dict[str, Any] = {}
-        for prefix, flat in (("q", self.online), ("target", self.target), ("adam_m", self.adam_m),
-                             ("adam_v", self.adam_v)):
+        for prefix, flat in zip(self.PREFIXES, (self.online, self.target, self.adam_m, self.adam_v)):
             for name, v in self.net.module_views(flat).items():
-                out[f"{prefix}.{name}"] = v.detach().cpu().numpy().copy()
+                out[prefix + name] = v.detach().to("cpu", copy=True).contiguous()
         out |= {"updates_R": self.updates_R.copy(), "env_steps_R": self.env_steps_R.copy(),
                 "episodes_R": self.episodes_R.copy(),
                 "explore": self._explore.state_dict(), "sample": self._sample.state_dict()}
         return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Loads a full-batch state (arrays with R rows). ``q.*`` is required; a
-        missing ``target.*`` is taken from ``q.*`` and missing Adam state or
-        counters are left as they are (so a weights-only file also loads)."""
+        """Loads a full-batch state (R rows; torch tensors or numpy arrays). The online
+        weights are required; missing ``target.*`` is taken from them, and missing Adam
+        state, counters or streams are left as they are (so weights alone load)."""
         def flat_of(prefix: str) -> torch.Tensor | None:
-            keys = [f"{prefix}.{n}" for n in self.net.names]
+            keys = [prefix + n for n in self.net.names]
             if not all(k in state for k in keys):
                 return None
             parts = []
             for k, n, shape in zip(keys, self.net.names, self.net.shapes):
-                arr = np.asarray(state[k])
-                if arr.shape != (self.num_runs, *shape):
-                    raise ValueError(f"{k} has shape {arr.shape}, expected {(self.num_runs, *shape)} "
+                t = torch.as_tensor(state[k], dtype=torch.float32)
+                if tuple(t.shape) != (self.num_runs, *shape):
+                    raise ValueError(f"{k} has shape {tuple(t.shape)}, expected {(self.num_runs, *shape)} "
                                      f"({self.num_runs} runs of parameter {n!r})")
                 # stored layout: 2-d weights transposed (see StackedNetwork)
-                parts.append((arr.transpose(0, 2, 1) if arr.ndim == 3 else arr).reshape(self.num_runs, -1))
-            return torch.as_tensor(np.concatenate(parts, axis=1), dtype=torch.float32, device=self.device)
+                parts.append((t.transpose(1, 2) if t.ndim == 3 else t).reshape(self.num_runs, -1))
+            return torch.cat(parts, dim=1).to(self.device)
 
-        online = flat_of("q")
+        online = flat_of("")
         if online is None:
-            raise ValueError(f"not a dqn state: needs q.<param> entries for {', '.join(self.net.names)}")
+            raise ValueError(f"not a dqn state: needs the entries {', '.join(self.net.names)}")
         self.online.copy_(online)
-        target = flat_of("target")
+        target = flat_of("target.")
         self.target.copy_(online if target is None else target)
-        for prefix, buf in (("adam_m", self.adam_m), ("adam_v", self.adam_v)):
+        for prefix, buf in (("adam_m.", self.adam_m), ("adam_v.", self.adam_v)):
             loaded = flat_of(prefix)
             if loaded is not None:
                 buf.copy_(loaded)
@@ -385,6 +444,19 @@ class DQN(Agent):
             self._explore.load_state_dict(state["explore"])
         if "sample" in state:
             self._sample.load_state_dict(state["sample"])
+
+    def checkpoint_state(self) -> dict[str, Any]:
+        """:meth:`state_dict` plus the replay buffer and its write positions: everything a
+        resumed run needs to continue exactly (rl_lab.checkpoint)."""
+        return {**self.state_dict(), "replay": self.replay.detach().to("cpu", copy=True),
+                "pos_R": self.pos_R.copy(), "size_R": self.size_R.copy(), "last_loss_R": self.last_loss_R.copy()}
+
+    def load_checkpoint_state(self, state: dict[str, Any]) -> None:
+        self.load_state_dict(state)
+        self.replay.copy_(torch.as_tensor(state["replay"]).to(self.device))
+        self.pos_R[...] = np.asarray(state["pos_R"])
+        self.size_R[...] = np.asarray(state["size_R"])
+        self.last_loss_R[...] = np.asarray(state["last_loss_R"])
 
     # ------------------------------------------------------------ per run
     def module(self, k: int, target: bool = False) -> QNetwork:

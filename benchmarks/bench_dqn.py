@@ -1,0 +1,148 @@
+"""DQN throughput figures (issue 5), printed, never asserted by the test suite.
+
+1. The reference: the article's loop (benchmarks/reference_dqn_loop.py), one run
+   per process, run the way a user would use this 2-core machine: two processes
+   at once (one torch thread each), each for the first ``--steps`` env steps.
+   Their combined throughput is the sum of the two rates.
+2. rl-lab: ``experiment=cartpole_dqn_article`` (20 runs, the article's agent and
+   epsilon) through rl-lab's own runner until every run has made ``--steps``
+   env steps; env steps per second summed over runs. Run in a fresh process
+   per torch thread count (1 and 2; the CLI gives a lone job all cores).
+3. The ratio, and the update step's achieved GFLOP/s (learn() on a full replay
+   buffer, FLOPs counted from the layer sizes) against the machine's measured
+   fp32 matmul peak at the same thread count.
+
+    python benchmarks/bench_dqn.py [--steps 20000] [--threads 1,2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+
+class _Budget(Exception):
+    pass
+
+
+def ours(steps: int, threads: int) -> dict:
+    import torch
+
+    torch.set_num_threads(threads)
+    import rl_lab  # noqa: F401
+    from rl_lab.config import register_configs, to_object
+    from rl_lab.experiment import build
+    from rl_lab.runner import Runner
+
+    from hydra import compose, initialize_config_module
+
+    register_configs()
+    with initialize_config_module("rl_lab.conf", version_base="1.3"):
+        cfg = to_object(compose("config", overrides=["experiment=cartpole_dqn_article"]))
+    built = build(cfg)
+    agent = built.agent
+    learn = agent.learn
+
+    def learn_with_budget(batch):
+        learn(batch)
+        if agent.env_steps_R.min() >= steps:
+            raise _Budget
+
+    agent.learn = learn_with_budget  # the runner calls it once per step; stop when every run has `steps`
+    runner = Runner(env=built.env, agent=agent, schedule=built.schedule, episodes=cfg.runner.episodes,
+                    seeds=built.seeds, env_seeds=built.env_seeds)
+    start = time.perf_counter()
+    try:
+        runner.run()
+    except _Budget:
+        pass
+    wall = time.perf_counter() - start
+    total = int(agent.env_steps_R.sum())
+    episodes = int(agent.episodes_R.sum())
+    update = update_flops(agent, threads)
+    return {"threads": threads, "runs": cfg.runner.runs, "steps": total, "seconds": wall, "steps_per_s": total / wall,
+            "episodes": episodes, **update}
+
+
+def update_flops(agent, threads: int, calls: int = 200) -> dict:
+    """learn() alone on a full buffer: time per call, GFLOP/s, and the matmul peak."""
+    import numpy as np
+    import torch
+
+    from rl_lab.agents.base import Transitions
+
+    R, O = agent.num_runs, agent.n_obs
+    rng = np.random.default_rng(0)
+    rows = [Transitions(rng.normal(size=(R, O)).astype(np.float32), rng.integers(2, size=R), np.ones(R),
+                        rng.normal(size=(R, O)).astype(np.float32), rng.random(R) < 0.05, np.zeros(R, bool),
+                        np.ones(R, bool)) for _ in range(calls)]
+    learn = type(agent).learn
+    for b in rows[:20]:
+        learn(agent, b)
+    start = time.perf_counter()
+    for b in rows:
+        learn(agent, b)
+    per_call = (time.perf_counter() - start) / calls
+    # multiply-adds per sample of one forward: sum over layers of in x out
+    sizes = [O, *agent.cfg.hidden, agent.n_actions]
+    macs = sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
+    macs_no_first = macs - sizes[0] * sizes[1]
+    B = agent.cfg.batch_size
+    # online forward + target forward (+ online forward on s' for Double) + backward (dW everywhere, dX past layer 1)
+    fwd = 2 * B * macs * (3 if agent.cfg.double else 2)
+    flops = R * (fwd + 2 * B * macs + 2 * B * macs_no_first)
+    a = torch.randn(2048, 2048)
+    a @ a
+    t = time.perf_counter()
+    for _ in range(5):
+        a @ a
+    peak = 5 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
+    return {"update_ms": per_call * 1e3, "update_gflops": flops / per_call / 1e9, "matmul_peak_gflops": peak,
+            "update_mflop": flops / 1e6}
+
+
+def reference(steps: int, procs: int = 2) -> dict:
+    cmd = [sys.executable, str(HERE / "reference_dqn_loop.py"), "--steps", str(steps), "--threads", "1"]
+    start = time.perf_counter()
+    ps = [subprocess.Popen([*cmd, "--seed", str(i)], stdout=subprocess.PIPE, text=True) for i in range(procs)]
+    outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in ps]
+    wall = time.perf_counter() - start
+    return {"procs": outs, "steps_per_s": sum(o["steps_per_s"] for o in outs), "wall": wall}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--steps", type=int, default=20_000, help="env steps per run")
+    ap.add_argument("--threads", default="1,2", help="torch thread counts for rl-lab")
+    ap.add_argument("--part", choices=("all", "ours"), default="all", help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.part == "ours":
+        print(json.dumps(ours(args.steps, int(args.threads))))
+        return
+    print(f"reference: the article's loop, 2 processes x 1 thread at once, {args.steps} env steps each ...", flush=True)
+    ref = reference(args.steps)
+    for o in ref["procs"]:
+        print(f"  process: {o['steps']} steps in {o['seconds']:.1f} s = {o['steps_per_s']:.0f} steps/s")
+    print(f"  combined: {ref['steps_per_s']:.0f} env steps/s")
+    for threads in [int(t) for t in args.threads.split(",")]:
+        proc = subprocess.run([sys.executable, __file__, "--part", "ours", "--steps", str(args.steps),
+                               "--threads", str(threads)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            sys.exit(proc.stderr[-3000:])
+        r = json.loads(proc.stdout.strip().splitlines()[-1])
+        print(f"rl-lab experiment=cartpole_dqn_article, {r['runs']} runs, torch threads {threads}: "
+              f"{r['steps']} env steps in {r['seconds']:.1f} s = {r['steps_per_s']:.0f} env steps/s "
+              f"-> {r['steps_per_s'] / ref['steps_per_s']:.1f}x the reference (target >= 5x, aim 10x)")
+        print(f"  update step (learn, all runs): {r['update_ms']:.2f} ms for {r['update_mflop']:.0f} MFLOP = "
+              f"{r['update_gflops']:.0f} GFLOP/s; fp32 matmul peak measured at {threads} thread(s): "
+              f"{r['matmul_peak_gflops']:.0f} GFLOP/s ({100 * r['update_gflops'] / r['matmul_peak_gflops']:.0f}%)")
+
+
+if __name__ == "__main__":
+    main()
