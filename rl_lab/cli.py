@@ -114,9 +114,14 @@ def main(cfg: DictConfig) -> float:
         cfg_obj = to_object(cfg)
         output_dir, overrides, tags = _hydra_context()
         threads = job_threads(cfg_obj.runner.threads)
+        import os
+
         from threadpoolctl import threadpool_limits
 
-        threadpool_limits(threads)
+        # libraries loaded later (torch, when a DQN agent is built) size their pools from these
+        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+            os.environ[var] = str(threads)
+        threadpool_limits(threads)  # those already loaded (numpy's BLAS)
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(threads)
         tags["rl_lab.threads"] = str(threads)

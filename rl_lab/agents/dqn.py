@@ -215,7 +215,8 @@ class DQN(Agent):
 
     # ---------------------------------------------------------------- acting
     def _q(self, flat: torch.Tensor, obs: np.ndarray) -> torch.Tensor:
-        x = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        # a copy: the env's observation buffer may be read-only (torch warns on those)
+        x = torch.as_tensor(np.array(obs, dtype=np.float32), device=self.device)
         with torch.no_grad():
             return self.net.forward(self.net.views(flat), x)
 
