@@ -119,8 +119,10 @@ def main(cfg: DictConfig) -> float:
         from threadpoolctl import threadpool_limits
 
         # libraries loaded later (torch, when a DQN agent is built) size their pools from these
+        # (a user's own OMP_NUM_THREADS wins unless runner.threads is set)
         for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            os.environ[var] = str(threads)
+            if cfg_obj.runner.threads is not None or var not in os.environ:
+                os.environ[var] = str(threads)
         threadpool_limits(threads)  # those already loaded (numpy's BLAS)
         if "torch" in sys.modules:
             sys.modules["torch"].set_num_threads(threads)
