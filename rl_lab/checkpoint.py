@@ -67,7 +67,7 @@ def config_hash(resolved: dict[str, Any]) -> str:
     """Identity of an experiment: its config without the keys that do not change results."""
     keep = {k: v for k, v in resolved.items() if k in ("env", "agent", "schedule", "runner")}
     runner = dict(keep.get("runner", {}))
-    for volatile in ("progress", "threads", "resume", "checkpoint_every", "log_every"):
+    for volatile in ("progress", "threads", "resume", "checkpoint_every", "checkpoint_interval_s", "log_every"):
         runner.pop(volatile, None)
     keep["runner"] = runner
     keep["experiment"] = resolved.get("tracking", {}).get("experiment")

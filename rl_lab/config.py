@@ -296,8 +296,13 @@ class RunnerConfig:
     ci: float = field(0.95, gt=0.0, lt=1.0)  # confidence level of bootstrap intervals
     bootstrap_resamples: int = field(2000, ge=100)  # scipy.stats.bootstrap n_resamples
     window: int = field(1, ge=1)  # moving-average window of the plot (display only)
-    log_every: int = field(100, ge=1)  # flush per-episode metrics to MLflow this often
-    checkpoint_every: int = field(100, ge=0)  # checkpoint every N episodes of the slowest run; 0: only on signals
+    # flush per-episode metrics to MLflow every N episodes of all runs; 333 fills MLflow's
+    # 1000-metric log_batch with 3 metrics per episode (each call costs ~50 ms on sqlite)
+    log_every: int = field(333, ge=1)
+    checkpoint_every: int = field(0, ge=0)  # checkpoint every N episodes of the slowest run; 0: by time only
+    # also checkpoint at the first episode end after this many seconds (a crash costs minutes, not
+    # the experiment; short experiments never pay for a checkpoint); 0: off. Signals always checkpoint.
+    checkpoint_interval_s: float = field(300.0, ge=0.0)
     # auto: continue the newest unfinished experiment with the same config (same command);
     # never: always start a new one; or a checkpoint path / an MLflow parent run id
     resume: str = "auto"

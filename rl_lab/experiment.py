@@ -212,7 +212,7 @@ def find_resume(cfg: RLLabConfig, resolved: dict, identity: str, tracker) -> dic
     if payload["config_hash"] != identity:
         diff = ckpt.config_diff(payload["config"], resolved)
         diff = [d for d in diff if not d.split(":")[0].startswith(("runner.progress", "runner.threads", "runner.resume",
-                                                                  "runner.checkpoint_every", "runner.log_every",
+                                                                  "runner.checkpoint_every", "runner.checkpoint_interval_s", "runner.log_every",
                                                                   "tracking.uri", "tracking.run_name", "tracking.artifact"))]
         raise ConfigError(
             f"runner.resume={mode}: the config differs from the checkpoint's ({'; '.join(diff)}); MLflow params "
@@ -259,14 +259,14 @@ def run_experiment(
     alive = _hold_lock(output_dir)  # tells a later auto-resume that this experiment is running
 
     resumable = hasattr(built.env, "get_state") and hasattr(built.env, "set_state")
-    if not resumable and (rc.checkpoint_every or rc.resume not in ("auto", "never")):
+    if not resumable and (rc.checkpoint_every or rc.checkpoint_interval_s or rc.resume not in ("auto", "never")):
         log.warning("env %r has no get_state()/set_state(): no checkpoints, so this experiment cannot resume",
                     cfg.env.name)
 
     def save_checkpoint() -> str | None:
         if not resumable:
             return None
-        tracker.flush()  # MLflow up to date with the checkpoint
+        # no flush here: a resume skips whatever MLflow already has, so checkpoints stay cheap
         return str(ckpt.save(output_dir, {
             "config_hash": identity, "config": resolved, "runner": runner.checkpoint_state(),
             "mlflow": {"parent": tracker.parent_run_id, "children": list(tracker.run_ids)},
@@ -294,6 +294,7 @@ def run_experiment(
         progress=rc.progress,
         checkpoint=save_checkpoint,
         checkpoint_every=rc.checkpoint_every,
+        checkpoint_interval_s=rc.checkpoint_interval_s,
         on_divergence=rc.on_divergence,
         periodic=periodic,
     )

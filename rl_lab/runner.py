@@ -156,6 +156,7 @@ class Runner:
         greedy: bool = False,
         checkpoint: Optional[Callable[[], Optional[str]]] = None,
         checkpoint_every: int = 0,
+        checkpoint_interval_s: float = 0.0,
         on_divergence: str = "stop_experiment",
         periodic: Any = None,
     ):
@@ -168,6 +169,7 @@ class Runner:
         self.greedy = greedy  # evaluation: agent.greedy, no learning, no schedule
         self.checkpoint = checkpoint  # called every `checkpoint_every` episodes of the slowest run
         self.checkpoint_every = checkpoint_every
+        self.checkpoint_interval_s = checkpoint_interval_s  # and at the first episode end after this long
         self.stop_requested: Optional[int] = None  # a signal number, set by a handler
         self.on_divergence = on_divergence  # "stop_run": mask a diverged run, the others go on
         self.failed: dict[int, str] = {}
@@ -259,6 +261,7 @@ class Runner:
         next_checkpoint = (int(episodes_R.min()) // self.checkpoint_every + 1) * self.checkpoint_every \
             if self.checkpoint_every else None
         self._start = time.perf_counter()
+        last_checkpoint = self._start
         try:
             while live_R.any():
                 if self.stop_requested is not None:
@@ -299,9 +302,15 @@ class Runner:
                     if self.periodic is not None:
                         self.periodic.on_episodes(k, episodes_R[k], self._failed_R())
                     progress.update(k.size, self._recent_return)
-                    if next_checkpoint is not None and episodes_R.min() >= next_checkpoint and live_R.any():
-                        self.checkpoint()
-                        next_checkpoint += self.checkpoint_every
+                    if self.checkpoint is not None and live_R.any():
+                        due_episodes = next_checkpoint is not None and episodes_R.min() >= next_checkpoint
+                        now = time.perf_counter()
+                        due_time = self.checkpoint_interval_s > 0 and now - last_checkpoint >= self.checkpoint_interval_s
+                        if due_episodes or due_time:
+                            self.checkpoint()
+                            last_checkpoint = now
+                            while next_checkpoint is not None and episodes_R.min() >= next_checkpoint:
+                                next_checkpoint += self.checkpoint_every
         finally:
             progress.close()
             self.env.close()

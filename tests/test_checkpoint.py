@@ -199,3 +199,13 @@ def test_bad_resume_target_is_a_clear_error(tmp_path):
         cfg = make_cfg("runner.runs=1", "runner.episodes=2", f"tracking.uri={store(tmp_path)}",
                        "runner.resume=/no/such/place")
         run_experiment(cfg, output_dir=tmp_path / "o", resolved={})
+
+
+def test_time_based_checkpoints():
+    cfg = make_cfg("runner.runs=2", "runner.episodes=6")
+    calls = []
+    runner_for(cfg, checkpoint=lambda: calls.append(1), checkpoint_interval_s=1e-9).run()
+    assert len(calls) >= 5  # due at every episode end while a run is still live
+    calls.clear()
+    runner_for(cfg, checkpoint=lambda: calls.append(1), checkpoint_interval_s=3600).run()
+    assert calls == []  # a short experiment never pays for a checkpoint
