@@ -150,6 +150,9 @@ class NullTracker:
     def fail(self, exc: BaseException) -> None: ...
 
 
+EPISODE_METRICS = ("episode_return", "episode_length", "epsilon")
+
+
 class MlflowTracker:
     """Writes one experiment (parent + R children) into an MLflow store."""
 
@@ -162,7 +165,10 @@ class MlflowTracker:
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_count = 0
         self._result: Any = None
-        self._logged_R: np.ndarray | None = None  # episodes already in MLflow per run (resume)
+        # per metric, episodes already in MLflow per run (resume); each metric's
+        # logged steps are a prefix 0..n-1 because a log_batch is one transaction
+        self._logged: dict[str, np.ndarray] | None = None
+        self._last_check: dict[str, int] = {}  # run id -> last periodic check already in MLflow (resume)
 
     # ------------------------------------------------------------ set-up
     def _experiment_id(self) -> str:
@@ -236,19 +242,34 @@ class MlflowTracker:
     def resume(self, *, parent_run_id: str, run_ids: Sequence[str], result_arrays: Any) -> None:
         """Continue logging into the same parent and children, without duplicate points.
 
-        Episodes that finished after the checkpoint may already be in MLflow
-        (they were flushed before the crash); the resumed run replays them
-        bit for bit, so they are skipped rather than logged twice.
+        Episodes (and periodic checks) that finished after the checkpoint may
+        already be in MLflow (they were flushed before the crash); the resumed
+        run replays them bit for bit, so they are skipped rather than logged
+        twice. Episodes inside the checkpoint that had not been flushed yet are
+        logged here, from the restored arrays.
         """
         self._result = result_arrays
         self.parent_run_id = parent_run_id
         self.run_ids = list(run_ids)
-        self._logged_R = np.array(
-            [len(self.client.get_metric_history(r, "episode_return")) for r in self.run_ids], dtype=np.int64
-        )
+        self._logged = {
+            name: np.array([len(self.client.get_metric_history(r, name)) for r in self.run_ids], dtype=np.int64)
+            for name in EPISODE_METRICS
+        }
         for run_id in [*self.run_ids, parent_run_id]:
             self.client.update_run(run_id, status="RUNNING")
-        self.client.set_tag(parent_run_id, "rl_lab.resumed", str(int(self._logged_R.min())))
+        for run_id, name in [*((r, "periodic_eval_return") for r in self.run_ids), (parent_run_id, "periodic_eval_mean")]:
+            steps = [m.step for m in self.client.get_metric_history(run_id, name)]
+            if steps:
+                self._last_check[run_id] = max(steps)
+        first_R = np.minimum.reduce(list(self._logged.values()))
+        self.client.set_tag(parent_run_id, "rl_lab.resumed", str(int(first_R.min())))
+        # Episodes the checkpoint holds that were still pending when the process
+        # died: the replay starts after the checkpoint, so they are logged now.
+        done_R = np.asarray(result_arrays.episodes_R)
+        for k, (first, done) in enumerate(zip(first_R, done_R)):
+            if done > first:
+                self._pending.append((np.full(done - first, k), np.arange(first, done)))
+        self.flush()
 
     # ------------------------------------------------------------ metrics
     def log_episodes(self, runs: np.ndarray, episodes: np.ndarray) -> None:
@@ -268,22 +289,21 @@ class MlflowTracker:
         self._pending, self._pending_count = [], 0
         res = self._result
         now = int(time.time() * 1000)
+        series = {
+            "episode_return": res.returns_RE,
+            "episode_length": res.lengths_RE,
+            "epsilon": res.epsilon_RE,
+        }
         for k in np.unique(runs):
             eps = episodes[runs == k]
-            if self._logged_R is not None:
-                eps = eps[eps >= self._logged_R[k]]
-                if eps.size == 0:
-                    continue
             metrics = [
                 Metric(name, float(values[k, e]), now, int(e))
                 for e in eps
-                for name, values in (
-                    ("episode_return", res.returns_RE),
-                    ("episode_length", res.lengths_RE),
-                    ("epsilon", res.epsilon_RE),
-                )
+                for name, values in series.items()
+                if self._logged is None or e >= self._logged[name][k]
             ]
-            self._log_metrics(self.run_ids[k], metrics)
+            if metrics:
+                self._log_metrics(self.run_ids[k], metrics)
 
     def log_check(self, count: int, returns_RM: np.ndarray) -> None:
         """Periodic greedy evaluation at episode ``count``: per run, and the mean over runs."""
@@ -292,10 +312,10 @@ class MlflowTracker:
         now = int(time.time() * 1000)
         mean_R = returns_RM.mean(axis=1)
         for k, run_id in enumerate(self.run_ids):
-            if np.isfinite(mean_R[k]):
+            if np.isfinite(mean_R[k]) and count > self._last_check.get(run_id, -1):
                 self._log_metrics(run_id, [Metric("periodic_eval_return", float(mean_R[k]), now, int(count))])
         finite = mean_R[np.isfinite(mean_R)]
-        if finite.size:
+        if finite.size and count > self._last_check.get(self.parent_run_id, -1):
             self._log_metrics(self.parent_run_id, [Metric("periodic_eval_mean", float(finite.mean()), now, int(count))])
 
     def _log_metrics(self, run_id: str, metrics: list) -> None:

@@ -112,3 +112,54 @@ def test_tracking_disabled_writes_files_only(tmp_path):
     report = run_experiment(cfg, output_dir=tmp_path / "out", resolved={})
     assert report.parent_run_id is None
     assert report.plot_path.is_file() and report.curves_path.is_file()
+
+
+class Arrays:
+    """What the tracker reads from the runner: per-run episode arrays and counts."""
+
+    def __init__(self, runs: int, episodes: int):
+        self.returns_RE = np.arange(runs * episodes, dtype=float).reshape(runs, episodes)
+        self.lengths_RE = self.returns_RE.astype(np.int64) + 1
+        self.epsilon_RE = 1.0 / (1.0 + self.returns_RE)
+        self.episodes_R = np.zeros(runs, dtype=np.int64)
+
+
+def test_resume_logs_the_unflushed_checkpoint_episodes_and_skips_the_flushed_replay(tmp_path, sqlite_uri):
+    """The crash case of CI stop 9: the checkpoint held episodes that were still
+    pending (lost with the process), while episodes after it had been flushed."""
+    from rl_lab.config import TrackingConfig
+    from rl_lab.tracking import MAX_METRICS_PER_BATCH, MlflowTracker
+
+    config = TrackingConfig(uri=sqlite_uri, artifact_location=str(tmp_path / "art"))
+    first = MlflowTracker(config, log_every=10**6)  # flush only when told to
+    arrays = Arrays(2, 5 + MAX_METRICS_PER_BATCH // 2)
+    first.start(params={}, tags={}, run_name="t", seeds=[0, 1], result_arrays=arrays)
+    first.log_episodes(np.array([0, 0, 1]), np.array([0, 1, 0]))
+    first.flush()  # in MLflow: run 0 episodes 0-1, run 1 episode 0
+    first.log_episodes(np.array([0, 1]), np.array([2, 1]))  # pending, then the checkpoint, then the crash
+    # a metric chunk split mid-episode: run 1 has episode_return up to 4 but length/epsilon up to 3
+    from mlflow.entities import Metric
+    first.client.log_batch(first.run_ids[1], metrics=[
+        Metric(n, 0.0, 0, e) for e in (1, 2, 3) for n in ("episode_return", "episode_length", "epsilon")
+    ] + [Metric("episode_return", float(arrays.returns_RE[1, 4]), 0, 4)])
+    first.log_check(2, np.array([[1.0], [2.0]]))
+
+    restored = Arrays(2, arrays.returns_RE.shape[1])
+    restored.episodes_R = np.array([3, 2])  # the checkpoint: run 0 had finished 3 episodes, run 1 two
+    second = MlflowTracker(config, log_every=10**6)
+    second.resume(parent_run_id=first.parent_run_id, run_ids=first.run_ids, result_arrays=restored)
+    # the replay reports what comes after the checkpoint, episodes 2-4 of run 1 included
+    second.log_episodes(np.array([0, 0, 1, 1, 1]), np.array([3, 4, 2, 3, 4]))
+    later = np.arange(5, 5 + MAX_METRICS_PER_BATCH // 2)  # 3 metrics each: more than one log_batch chunk
+    second.log_episodes(np.repeat([0, 1], later.size), np.tile(later, 2))
+    second.log_check(2, np.array([[1.0], [2.0]]))  # replayed check: not logged again
+    second.log_check(4, np.array([[3.0], [4.0]]))
+    second.flush()
+    for k, run_id in enumerate(first.run_ids):
+        for name in ("episode_return", "episode_length", "epsilon"):
+            steps = sorted(m.step for m in second.client.get_metric_history(run_id, name))
+            assert steps == list(range(5 + later.size)), (k, name)  # every episode once
+        checks = second.client.get_metric_history(run_id, "periodic_eval_return")
+        assert sorted((m.step, m.value) for m in checks) == [(2, 1.0 + k), (4, 3.0 + k)]
+    parent_checks = second.client.get_metric_history(first.parent_run_id, "periodic_eval_mean")
+    assert sorted(m.step for m in parent_checks) == [2, 4]
