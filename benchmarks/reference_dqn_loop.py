@@ -118,6 +118,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=3000, help="episode cap (the article's 3000)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    ap.add_argument("--returns-out", default=None, help="write the episode returns here, one per line")
     args = ap.parse_args()
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -147,6 +148,8 @@ def main() -> None:
         if steps >= args.steps:
             break
     wall = time.perf_counter() - start
+    if args.returns_out:
+        np.savetxt(args.returns_out, returns, fmt="%g")
     print(json.dumps({"steps": steps, "seconds": wall, "steps_per_s": steps / wall, "episodes": len(returns),
                       "last_returns_mean": float(np.mean(returns[-20:])), "threads": torch.get_num_threads()}))
 

@@ -77,6 +77,7 @@ def format_summary(report, cfg) -> str:
             f"  greedy evaluation ({cfg.runner.eval_episodes} episodes per run, epsilon 0, fresh seeds): "
             f"{s['eval_return_mean']:.1f}  [{cfg.runner.ci:.0%} CI {s['eval_return_ci_low']:.1f}, "
             f"{s['eval_return_ci_high']:.1f}]"
+            + (f", {s['eval_success_rate']:.1%} of starts lasted the whole episode" if "eval_success_rate" in s else "")
         )
     if "best_periodic_eval_mean" in s:
         lines.append(
@@ -87,6 +88,8 @@ def format_summary(report, cfg) -> str:
         lines.append(
             f"  best agents on the final evaluation's seeds: {s['best_agent_eval_return_mean']:.1f}  "
             f"[CI {s['best_agent_eval_return_ci_low']:.1f}, {s['best_agent_eval_return_ci_high']:.1f}]"
+            + (f", {s['best_agent_eval_success_rate']:.1%} of starts lasted the whole episode"
+               if "best_agent_eval_success_rate" in s else "")
             + ("  (saved as agents/; final agents in agents_final/)" if cfg.runner.keep_best else "")
         )
     lines += [f"  plot:   {report.plot_path}", f"  curves: {report.curves_path}"]

@@ -47,7 +47,7 @@ DEFAULTS = {
 SUMMARY_COLUMNS = [
     "final_return_mean", "final_return_ci_low", "final_return_ci_high", "final_return_iqm",
     "return_auc", "episodes_to_threshold", "eval_return_mean", "eval_return_ci_low", "eval_return_ci_high",
-    "wall_time_s", "env_steps_per_s",
+    "eval_success_rate", "best_agent_eval_return_mean", "best_agent_eval_success_rate", "wall_time_s", "env_steps_per_s",
 ]
 
 

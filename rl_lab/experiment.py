@@ -344,6 +344,14 @@ def run_experiment(
         final_R = result.returns_RE[:, -rc.final_episodes :].mean(axis=1)
         child_summaries = [{"final_return_mean": float(v)} if ok[k] else {} for k, v in enumerate(final_R)]
         eval_result = None
+        limit_field = getattr(cfg.env, "time_limit_field", None)
+        time_limit = getattr(cfg.env, limit_field) if limit_field else None
+
+        def success_R(res) -> np.ndarray | None:
+            # issue 5's figure: the fraction of fresh starts that last the whole episode
+            # (balanced for max_steps), per run; None for an env without a time limit
+            return None if time_limit is None else (res.lengths_RE >= time_limit).mean(axis=1)
+
         if rc.eval_episodes > 0:
             eval_result = evaluate(built.agent, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
                                    env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
@@ -354,6 +362,12 @@ def run_experiment(
             for k, (child, value) in enumerate(zip(child_summaries, eval_R)):
                 if ok[k]:
                     child["eval_return_mean"] = float(value)
+            rate_R = success_R(eval_result)
+            if rate_R is not None:
+                summary["eval_success_rate"] = float(rate_R[ok].mean())
+                for k, child in enumerate(child_summaries):
+                    if ok[k]:
+                        child["eval_success_rate"] = float(rate_R[k])
         saved_agent = built.agent
         if periodic is not None:
             best = make_agent(cfg, built.env, [np.random.default_rng(0) for _ in range(rc.runs)])
@@ -378,6 +392,12 @@ def run_experiment(
                 for k, child in enumerate(child_summaries):
                     if ok[k]:
                         child["best_agent_eval_return_mean"] = float(best_R[k])
+                rate_R = success_R(best_eval)
+                if rate_R is not None:
+                    summary["best_agent_eval_success_rate"] = float(rate_R[ok].mean())
+                    for k, child in enumerate(child_summaries):
+                        if ok[k]:
+                            child["best_agent_eval_success_rate"] = float(rate_R[k])
             if rc.keep_best:
                 saved_agent = best
         artifacts = []

@@ -355,3 +355,21 @@ def test_short_cartpole_run_beats_random():
     res = train(build(cfg), 70)
     assert res.returns_RE[:, :10].mean() < 22  # the untrained greedy-ish policy is worse than random
     assert res.returns_RE[:, -10:].mean() > 45
+
+
+def test_dpoac_preset_reports_best_and_final_agents_success_rates(tmp_path):
+    """experiment=dpoac_dqn end to end, shrunk: periodic checks keep a best agent per run, and
+    the summary gives both agents' fraction of starts lasting the (here 30-step) episode."""
+    from rl_lab.experiment import run_experiment
+
+    cfg = make_cfg("experiment=dpoac_dqn", "runner.runs=2", "runner.episodes=12", "runner.eval_every=4",
+                   "runner.eval_every_episodes=2", "runner.eval_episodes=5", "agent.buffer_size=500",
+                   "env.max_steps=30", "tracking.enabled=false", "runner.progress=none")
+    assert cfg.agent.double and cfg.agent.lr_schedule == "linear" and cfg.agent.target_update == "steps"
+    report = run_experiment(cfg, output_dir=tmp_path, resolved={})
+    s = report.summary
+    assert report.eval_result.returns_RE.shape == (2, 5)
+    assert s["eval_success_rate"] == pytest.approx((report.eval_result.lengths_RE >= 30).mean())
+    assert 0.0 <= s["best_agent_eval_success_rate"] <= 1.0
+    assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == ["run-0.pt", "run-1.pt"]
+    assert sorted(p.name for p in (tmp_path / "agents_final").iterdir()) == ["run-0.pt", "run-1.pt"]

@@ -52,6 +52,9 @@ def test_in_training_evaluation_is_greedy_on_fresh_seeds(trained):
     train_env_seeds, _ = run_streams(report.result.seeds)
     assert not set(train_env_seeds) & set(eval_seeds(report.result.seeds))
     assert report.summary["eval_return_mean"] == pytest.approx(ev.returns_RE.mean())
+    # success = the episode lasted the env's whole time limit (not terminated before it)
+    limit = cfg.env.max_episode_steps
+    assert report.summary["eval_success_rate"] == pytest.approx((ev.lengths_RE >= limit).mean())
 
 
 def test_saved_agent_round_trip_is_exact(trained, tmp_path):

@@ -55,6 +55,7 @@ def test_saved_agent_is_each_runs_best_snapshot(report):
     assert rep.summary["best_periodic_eval_mean"] == pytest.approx(np.mean(best_scores))
     assert {p.name for p in (rep.output_dir / "agents_final").iterdir()} == {"run-0.npz", "run-1.npz", "run-2.npz"}
     assert "best_agent_eval_return_mean" in rep.summary and "eval_return_mean" in rep.summary
+    assert 0.0 <= rep.summary["best_agent_eval_success_rate"] <= 1.0
 
 
 def test_periodic_scores_are_batch_invariant(tmp_path):

@@ -14,3 +14,10 @@ schedule:
 runner:
   runs: 20
   episodes: 3000
+  # not in the article: greedy checks during training (20 fresh starts every 50 episodes of a run;
+  # they change nothing in training) and each run's best checked agent kept in agents/, as
+  # Stable-Baselines3's EvalCallback keeps best_model; the final agents go to agents_final/.
+  # The summary evaluates both on the same 100 fresh starts per run.
+  eval_every: 50
+  eval_every_episodes: 20
+  keep_best: true
