@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 import sys
@@ -103,8 +104,26 @@ def update_flops(agent, threads: int, calls: int = 200) -> dict:
     for _ in range(5):
         a @ a
     peak = 5 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
+    # the tail of an experiment: a quarter of the runs still playing, the others done (masked);
+    # learn() computes only the live runs, against the whole stack as it did before (issue 5)
+    import rl_lab.agents.dqn as dqn_module
+
+    live = np.zeros(R, bool)
+    live[: max(1, R // 4)] = True
+    tail = [dataclasses.replace(b, mask_R=live) for b in rows]
+    tail_ms = {}
+    for name, num in (("compact", dqn_module.COMPACT_NUM), ("full", 0)):
+        saved, dqn_module.COMPACT_NUM = dqn_module.COMPACT_NUM, num
+        try:
+            start = time.perf_counter()
+            for b in tail:
+                learn(agent, b)
+            tail_ms[name] = (time.perf_counter() - start) / calls * 1e3
+        finally:
+            dqn_module.COMPACT_NUM = saved
     return {"update_ms": per_call * 1e3, "update_gflops": flops / per_call / 1e9, "matmul_peak_gflops": peak,
-            "update_mflop": flops / 1e6}
+            "update_mflop": flops / 1e6, "tail_live": int(live.sum()), "tail_ms_compact": tail_ms["compact"],
+            "tail_ms_full": tail_ms["full"]}
 
 
 def reference(steps: int, procs: int = 2) -> dict:
@@ -142,6 +161,9 @@ def main() -> None:
         print(f"  update step (learn, all runs): {r['update_ms']:.2f} ms for {r['update_mflop']:.0f} MFLOP = "
               f"{r['update_gflops']:.0f} GFLOP/s; fp32 matmul peak measured at {threads} thread(s): "
               f"{r['matmul_peak_gflops']:.0f} GFLOP/s ({100 * r['update_gflops'] / r['matmul_peak_gflops']:.0f}%)")
+        print(f"  tail, {r['tail_live']} of {r['runs']} runs still playing: learn() {r['tail_ms_compact']:.2f} ms "
+              f"computing the live runs only, {r['tail_ms_full']:.2f} ms computing the whole stack "
+              f"({r['tail_ms_full'] / r['tail_ms_compact']:.1f}x)")
 
 
 if __name__ == "__main__":

@@ -109,6 +109,46 @@ def test_fused_adam_and_fallback_agree_and_skip_inactive_runs(lr_schedule):
     assert agents[0].updates_R.tolist() == agents[1].updates_R.tolist() == [4, 2, 4]
 
 
+@pytest.mark.parametrize("fused", [True, False])
+def test_compacted_update_of_the_active_runs_equals_the_full_stack(fused):
+    """Late in an experiment only the runs still playing are computed (under 3/4 active):
+    their parameters move exactly as in the full-stack update, the others not at all."""
+    full, compact = make_agent(runs=4, double=True), make_agent(runs=4, double=True)
+    for agent in (full, compact):
+        agent._fused = fused
+        perturb_target(agent)
+    active = np.array([False, True, False, False])  # 1 of 4 active: the compact path
+    for step in range(3):
+        mb = minibatch(4, 4, seed=step)
+        full.update_minibatch(**mb, active_R=active)
+        runs = np.flatnonzero(active)
+        lost = compact.update_minibatch(**{k: v[runs] for k, v in mb.items()}, active_R=active, runs=runs)
+        assert np.isnan(lost[~active]).all() and np.isfinite(lost[active]).all()
+    torch.testing.assert_close(compact.online, full.online, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(compact.adam_m, full.adam_m, rtol=1e-6, atol=1e-9)
+    untouched = make_agent(runs=4, double=True).online
+    assert torch.equal(compact.online[~torch.as_tensor(active)], untouched[~torch.as_tensor(active)])
+    assert not torch.equal(compact.online[1], untouched[1])
+    # through learn(): with one live run of four, compacted (a) and full-stack (b) agree
+    import rl_lab.agents.dqn as dqn_module
+
+    a, b = make_agent(runs=4), make_agent(runs=4)
+    rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
+    mask = np.ones(4, bool)
+    for step in range(14):
+        if step == 6:
+            mask = np.array([False, False, True, False])
+        a.learn(transitions(rng_a, 4, mask=mask))
+        saved = dqn_module.COMPACT_NUM
+        dqn_module.COMPACT_NUM = 0  # never compact
+        try:
+            b.learn(transitions(rng_b, 4, mask=mask))
+        finally:
+            dqn_module.COMPACT_NUM = saved
+    assert a.updates_R.tolist() == b.updates_R.tolist() == [3, 3, 11, 3]
+    torch.testing.assert_close(a.online, b.online, rtol=1e-6, atol=1e-7)
+
+
 def test_stacked_runs_equal_separately_trained_runs_for_100_updates():
     """R runs in one agent == R one-run agents with the same generators (masks,
     episode ends and target syncs included), within float tolerance."""

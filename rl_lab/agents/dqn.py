@@ -52,6 +52,7 @@ from rl_lab.agents.networks import QNetwork
 from rl_lab.config import ConfigError, DQNConfig
 
 ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults (the article uses the defaults)
+COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
 SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
 
 
@@ -246,24 +247,32 @@ class DQN(Agent):
         self.pos_R[rows] = (self.pos_R[rows] + 1) % self.cfg.buffer_size
         self.size_R[rows] = np.minimum(self.size_R[rows] + 1, self.cfg.buffer_size)
 
-    def _targets(self, r, s2, term) -> torch.Tensor:
+    def _targets(self, r, s2, term, online: torch.Tensor | None = None, target: torch.Tensor | None = None) -> torch.Tensor:
         """y = r + gamma (1 - terminated) max_a' Q(s', a'; theta^-)  (Double: the online argmax)."""
-        q_next_RBA = self.net.forward(self.net.views(self.target), s2)
+        online = self.online if online is None else online
+        target = self.target if target is None else target
+        q_next_RBA = self.net.forward(self.net.views(target), s2)
         if self.cfg.double:
-            a_star = self.net.forward(self.net.views(self.online), s2).argmax(dim=-1, keepdim=True)
+            a_star = self.net.forward(self.net.views(online), s2).argmax(dim=-1, keepdim=True)
             q_next = q_next_RBA.gather(-1, a_star).squeeze(-1)
         else:
             q_next = q_next_RBA.max(dim=-1).values
         return r + self.cfg.gamma * (1.0 - term) * q_next
 
-    def losses(self, s, a, r, s2, term) -> torch.Tensor:
+    def losses(self, s, a, r, s2, term, runs: torch.Tensor | None = None) -> torch.Tensor:
         """Per-run mean losses ``(R,)`` on minibatches ``(R, B, ...)``; fills ``self.grad``
         with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the stacked
-        loss is the sum of the per-run means: no 1/R, no cross terms)."""
+        loss is the sum of the per-run means: no 1/R, no cross terms).
+
+        With ``runs`` (indices, n of them), the minibatches are ``(n, B, ...)`` of those
+        runs only: their parameters are gathered, and only their gradient rows written."""
         B = s.shape[1]
         with torch.no_grad():
-            y = self._targets(r, s2, term)
-            p = self.net.views(self.online)
+            online = self.online if runs is None else self.online.index_select(0, runs)
+            target = self.target if runs is None else self.target.index_select(0, runs)
+            grad = self.grad if runs is None else torch.empty_like(online)
+            y = self._targets(r, s2, term, online, target)
+            p = self.net.views(online)
             q_RBA, hs = self.net.forward_cached(p, s)
             td = q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
             if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
@@ -275,7 +284,9 @@ class DQN(Agent):
                 per_sample = td.square()
                 dtd = 2.0 * td
             dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / B).unsqueeze(-1))
-            self.net.backward(p, hs, dq, self.net.views(self.grad))
+            self.net.backward(p, hs, dq, self.net.views(grad))
+            if runs is not None:
+                self.grad.index_copy_(0, runs, grad)
             return per_sample.mean(dim=1)
 
     def _lr(self, t_R: np.ndarray) -> np.ndarray:
@@ -359,17 +370,29 @@ class DQN(Agent):
         R, B, O = self.num_runs, self.cfg.batch_size, self.n_obs
         # uniform indices over each run's filled slots, from that run's own stream
         idx_RB = np.minimum((u_RB * self.size_R[:, None]).astype(np.int64), np.maximum(self.size_R - 1, 0)[:, None])
-        rows = torch.as_tensor((idx_RB + self._row0_R[:, None]).reshape(-1), device=self.device)
-        mb = self.replay.index_select(0, rows).view(R, B, self.width)
+        # Runs finish at different times (a run of long episodes reaches E last): once a
+        # quarter of them are idle, only the active ones are computed, so the tail of an
+        # experiment costs what its live runs cost, not all R.
+        runs = np.flatnonzero(active_R) if active_R.sum() * COMPACT_DEN < R * COMPACT_NUM else None
+        sel_R = slice(None) if runs is None else runs
+        rows = torch.as_tensor((idx_RB[sel_R] + self._row0_R[sel_R, None]).reshape(-1), device=self.device)
+        mb = self.replay.index_select(0, rows).view(-1, B, self.width)
         self.update_minibatch(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
-                              mb[..., 2 * O + 2], active_R)
+                              mb[..., 2 * O + 2], active_R, runs=runs)
 
-    def update_minibatch(self, s, a, r, s2, term, active_R: np.ndarray) -> np.ndarray:
+    def update_minibatch(self, s, a, r, s2, term, active_R: np.ndarray, runs: np.ndarray | None = None) -> np.ndarray:
         """One gradient step of every active run on its minibatch ``(R, B, ...)``
         (``a`` int64, ``term`` 1.0 where the episode terminated). Inactive runs (buffer
         short of a batch, masked) are computed too, for fixed shapes, and then left out
-        of the Adam step, so nothing reaches their parameters. Returns the losses ``(R,)``."""
-        loss_np = self.losses(s, a, r, s2, term).cpu().numpy()
+        of the Adam step, so nothing reaches their parameters. With ``runs`` (the active
+        runs' indices), the minibatches hold those runs only and nothing else is computed.
+        Returns the losses ``(R,)`` (NaN for runs not computed)."""
+        if runs is None:
+            loss_np = self.losses(s, a, r, s2, term).cpu().numpy()
+        else:
+            loss_np = np.full(self.num_runs, np.nan)
+            sel = torch.as_tensor(runs, device=self.device)
+            loss_np[runs] = self.losses(s, a, r, s2, term, runs=sel).cpu().numpy()
         bad = active_R & ~np.isfinite(loss_np)
         if bad.any():
             raise DivergenceError(runs=np.flatnonzero(bad), quantity="dqn loss")
