@@ -92,16 +92,32 @@ def test_agent_tiny_run_is_reproducible(agent, env):
     np.testing.assert_array_equal(res_a.returns_RE, res_b.returns_RE)
 
 
+def assert_same_state(got, want, path="state"):
+    """Equal nested state: dicts key by key, arrays and tensors element by element."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and got.keys() == want.keys(), path
+        for key in want:
+            assert_same_state(got[key], want[key], f"{path}.{key}")
+    else:
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want), err_msg=path)
+
+
 @pytest.mark.parametrize("agent,env", PAIRS)
-def test_agent_state_dict_is_numpy_and_round_trips(agent, env):
+def test_agent_state_dict_round_trips_exactly(agent, env):
+    """numpy arrays or torch tensors, whatever the agent keeps: a fresh agent loaded with
+    a trained one's state has the same state and acts the same."""
     overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=2"]
     built = build_or_skip(agent, env, overrides)
     train(built, 2)
     state = built.agent.state_dict()
     built2 = build(make_cfg(*overrides))
     built2.agent.load_state_dict(state)
-    obs = np.zeros((2, *built.env.single_observation_space.shape), dtype=np.float32)
-    np.testing.assert_array_equal(built.agent.greedy(obs), built2.agent.greedy(obs))
+    assert_same_state(built2.agent.state_dict(), state)
+    low, high = np.broadcast_arrays(*(np.nan_to_num(b, posinf=1.0, neginf=-1.0).clip(-1, 1) for b in
+                                      (built.env.single_observation_space.low, built.env.single_observation_space.high)))
+    obs = np.random.default_rng(0).uniform(low, high, size=(16, 2, *low.shape)).astype(np.float32)
+    for o in obs:
+        np.testing.assert_array_equal(built.agent.greedy(o), built2.agent.greedy(o))
 
 
 @pytest.mark.parametrize("pair,reason", INCOMPATIBLE.items())
