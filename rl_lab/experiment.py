@@ -347,27 +347,27 @@ def run_experiment(
         limit_field = getattr(cfg.env, "time_limit_field", None)
         time_limit = getattr(cfg.env, limit_field) if limit_field else None
 
-        def success_R(res) -> np.ndarray | None:
-            # issue 5's figure: the fraction of fresh starts that last the whole episode
-            # (balanced for max_steps), per run; None for an env without a time limit
-            return None if time_limit is None else (res.lengths_RE >= time_limit).mean(axis=1)
+        def report_eval(prefix: str, res) -> None:
+            """Greedy evaluation ``res`` into the summary and the children: mean return with
+            its CI and, for an env with a time limit, the fraction of starts that lasted the
+            whole episode (issue 5's figure: balanced for max_steps)."""
+            value_R = res.returns_RE.mean(axis=1)
+            low, high = aggregate.bootstrap_ci(value_R[ok], method="BCa", **stats)
+            summary.update({f"{prefix}_return_mean": float(value_R[ok].mean()),
+                            f"{prefix}_return_ci_low": float(low[0]), f"{prefix}_return_ci_high": float(high[0])})
+            per_run = {f"{prefix}_return_mean": value_R}
+            if time_limit is not None:
+                rate_R = (res.lengths_RE >= time_limit).mean(axis=1)
+                summary[f"{prefix}_success_rate"] = float(rate_R[ok].mean())
+                per_run[f"{prefix}_success_rate"] = rate_R
+            for k, child in enumerate(child_summaries):
+                if ok[k]:
+                    child.update({name: float(v[k]) for name, v in per_run.items()})
 
         if rc.eval_episodes > 0:
             eval_result = evaluate(built.agent, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
                                    env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
-            eval_R = eval_result.returns_RE.mean(axis=1)
-            low, high = aggregate.bootstrap_ci(eval_R[ok], method="BCa", **stats)
-            summary |= {"eval_return_mean": float(eval_R[ok].mean()), "eval_return_ci_low": float(low[0]),
-                        "eval_return_ci_high": float(high[0])}
-            for k, (child, value) in enumerate(zip(child_summaries, eval_R)):
-                if ok[k]:
-                    child["eval_return_mean"] = float(value)
-            rate_R = success_R(eval_result)
-            if rate_R is not None:
-                summary["eval_success_rate"] = float(rate_R[ok].mean())
-                for k, child in enumerate(child_summaries):
-                    if ok[k]:
-                        child["eval_success_rate"] = float(rate_R[k])
+            report_eval("eval", eval_result)
         saved_agent = built.agent
         if periodic is not None:
             best = make_agent(cfg, built.env, [np.random.default_rng(0) for _ in range(rc.runs)])
@@ -384,20 +384,7 @@ def run_experiment(
             if rc.eval_episodes > 0:  # the best agents on the same fresh seeds as the final ones
                 best_eval = evaluate(best, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
                                      env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
-                best_R = best_eval.returns_RE.mean(axis=1)
-                low, high = aggregate.bootstrap_ci(best_R[ok], method="BCa", **stats)
-                summary |= {"best_agent_eval_return_mean": float(best_R[ok].mean()),
-                            "best_agent_eval_return_ci_low": float(low[0]),
-                            "best_agent_eval_return_ci_high": float(high[0])}
-                for k, child in enumerate(child_summaries):
-                    if ok[k]:
-                        child["best_agent_eval_return_mean"] = float(best_R[k])
-                rate_R = success_R(best_eval)
-                if rate_R is not None:
-                    summary["best_agent_eval_success_rate"] = float(rate_R[ok].mean())
-                    for k, child in enumerate(child_summaries):
-                        if ok[k]:
-                            child["best_agent_eval_success_rate"] = float(rate_R[k])
+                report_eval("best_agent_eval", best_eval)
             if rc.keep_best:
                 saved_agent = best
         artifacts = []
