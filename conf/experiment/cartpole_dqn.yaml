@@ -1,0 +1,37 @@
+# @package _global_
+# A tuned DQN on CartPole-v1 (issue 5), beside the article's own set-up (cartpole_dqn_article):
+#   rl-lab experiment=cartpole_dqn
+# The article's agent peaks and then forgets (its runs drift off the track after ~120-200 steps).
+# These settings follow the Stable-Baselines3 zoo's CartPole DQN where rl-lab has the switch
+# (lr 2.3e-3, batch 64, replay 100k, gamma 0.99, target copied every 10 steps, epsilon 1 -> 0.04
+# early), keep the article's 2 x 128 network and one update per env step, and decay the step size
+# linearly to 0 over 60k updates, which freezes each run near the time all of them balance.
+defaults:
+  - override /env: cartpole
+  - override /agent: dqn
+  - override /schedule: linear
+
+agent:
+  hidden: [128, 128]
+  gamma: 0.99
+  lr: 2.3e-3
+  lr_schedule: linear
+  lr_end: 0.0
+  lr_horizon: 60000
+  buffer_size: 100000
+  batch_size: 64
+  target_update: steps
+  target_every: 10
+
+schedule:
+  start: 1.0
+  end: 0.04
+  horizon: 8000
+  unit: steps
+
+runner:
+  runs: 20
+  episodes: 400
+  eval_every: 25
+  eval_every_episodes: 10
+  keep_best: true
