@@ -32,7 +32,7 @@ class _Budget(Exception):
     pass
 
 
-def ours(steps: int, threads: int) -> dict:
+def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops: bool = True) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -45,7 +45,8 @@ def ours(steps: int, threads: int) -> dict:
 
     register_configs()
     with initialize_config_module("rl_lab.conf", version_base="1.3"):
-        cfg = to_object(compose("config", overrides=["experiment=cartpole_dqn_article"]))
+        extra = [f"runner.runs={runs}", f"runner.seed={seed}"] if runs else []
+        cfg = to_object(compose("config", overrides=["experiment=cartpole_dqn_article", *extra]))
     built = build(cfg)
     agent = built.agent
     learn = agent.learn
@@ -66,7 +67,7 @@ def ours(steps: int, threads: int) -> dict:
     wall = time.perf_counter() - start
     total = int(agent.env_steps_R.sum())
     episodes = int(agent.episodes_R.sum())
-    update = update_flops(agent, threads)
+    update = update_flops(agent, threads) if flops else {}
     return {"threads": threads, "runs": cfg.runner.runs, "steps": total, "seconds": wall, "steps_per_s": total / wall,
             "episodes": episodes, **update}
 
@@ -140,9 +141,11 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=20_000, help="env steps per run")
     ap.add_argument("--threads", default="1,2", help="torch thread counts for rl-lab")
     ap.add_argument("--part", choices=("all", "ours"), default="all", help=argparse.SUPPRESS)
+    ap.add_argument("--runs", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.part == "ours":
-        print(json.dumps(ours(args.steps, int(args.threads))))
+        print(json.dumps(ours(args.steps, int(args.threads), args.runs, args.seed, flops=args.runs is None)))
         return
     print(f"reference: the article's loop, 2 processes x 1 thread at once, {args.steps} env steps each ...", flush=True)
     ref = reference(args.steps)
@@ -164,6 +167,21 @@ def main() -> None:
         print(f"  tail, {r['tail_live']} of {r['runs']} runs still playing: learn() {r['tail_ms_compact']:.2f} ms "
               f"computing the live runs only, {r['tail_ms_full']:.2f} ms computing the whole stack "
               f"({r['tail_ms_full'] / r['tail_ms_compact']:.1f}x)")
+    split(args.steps, ref)
+
+
+def split(steps: int, ref: dict) -> None:
+    """The same 20 runs as two 10-run jobs at once, one per core, as a user would launch them:
+    ``rl-lab -m experiment=cartpole_dqn_article runner.runs=10 runner.seed=0,10
+    hydra/launcher=joblib``. Run k's streams come from seed + k, so the two jobs hold
+    exactly runs 0-19 of the single experiment (batch invariance is tested)."""
+    cmd = [sys.executable, __file__, "--part", "ours", "--steps", str(steps), "--threads", "1", "--runs", "10"]
+    ps = [subprocess.Popen([*cmd, "--seed", str(seed)], stdout=subprocess.PIPE, text=True) for seed in (0, 10)]
+    outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in ps]
+    rate = sum(o["steps_per_s"] for o in outs)
+    print(f"rl-lab, the same 20 runs as 2 jobs x 10 runs at once (1 thread each): "
+          + " + ".join(f"{o['steps_per_s']:.0f}" for o in outs)
+          + f" = {rate:.0f} env steps/s -> {rate / ref['steps_per_s']:.1f}x the reference")
 
 
 if __name__ == "__main__":
