@@ -54,7 +54,6 @@ def balanced(directory: Path, agents: str, starts: int) -> tuple[np.ndarray, np.
     from rl_lab.saving import load_agents
 
     cfg = training_config(directory / "config.yaml")
-    cfg.runner.eval_every = 0
     built = build(cfg)
     built.agent.load_state_dict(load_agents(_agent_files(directory / agents), agent_name=cfg.agent.name))
     R = cfg.runner.runs
