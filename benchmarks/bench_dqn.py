@@ -7,7 +7,10 @@
 2. rl-lab: ``experiment=cartpole_dqn_article`` (20 runs, the article's agent and
    epsilon) through rl-lab's own runner until every run has made ``--steps``
    env steps; env steps per second summed over runs. Run in a fresh process
-   per torch thread count (1 and 2; the CLI gives a lone job all cores).
+   per core count (1 and 2; the CLI gives a lone job all cores): on 1 core
+   one process; on 2 the default ``agent.workers`` shares the gradient step
+   with a helper process, half the runs each (rl_lab/agents/workers.py).
+   The helper's start is inside the measured time.
 3. The ratio, and the update step's achieved GFLOP/s (learn() on a full replay
    buffer, FLOPs counted from the layer sizes) against the machine's measured
    fp32 matmul peak at the same thread count.
@@ -36,6 +39,7 @@ def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops
     import torch
 
     torch.set_num_threads(threads)
+    peak = matmul_peak() if flops else None  # before the helpers: they leave this process one thread
     import rl_lab  # noqa: F401
     from rl_lab.config import register_configs, to_object
     from rl_lab.experiment import build
@@ -67,12 +71,25 @@ def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops
     wall = time.perf_counter() - start
     total = int(agent.env_steps_R.sum())
     episodes = int(agent.episodes_R.sum())
-    update = update_flops(agent, threads) if flops else {}
-    return {"threads": threads, "runs": cfg.runner.runs, "steps": total, "seconds": wall, "steps_per_s": total / wall,
-            "episodes": episodes, **update}
+    update = update_flops(agent, peak) if flops else {}
+    agent.close()
+    return {"threads": threads, "workers": agent.workers, "runs": cfg.runner.runs, "steps": total, "seconds": wall,
+            "steps_per_s": total / wall, "episodes": episodes, **update}
 
 
-def update_flops(agent, threads: int, calls: int = 200) -> dict:
+def matmul_peak() -> float:
+    """fp32 GFLOP/s of a large matmul at the current torch thread count."""
+    import torch
+
+    a = torch.randn(2048, 2048)
+    a @ a
+    t = time.perf_counter()
+    for _ in range(5):
+        a @ a
+    return 5 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
+
+
+def update_flops(agent, peak: float, calls: int = 200) -> dict:
     """learn() alone on a full buffer: time per call, GFLOP/s, and the matmul peak."""
     import numpy as np
     import torch
@@ -99,14 +116,12 @@ def update_flops(agent, threads: int, calls: int = 200) -> dict:
     # online forward + target forward (+ online forward on s' for Double) + backward (dW everywhere, dX past layer 1)
     fwd = 2 * B * macs * (3 if agent.cfg.double else 2)
     flops = R * (fwd + 2 * B * macs + 2 * B * macs_no_first)
-    a = torch.randn(2048, 2048)
-    a @ a
-    t = time.perf_counter()
-    for _ in range(5):
-        a @ a
-    peak = 5 * 2 * 2048**3 / (time.perf_counter() - t) / 1e9
     # the tail of an experiment: a quarter of the runs still playing, the others done (masked);
     # learn() computes only the live runs, against the whole stack as it did before (issue 5)
+    out = {"update_ms": per_call * 1e3, "update_gflops": flops / per_call / 1e9, "matmul_peak_gflops": peak,
+           "update_mflop": flops / 1e6}
+    if agent.workers > 1:  # the switch below reaches this process only, not a helper
+        return out
     import rl_lab.agents.dqn as dqn_module
 
     live = np.zeros(R, bool)
@@ -122,9 +137,7 @@ def update_flops(agent, threads: int, calls: int = 200) -> dict:
             tail_ms[name] = (time.perf_counter() - start) / calls * 1e3
         finally:
             dqn_module.COMPACT_NUM = saved
-    return {"update_ms": per_call * 1e3, "update_gflops": flops / per_call / 1e9, "matmul_peak_gflops": peak,
-            "update_mflop": flops / 1e6, "tail_live": int(live.sum()), "tail_ms_compact": tail_ms["compact"],
-            "tail_ms_full": tail_ms["full"]}
+    return {**out, "tail_live": int(live.sum()), "tail_ms_compact": tail_ms["compact"], "tail_ms_full": tail_ms["full"]}
 
 
 def reference(steps: int, procs: int = 2) -> dict:
@@ -158,15 +171,17 @@ def main() -> None:
         if proc.returncode != 0:
             sys.exit(proc.stderr[-3000:])
         r = json.loads(proc.stdout.strip().splitlines()[-1])
-        print(f"rl-lab experiment=cartpole_dqn_article, {r['runs']} runs, torch threads {threads}: "
+        procs = "1 process" if r["workers"] == 1 else f"{r['workers']} processes sharing the update (agent.workers)"
+        print(f"rl-lab experiment=cartpole_dqn_article, {r['runs']} runs, {threads} core(s), {procs}: "
               f"{r['steps']} env steps in {r['seconds']:.1f} s = {r['steps_per_s']:.0f} env steps/s "
               f"-> {r['steps_per_s'] / ref['steps_per_s']:.1f}x the reference (target >= 5x, aim 10x)")
         print(f"  update step (learn, all runs): {r['update_ms']:.2f} ms for {r['update_mflop']:.0f} MFLOP = "
-              f"{r['update_gflops']:.0f} GFLOP/s; fp32 matmul peak measured at {threads} thread(s): "
+              f"{r['update_gflops']:.0f} GFLOP/s; fp32 matmul peak measured on {threads} core(s): "
               f"{r['matmul_peak_gflops']:.0f} GFLOP/s ({100 * r['update_gflops'] / r['matmul_peak_gflops']:.0f}%)")
-        print(f"  tail, {r['tail_live']} of {r['runs']} runs still playing: learn() {r['tail_ms_compact']:.2f} ms "
-              f"computing the live runs only, {r['tail_ms_full']:.2f} ms computing the whole stack "
-              f"({r['tail_ms_full'] / r['tail_ms_compact']:.1f}x)")
+        if "tail_live" in r:
+            print(f"  tail, {r['tail_live']} of {r['runs']} runs still playing: learn() {r['tail_ms_compact']:.2f} ms "
+                  f"computing the live runs only, {r['tail_ms_full']:.2f} ms computing the whole stack "
+                  f"({r['tail_ms_full'] / r['tail_ms_compact']:.1f}x)")
     split(args.steps, ref)
 
 

@@ -258,6 +258,9 @@ class DQNConfig(AgentConfig):
     target_every: int = field(20, ge=1)  # the article: every 20 episodes
     tau: float = field(1.0, gt=0.0, le=1.0)  # 1: copy; < 1: soft (Polyak) update target <- tau online + (1-tau) target
     device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of networks and replay (the env stays numpy)
+    # processes sharing the gradient step, each with its share of the runs (rl_lab/agents/workers.py);
+    # null: the job's threads (a lone CLI job: all cores) with >= 4 runs each, on CPU; 1: this process only
+    workers: Optional[int] = field(None, ge=1)
 
 
 # ---------------------------------------------------------------- schedules

@@ -115,7 +115,7 @@ def test_compacted_update_of_the_active_runs_equals_the_full_stack(fused):
     their parameters move exactly as in the full-stack update, the others not at all."""
     full, compact = make_agent(runs=4, double=True), make_agent(runs=4, double=True)
     for agent in (full, compact):
-        agent._fused = fused
+        agent.learner.fused = fused
         perturb_target(agent)
     active = np.array([False, True, False, False])  # 1 of 4 active: the compact path
     for step in range(3):

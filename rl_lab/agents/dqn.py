@@ -27,6 +27,13 @@ elementwise, so this is R independent Adams, and a run that does not update at
 a step (masked, or its buffer not yet holding a batch) keeps its parameters,
 moments and step count bit for bit.
 
+**Processes.** :class:`Learner` is the gradient step for a range of runs. With
+``agent.workers`` > 1 the tensors live in shared memory and helper processes
+compute their share of the runs at the same time as this one
+(:mod:`rl_lab.agents.workers`); the numbers do not change. A run whose loss is
+not finite takes no step and is reported (``DivergenceError``); the other runs
+step as usual, so no run's trajectory depends on another's divergence.
+
 **Randomness.** Each run's generator is split (``Generator.spawn``) into an
 init stream (weights drawn in numpy as torch's default ``nn.Linear`` init,
 U(-1/sqrt(fan_in), 1/sqrt(fan_in))), an exploration stream and a replay
@@ -49,6 +56,7 @@ import torch
 
 from rl_lab.agents.base import Agent, DivergenceError, Transitions, UniformStreams, epsilon_greedy, require_discrete
 from rl_lab.agents.networks import QNetwork
+from rl_lab.agents.workers import UpdatePool, update_workers
 from rl_lab.config import ConfigError, DQNConfig
 
 ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults (the article uses the defaults)
@@ -175,6 +183,137 @@ class StackedNetwork:
                 dh = torch.bmm(dz, p[f"trunk.{i}.weight"].transpose(1, 2))
 
 
+class Learner:
+    """DQN's gradient step for a range of runs, on the agent's ``(R, ...)`` tensors:
+    parameters, Adam's moments and step counts, and the replay buffer. It holds no
+    counters of its own (the agent passes each step's step sizes and Adam's t), so a
+    helper process (``agent.workers``) can run it on the same tensors in shared memory
+    for its share of the runs."""
+
+    TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t", "replay")
+
+    def __init__(self, cfg: DQNConfig, net: StackedNetwork, tensors: dict[str, torch.Tensor]):
+        self.cfg, self.net = cfg, net
+        for name in self.TENSORS:
+            setattr(self, name, tensors[name])
+        self.width = self.replay.shape[1]
+        self.n_obs = (self.width - 3) // 2
+        # per-run (P,) views for torch's fused Adam kernel, which keeps one step count per tensor
+        self._adam_lists = [list(t.unbind(0)) for t in (self.online, self.grad, self.adam_m, self.adam_v, self.adam_t)]
+        self.fused = hasattr(torch, "_fused_adam_")
+
+    def targets(self, r, s2, term, online: torch.Tensor | None = None, target: torch.Tensor | None = None) -> torch.Tensor:
+        """y = r + gamma (1 - terminated) max_a' Q(s', a'; theta^-)  (Double: the online argmax)."""
+        online = self.online if online is None else online
+        target = self.target if target is None else target
+        q_next_RBA = self.net.forward(self.net.views(target), s2)
+        if self.cfg.double:
+            a_star = self.net.forward(self.net.views(online), s2).argmax(dim=-1, keepdim=True)
+            q_next = q_next_RBA.gather(-1, a_star).squeeze(-1)
+        else:
+            q_next = q_next_RBA.max(dim=-1).values
+        return r + self.cfg.gamma * (1.0 - term) * q_next
+
+    def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None) -> torch.Tensor:
+        """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of
+        those runs with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the
+        stacked loss is the sum of the per-run means: no 1/R, no cross terms).
+
+        ``runs``: None for all R; a ``slice`` of rows (views, written in place); or
+        indices, whose parameters are gathered and gradient rows scattered back."""
+        B = s.shape[1]
+        with torch.no_grad():
+            gathered = isinstance(runs, torch.Tensor)
+            if runs is None:
+                online, target, grad = self.online, self.target, self.grad
+            elif gathered:
+                online, target = self.online.index_select(0, runs), self.target.index_select(0, runs)
+                grad = torch.empty_like(online)
+            else:
+                online, target, grad = self.online[runs], self.target[runs], self.grad[runs]
+            y = self.targets(r, s2, term, online, target)
+            p = self.net.views(online)
+            q_RBA, hs = self.net.forward_cached(p, s)
+            td = q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
+            if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
+                delta = self.cfg.huber_delta
+                abs_td = td.abs()
+                per_sample = torch.where(abs_td < delta, 0.5 * td.square(), delta * (abs_td - 0.5 * delta))
+                dtd = td.clamp(-delta, delta)
+            else:  # the article's MSE, (y - Q(s, a))^2
+                per_sample = td.square()
+                dtd = 2.0 * td
+            dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / B).unsqueeze(-1))
+            self.net.backward(p, hs, dq, self.net.views(grad))
+            if gathered:
+                self.grad.index_copy_(0, runs, grad)
+            return per_sample.mean(dim=1)
+
+    def adam(self, lo: int, hi: int, step_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray) -> None:
+        """One Adam step (Kingma & Ba; torch.optim.Adam's update) for the runs of
+        ``[lo, hi)`` where ``step_R``, at step sizes ``lr_R`` and step counts ``t_R``
+        (already advanced: ``adam_t`` holds them too); the others keep their
+        parameters and moments bit for bit.
+
+        Adam's state is elementwise, so R runs on one flat tensor are R
+        independent optimizers as long as each run has its own step count t
+        (bias corrections) and the runs not stepping are left out. Torch's fused
+        kernel takes one step count per tensor, so it gets each run's (P,) row;
+        with a linear step-size schedule the runs' step sizes differ and each
+        group of equal step size is one call.
+        """
+        b1, b2 = ADAM_BETAS
+        idx = lo + np.flatnonzero(step_R[lo:hi])
+        if idx.size == 0:
+            return
+        if self.fused:
+            groups = [idx] if self.cfg.lr_schedule == "constant" else [idx[lr_R[idx] == v] for v in np.unique(lr_R[idx])]
+            for g in groups:
+                p, grad, m, v, t = ([lst[k] for k in g] for lst in self._adam_lists)
+                torch._fused_adam_(p, grad, m, v, [], t, amsgrad=False, lr=float(lr_R[g[0]]), beta1=b1, beta2=b2,
+                                   weight_decay=0.0, eps=self.cfg.adam_eps, maximize=False)
+            return
+        # fallback without the fused kernel: the same update with per-run coefficients
+        # (coefficient 0 leaves a run that does not step as it is)
+        on, t = step_R[lo:hi], np.maximum(t_R[lo:hi], 1)
+        coef = np.stack([np.where(on, 1.0 - b1, 0.0), np.where(on, 1.0 - b2, 0.0),
+                         1.0 / np.sqrt(1.0 - b2**t), np.where(on, lr_R[lo:hi] / (1.0 - b1**t), 0.0)],
+                        axis=1).astype(np.float32)
+        w1, w2, inv_sqrt_bc2, step = torch.as_tensor(coef, device=self.online.device).split(1, dim=1)
+        m, v, grad = self.adam_m[lo:hi], self.adam_v[lo:hi], self.grad[lo:hi]
+        m.lerp_(grad, w1)
+        v.lerp_(grad * grad, w2)
+        denom = (v.sqrt() * inv_sqrt_bc2).add_(self.cfg.adam_eps)
+        self.online[lo:hi].addcdiv_(m * step, denom, value=-1.0)
+
+    def step(self, lo: int, hi: int, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
+             t_R: np.ndarray, loss_R: np.ndarray) -> None:
+        """The gradient step of the active runs in ``[lo, hi)`` on the replay rows
+        ``rows_RB`` (global row numbers, one minibatch per run); writes their losses into
+        ``loss_R[lo:hi]`` (NaN where not computed). A run whose loss is not finite takes
+        no Adam step (the agent then reports it); the others are not held back by it."""
+        loss_R[lo:hi] = np.nan
+        act = active_R[lo:hi]
+        n = int(act.sum())
+        if n == 0:
+            return
+        B, O = rows_RB.shape[1], self.n_obs
+        # Runs finish at different times (a run of long episodes reaches E last): once a
+        # quarter of them are idle, only the active ones are computed, so the tail of an
+        # experiment costs what its live runs cost, not all R.
+        if n * COMPACT_DEN < (hi - lo) * COMPACT_NUM:
+            idx = lo + np.flatnonzero(act)
+            runs: slice | torch.Tensor = torch.as_tensor(idx, device=self.online.device)
+        else:
+            idx, runs = np.arange(lo, hi), slice(lo, hi)
+        rows = torch.as_tensor(rows_RB[idx].reshape(-1), device=self.online.device)
+        mb = self.replay.index_select(0, rows).view(-1, B, self.width)
+        loss = self.losses(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
+                           mb[..., 2 * O + 2], runs=runs).cpu().numpy()
+        loss_R[idx] = np.where(active_R[idx], loss, np.nan)
+        self.adam(lo, hi, active_R & np.isfinite(loss_R), lr_R, t_R)
+
+
 class DQN(Agent):
     """DQN (article defaults), R runs trained together; see the module docstring."""
 
@@ -198,14 +337,19 @@ class DQN(Agent):
         self.adam_v = self.net.zeros()
         self.adam_t = torch.zeros(R, device=self.device)  # Adam's step count t per run (a tensor for the fused kernel)
         self.grad = self.net.zeros()  # d(sum of per-run losses)/d(online), filled each update
-        # per-run (P,) views for torch's fused Adam kernel, which keeps one step count per tensor
-        self._adam_lists = [list(t.unbind(0)) for t in (self.online, self.grad, self.adam_m, self.adam_v, self.adam_t)]
-        self._fused = hasattr(torch, "_fused_adam_")
         self._explore = UniformStreams([ch[1] for ch in children], per_step=2)
         self._sample = UniformStreams([ch[2] for ch in children], per_step=config.batch_size, block=SAMPLE_BLOCK)
         # replay rows: [s (O), a, r, s' (O), terminated]
         self.width = 2 * O + 3
         self.replay = torch.zeros(R * C, self.width, device=self.device)
+        tensors = {name: getattr(self, name) for name in Learner.TENSORS}
+        self.workers = update_workers(config.workers, R, self.device, tensors)
+        if self.workers > 1:
+            for t in tensors.values():  # before any view of them is taken
+                t.share_memory_()
+        self.learner = Learner(config, self.net, tensors)
+        self._pool = None  # the helper processes, started at the first update (rl_lab.agents.workers)
+        self._loss_R = np.full(R, np.nan)
         self.pos_R = np.zeros(R, dtype=np.int64)  # next slot to write
         self.size_R = np.zeros(R, dtype=np.int64)  # filled slots
         self.updates_R = np.zeros(R, dtype=np.int64)  # gradient steps taken (Adam's t)
@@ -247,47 +391,13 @@ class DQN(Agent):
         self.pos_R[rows] = (self.pos_R[rows] + 1) % self.cfg.buffer_size
         self.size_R[rows] = np.minimum(self.size_R[rows] + 1, self.cfg.buffer_size)
 
-    def _targets(self, r, s2, term, online: torch.Tensor | None = None, target: torch.Tensor | None = None) -> torch.Tensor:
-        """y = r + gamma (1 - terminated) max_a' Q(s', a'; theta^-)  (Double: the online argmax)."""
-        online = self.online if online is None else online
-        target = self.target if target is None else target
-        q_next_RBA = self.net.forward(self.net.views(target), s2)
-        if self.cfg.double:
-            a_star = self.net.forward(self.net.views(online), s2).argmax(dim=-1, keepdim=True)
-            q_next = q_next_RBA.gather(-1, a_star).squeeze(-1)
-        else:
-            q_next = q_next_RBA.max(dim=-1).values
-        return r + self.cfg.gamma * (1.0 - term) * q_next
+    def _targets(self, r, s2, term) -> torch.Tensor:
+        return self.learner.targets(r, s2, term)
 
     def losses(self, s, a, r, s2, term, runs: torch.Tensor | None = None) -> torch.Tensor:
-        """Per-run mean losses ``(R,)`` on minibatches ``(R, B, ...)``; fills ``self.grad``
-        with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the stacked
-        loss is the sum of the per-run means: no 1/R, no cross terms).
-
-        With ``runs`` (indices, n of them), the minibatches are ``(n, B, ...)`` of those
-        runs only: their parameters are gathered, and only their gradient rows written."""
-        B = s.shape[1]
-        with torch.no_grad():
-            online = self.online if runs is None else self.online.index_select(0, runs)
-            target = self.target if runs is None else self.target.index_select(0, runs)
-            grad = self.grad if runs is None else torch.empty_like(online)
-            y = self._targets(r, s2, term, online, target)
-            p = self.net.views(online)
-            q_RBA, hs = self.net.forward_cached(p, s)
-            td = q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
-            if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
-                delta = self.cfg.huber_delta
-                abs_td = td.abs()
-                per_sample = torch.where(abs_td < delta, 0.5 * td.square(), delta * (abs_td - 0.5 * delta))
-                dtd = td.clamp(-delta, delta)
-            else:  # the article's MSE, (y - Q(s, a))^2
-                per_sample = td.square()
-                dtd = 2.0 * td
-            dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / B).unsqueeze(-1))
-            self.net.backward(p, hs, dq, self.net.views(grad))
-            if runs is not None:
-                self.grad.index_copy_(0, runs, grad)
-            return per_sample.mean(dim=1)
+        """Per-run mean losses on minibatches ``(R, B, ...)`` (or ``(n, B, ...)`` of the
+        runs ``runs``); fills ``self.grad`` (see :meth:`Learner.losses`)."""
+        return self.learner.losses(s, a, r, s2, term, runs=runs)
 
     def _lr(self, t_R: np.ndarray) -> np.ndarray:
         """Step size at each run's update number t (0-based)."""
@@ -296,39 +406,23 @@ class DQN(Agent):
             return c.lr + (c.lr_end - c.lr) * np.minimum(t_R / c.lr_horizon, 1.0)
         return np.full(t_R.shape, c.lr)
 
-    def _adam(self, active_R: np.ndarray) -> None:
-        """One Adam step (Kingma & Ba; torch.optim.Adam's update) for the active runs only.
-
-        Adam's state is elementwise, so R runs on one flat tensor are R
-        independent optimizers as long as each run has its own step count t
-        (bias corrections) and inactive runs are left out. Torch's fused kernel
-        takes one step count per tensor, so it gets each run's (P,) row; with a
-        linear step-size schedule the runs' step sizes differ and each group of
-        equal step size is one call.
-        """
-        b1, b2 = ADAM_BETAS
+    def _count_step(self, active_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """This update's step sizes and Adam step counts; advances the active runs' counts."""
         lr_R = self._lr(self.updates_R)
         self.updates_R = self.updates_R + active_R
-        idx = np.flatnonzero(active_R)
         self.adam_t.add_(torch.as_tensor(active_R, dtype=self.adam_t.dtype, device=self.device))
-        if self._fused:
-            groups = [idx] if self.cfg.lr_schedule == "constant" else [idx[lr_R[idx] == v] for v in np.unique(lr_R[idx])]
-            for g in groups:
-                p, grad, m, v, t = ([lst[k] for k in g] for lst in self._adam_lists)
-                torch._fused_adam_(p, grad, m, v, [], t, amsgrad=False, lr=float(lr_R[g[0]]), beta1=b1, beta2=b2,
-                                   weight_decay=0.0, eps=self.cfg.adam_eps, maximize=False)
-            return
-        # fallback without the fused kernel: the same update with per-run coefficients
-        # (coefficient 0 leaves an inactive run's parameters and moments as they are)
-        t_R = np.maximum(self.updates_R, 1)
-        coef = np.stack([np.where(active_R, 1.0 - b1, 0.0), np.where(active_R, 1.0 - b2, 0.0),
-                         1.0 / np.sqrt(1.0 - b2**t_R), np.where(active_R, lr_R / (1.0 - b1**t_R), 0.0)],
-                        axis=1).astype(np.float32)
-        w1, w2, inv_sqrt_bc2, step = torch.as_tensor(coef, device=self.device).split(1, dim=1)
-        self.adam_m.lerp_(self.grad, w1)
-        self.adam_v.lerp_(self.grad * self.grad, w2)
-        denom = (self.adam_v.sqrt() * inv_sqrt_bc2).add_(self.cfg.adam_eps)
-        self.online.addcdiv_(self.adam_m * step, denom, value=-1.0)
+        return lr_R, self.updates_R
+
+    def _settle(self, active_R: np.ndarray, loss_R: np.ndarray) -> np.ndarray:
+        """Records the losses; a run whose loss is not finite took no step (its counts go
+        back) and is reported as diverged."""
+        bad = active_R & ~np.isfinite(loss_R)
+        self.last_loss_R = np.where(active_R & ~bad, loss_R, self.last_loss_R)
+        if bad.any():
+            self.updates_R = self.updates_R - bad
+            self.adam_t.sub_(torch.as_tensor(bad, dtype=self.adam_t.dtype, device=self.device))
+            raise DivergenceError(runs=np.flatnonzero(bad), quantity="dqn loss")
+        return loss_R
 
     def _sync_target(self, runs_R: np.ndarray) -> None:
         if not runs_R.any():
@@ -367,18 +461,18 @@ class DQN(Agent):
             self._sync_target(mask_R & (self.env_steps_R % self.cfg.target_every == 0))
 
     def _update(self, u_RB: np.ndarray, active_R: np.ndarray) -> None:
-        R, B, O = self.num_runs, self.cfg.batch_size, self.n_obs
         # uniform indices over each run's filled slots, from that run's own stream
         idx_RB = np.minimum((u_RB * self.size_R[:, None]).astype(np.int64), np.maximum(self.size_R - 1, 0)[:, None])
-        # Runs finish at different times (a run of long episodes reaches E last): once a
-        # quarter of them are idle, only the active ones are computed, so the tail of an
-        # experiment costs what its live runs cost, not all R.
-        runs = np.flatnonzero(active_R) if active_R.sum() * COMPACT_DEN < R * COMPACT_NUM else None
-        sel_R = slice(None) if runs is None else runs
-        rows = torch.as_tensor((idx_RB[sel_R] + self._row0_R[sel_R, None]).reshape(-1), device=self.device)
-        mb = self.replay.index_select(0, rows).view(-1, B, self.width)
-        self.update_minibatch(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
-                              mb[..., 2 * O + 2], active_R, runs=runs)
+        rows_RB = idx_RB + self._row0_R[:, None]
+        lr_R, t_R = self._count_step(active_R)
+        if self.workers > 1:
+            if self._pool is None:
+                self._pool = UpdatePool(self)
+            # the helpers take their runs' share while this process computes its own
+            self._pool.step(rows_RB, active_R, lr_R, t_R, self._loss_R)
+        else:
+            self.learner.step(0, self.num_runs, rows_RB, active_R, lr_R, t_R, self._loss_R)
+        self._settle(active_R, self._loss_R)
 
     def update_minibatch(self, s, a, r, s2, term, active_R: np.ndarray, runs: np.ndarray | None = None) -> np.ndarray:
         """One gradient step of every active run on its minibatch ``(R, B, ...)``
@@ -387,18 +481,21 @@ class DQN(Agent):
         of the Adam step, so nothing reaches their parameters. With ``runs`` (the active
         runs' indices), the minibatches hold those runs only and nothing else is computed.
         Returns the losses ``(R,)`` (NaN for runs not computed)."""
+        lr_R, t_R = self._count_step(active_R)
+        loss_np = np.full(self.num_runs, np.nan)
         if runs is None:
-            loss_np = self.losses(s, a, r, s2, term).cpu().numpy()
+            loss_np[:] = self.losses(s, a, r, s2, term).cpu().numpy()
         else:
-            loss_np = np.full(self.num_runs, np.nan)
             sel = torch.as_tensor(runs, device=self.device)
             loss_np[runs] = self.losses(s, a, r, s2, term, runs=sel).cpu().numpy()
-        bad = active_R & ~np.isfinite(loss_np)
-        if bad.any():
-            raise DivergenceError(runs=np.flatnonzero(bad), quantity="dqn loss")
-        self.last_loss_R = np.where(active_R, loss_np, self.last_loss_R)
-        self._adam(active_R)
-        return loss_np
+        self.learner.adam(0, self.num_runs, active_R & np.isfinite(loss_np), lr_R, t_R)
+        return self._settle(active_R, loss_np)
+
+    def close(self) -> None:
+        """Stops the update helpers (``agent.workers``); the agent still acts afterwards."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None
 
     def end_episodes(self, done_R: np.ndarray) -> None:
         done_R = np.asarray(done_R, dtype=bool)

@@ -1,0 +1,204 @@
+"""Helper processes that share DQN's gradient step (``agent.workers``).
+
+Most of a DQN experiment's time is its gradient step (about 80% on CartPole),
+and one process runs it on one core: a second torch thread splits each small
+kernel in two and mostly waits (measured here: 2 threads ran the article's
+experiment *slower* than 1). What does use a second core is a second process
+with its own share of the runs: R runs are independent, so the helper takes the
+runs ``[lo, hi)`` of the step while this process computes its own, both on the
+same tensors (parameters, Adam's state, the replay buffer) in shared memory.
+
+One step is: this process samples every run's minibatch rows and advances the
+step counts (the runs' random streams stay in one place), writes them into a
+small shared control block, posts each helper's semaphore, computes its own
+runs, and takes the helpers' "done" semaphore. Both sides poll a semaphore for
+a few ms before they sleep on it: a sleeping process woken by a post started
+~0.3 ms late here (an idle virtual CPU), against a ~1.2 ms share of a step.
+The environment, acting, the replay writes, target syncs, state and checkpoints
+stay in this process, so none of them knows the helpers exist, and a run's
+numbers are the same with 1 or N workers, bit for bit (tested).
+
+Measured on this 2-core machine (``benchmarks/bench_dqn.py``): the article's
+20 runs step at ~7,600 env steps/s in one process, ~9,800/s with one helper.
+
+Helpers are forked at the first update, ignore SIGINT (Ctrl-C is this process's
+to handle: it checkpoints and stops), leave when this process does, and send an
+exception's traceback back to it, where it is raised.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import signal
+import time
+import traceback
+import weakref
+from typing import Any
+
+import numpy as np
+import torch
+
+from rl_lab.config import ConfigError
+
+log = logging.getLogger(__name__)
+
+AUTO_MIN_RUNS = 4  # runs per process below which agent.workers=null keeps one process
+_STEP, _STOP = 0, 1
+_WAIT_S = 1.0  # how often a waiting side checks that the other is still alive
+SPIN_S = 0.005  # how long a waiting side polls before it sleeps (a step is ~2 ms)
+
+
+def _shared_bytes(tensors: dict[str, torch.Tensor]) -> int:
+    return sum(t.numel() * t.element_size() for t in tensors.values())
+
+
+def update_workers(requested: int | None, num_runs: int, device: torch.device,
+                   tensors: dict[str, torch.Tensor]) -> int:
+    """The number of processes for the gradient step. ``None`` (auto): torch's thread
+    count for this job (the CLI gives a lone job all cores, a parallel launcher's jobs
+    a share), on CPU, with at least AUTO_MIN_RUNS runs per process, if shared memory
+    has room; else 1."""
+    need = _shared_bytes(tensors)
+    shm = shutil.disk_usage("/dev/shm").free if os.path.isdir("/dev/shm") else None
+    if requested is None:
+        n = min(torch.get_num_threads(), num_runs // AUTO_MIN_RUNS)
+        if device.type != "cpu" or n < 2:
+            return 1
+        if shm is not None and need * 1.25 > shm:
+            log.warning("agent.workers: one process (the %.0f MB of DQN state do not fit in /dev/shm's %.0f MB free)",
+                        need / 1e6, shm / 1e6)
+            return 1
+        return n
+    if requested > 1:
+        if device.type != "cpu":
+            raise ConfigError(f"agent.workers={requested} shares the update between CPU processes; "
+                              f"with agent.device={device.type} use agent.workers=1")
+        if requested > num_runs:
+            raise ConfigError(f"agent.workers={requested} must be at most runner.runs={num_runs} "
+                              "(each process takes at least one run)")
+        if shm is not None and need * 1.25 > shm:
+            raise ConfigError(f"agent.workers={requested} puts the DQN state ({need / 1e6:.0f} MB) in shared memory, "
+                              f"but /dev/shm has {shm / 1e6:.0f} MB free; lower agent.buffer_size or use agent.workers=1")
+    return requested
+
+
+def _shutdown(procs, op: np.ndarray, gos) -> None:
+    op[0] = _STOP
+    for go in gos:
+        go.release()
+    for p in procs:
+        p.join(timeout=5)
+        if p.is_alive():
+            p.terminate()
+
+
+class UpdatePool:
+    """This process plus ``agent.workers - 1`` helpers, each owning a contiguous share
+    of the runs of ``agent.learner`` (see the module docstring)."""
+
+    def __init__(self, agent: Any):
+        R, W, B = agent.num_runs, agent.workers, agent.cfg.batch_size
+        self.learner = agent.learner
+        self.bounds = np.linspace(0, R, W + 1).round().astype(int)  # process i: runs [bounds[i], bounds[i+1])
+        ctl = {"op": torch.zeros(1, dtype=torch.int64), "rows": torch.zeros(R, B, dtype=torch.int64),
+               "active": torch.zeros(R, dtype=torch.bool), "lr": torch.zeros(R, dtype=torch.float64),
+               "t": torch.zeros(R, dtype=torch.float64), "loss": torch.zeros(R, dtype=torch.float64),
+               "error": torch.zeros(4096, dtype=torch.uint8)}
+        for t in ctl.values():
+            t.share_memory_()
+        self.ctl = {k: v.numpy() for k, v in ctl.items()}
+        # every process one thread: the cores go to processes, not to splitting small kernels
+        torch.set_num_threads(1)
+        # fork: the helper starts at once, inherits the shared tensors, and needs no importable
+        # __main__ (spawn re-imports the user's script, which then must guard itself); it
+        # runs torch ops on one thread only, which is how torch's DataLoader workers use fork too
+        ctx = torch.multiprocessing.get_context("fork")
+        self.gos = [ctx.Semaphore(0) for _ in range(W - 1)]
+        self.done = ctx.Semaphore(0)
+        spec = (agent.cfg, agent.n_obs, agent.n_actions, R)
+        tensors = {name: getattr(agent.learner, name) for name in agent.learner.TENSORS}
+        self.procs = []
+        for i in range(1, W):
+            p = ctx.Process(target=_helper_main, name=f"rl-lab-dqn-update-{i}", daemon=True,
+                            args=(spec, int(self.bounds[i]), int(self.bounds[i + 1]), tensors, ctl,
+                                  self.gos[i - 1], self.done, os.getpid()))
+            p.start()
+            self.procs.append(p)
+        log.info("dqn update: %d processes, runs split %s", W, np.diff(self.bounds).tolist())
+        self._finalizer = weakref.finalize(self, _shutdown, self.procs, self.ctl["op"], self.gos)
+
+    def step(self, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray,
+             loss_R: np.ndarray) -> None:
+        c = self.ctl
+        c["rows"][...] = rows_RB
+        c["active"][...] = active_R
+        c["lr"][...] = lr_R
+        c["t"][...] = t_R
+        c["op"][0] = _STEP
+        for go in self.gos:  # a semaphore release/acquire pair orders the writes above
+            go.release()
+        mine = int(self.bounds[1])
+        self.learner.step(0, mine, rows_RB, active_R, lr_R, t_R, loss_R)
+        for _ in self.procs:
+            _acquire(self.done, self._check_alive)
+        if c["error"][0]:
+            msg = bytes(c["error"]).rstrip(b"\0").decode(errors="replace")
+            raise RuntimeError(f"dqn update helper failed:\n{msg}")
+        loss_R[mine:] = c["loss"][mine:]
+
+    def _check_alive(self) -> bool:
+        dead = [p for p in self.procs if not p.is_alive()]
+        if dead:
+            raise RuntimeError(f"dqn update helper {dead[0].name} exited (code {dead[0].exitcode}); "
+                               "rerun with agent.workers=1 to compute the update in this process")
+        return True
+
+    def close(self) -> None:
+        self._finalizer()
+
+
+def _acquire(sem, alive) -> bool:
+    """Takes ``sem``: polls it for up to SPIN_S first, then blocks (checking ``alive()``
+    every _WAIT_S). Polling keeps the core awake: a blocked process woken by a post took
+    ~0.3 ms here (an idle virtual CPU), against a ~1.3 ms share of a step."""
+    if sem.acquire(False):
+        return True
+    end = time.perf_counter() + SPIN_S
+    while time.perf_counter() < end:
+        if sem.acquire(False):
+            return True
+    while not sem.acquire(timeout=_WAIT_S):
+        if not alive():
+            return False
+    return True
+
+
+def _helper_main(spec, lo: int, hi: int, tensors: dict[str, torch.Tensor], ctl: dict[str, torch.Tensor],
+                 go, done, parent: int) -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the main process checkpoints and stops us
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the main process's checkpointing handler
+    torch.set_num_threads(1)
+    # the main process flushes denormals around its update (see DQN.learn); this process only updates
+    torch.set_flush_denormal(True)
+    from rl_lab.agents.dqn import Learner, StackedNetwork
+    from rl_lab.agents.networks import QNetwork
+
+    cfg, n_obs, n_actions, R = spec
+    net = StackedNetwork(QNetwork(n_obs, n_actions, cfg.hidden, cfg.dueling), R, torch.device("cpu"))
+    learner = Learner(cfg, net, tensors)
+    c = {k: v.numpy() for k, v in ctl.items()}
+    while True:
+        # the main process gone (killed): nothing to wait for
+        if not _acquire(go, lambda: os.getppid() == parent):
+            return
+        if c["op"][0] == _STOP:
+            return
+        try:
+            learner.step(lo, hi, c["rows"], c["active"], c["lr"], c["t"], c["loss"])
+        except BaseException:
+            msg = traceback.format_exc().encode()[: c["error"].size - 1]
+            c["error"][: len(msg)] = np.frombuffer(msg, dtype=np.uint8)
+        finally:
+            done.release()
