@@ -70,6 +70,8 @@ def config_hash(resolved: dict[str, Any]) -> str:
     for volatile in ("progress", "threads", "resume", "checkpoint_every", "checkpoint_interval_s", "log_every"):
         runner.pop(volatile, None)
     keep["runner"] = runner
+    # how many processes share DQN's update does not change its numbers (tests/test_dqn_workers.py)
+    keep["agent"] = {k: v for k, v in dict(keep.get("agent", {})).items() if k != "workers"}
     keep["experiment"] = resolved.get("tracking", {}).get("experiment")
     text = json.dumps(keep, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -320,10 +320,18 @@ class RunnerConfig:
     eval_every: int = field(0, ge=0)
     eval_every_episodes: int = field(10, ge=1)
     keep_best: bool = True  # with eval_every: the saved agent is each run's best by periodic evaluation
+    # with eval_every: a run whose periodic greedy check averages at least this stops learning, set back
+    # to the checked weights (early stopping); it plays on, epsilon-greedy, for the curve; null: never
+    stop_learning_at: Optional[float] = None
     eval_episodes: int = field(100, ge=0)  # greedy (epsilon = 0) episodes per run after training, fresh seeds; 0: none
     save_agents: bool = True  # save each run's learned state (agents/run-<k>.npz) and log it
     value_slice: bool = True  # plot V(s) = max_a Q(s, a) along one state component (agents with Q values)
     value_slice_index: Optional[int] = field(None, ge=0)  # that component; null: the env's angle
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.stop_learning_at is not None and self.eval_every == 0:
+            return [("stop_learning_at", f"={self.stop_learning_at} needs periodic checks: set runner.eval_every > 0")]
+        return []
 
 
 @dataclass

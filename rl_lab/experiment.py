@@ -212,7 +212,7 @@ def find_resume(cfg: RLLabConfig, resolved: dict, identity: str, tracker) -> dic
     if payload["config_hash"] != identity:
         diff = ckpt.config_diff(payload["config"], resolved)
         diff = [d for d in diff if not d.split(":")[0].startswith(("runner.progress", "runner.threads", "runner.resume",
-                                                                  "runner.checkpoint_every", "runner.checkpoint_interval_s", "runner.log_every",
+                                                                  "runner.checkpoint_every", "runner.checkpoint_interval_s", "runner.log_every", "agent.workers",
                                                                   "tracking.uri", "tracking.run_name", "tracking.artifact"))]
         raise ConfigError(
             f"runner.resume={mode}: the config differs from the checkpoint's ({'; '.join(diff)}); MLflow params "
@@ -283,6 +283,7 @@ def run_experiment(
             make_env=lambda: make_env(cfg.env, rc.runs),
             seeds=built.seeds, every=rc.eval_every, episodes=rc.eval_every_episodes, total_episodes=rc.episodes,
             on_check=lambda check, count, returns_RM: tracker.log_check(count, returns_RM),
+            stop_at=rc.stop_learning_at,
         )
     runner = Runner(
         env=built.env,
@@ -381,6 +382,10 @@ def run_experiment(
                 if ok[k] and np.isfinite(periodic.best_score_R[k]):
                     child["best_periodic_eval"] = float(periodic.best_score_R[k])
                     child["best_check_episode"] = float((periodic.best_check_R[k] + 1) * rc.eval_every)
+                if rc.stop_learning_at is not None and periodic.frozen_R[k]:
+                    child["stopped_learning_episode"] = float((periodic.frozen_check_R[k] + 1) * rc.eval_every)
+            if rc.stop_learning_at is not None:
+                summary["runs_stopped_learning"] = float(periodic.frozen_R[ok].sum())
             if rc.eval_episodes > 0:  # the best agents on the same fresh seeds as the final ones
                 best_eval = evaluate(best, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
                                      env_seeds=eval_seeds(built.seeds), seeds=built.seeds)

@@ -8,6 +8,13 @@ batch (a second agent instance holding the snapshots, M greedy episodes on
 fresh per-check seeds). A run's best snapshot by mean greedy return is kept,
 like Stable-Baselines3's EvalCallback keeps ``best_model``.
 
+With ``stop_at`` (``runner.stop_learning_at``), a run whose check averages at
+least that stops learning (``frozen_R``; the runner stops passing it to
+``learn``), and its live state is set back to the snapshot that scored, as
+Keras' EarlyStopping restores its best weights; SB3's
+StopTrainingOnRewardThreshold stops a whole training the same way. The run
+plays on with its exploration, so its curve continues.
+
 Run k's snapshots, seeds and scores depend only on run k, so periodic
 evaluation keeps the batch invariance of the runner.
 """
@@ -60,6 +67,7 @@ class PeriodicEval:
         episodes: int,
         total_episodes: int,
         on_check: Optional[Callable[[int, int, np.ndarray], None]] = None,
+        stop_at: Optional[float] = None,
     ):
         self.agent, self.make_eval_agent, self.make_env = agent, make_eval_agent, make_env
         self.seeds = np.asarray(seeds)
@@ -72,6 +80,9 @@ class PeriodicEval:
         self.best_check_R = np.full(runs, -1)
         self.best_rows: list[Optional[dict[str, Any]]] = [None] * runs
         self.pending: dict[int, dict[int, dict[str, Any]]] = {}  # check -> run -> rows
+        self.stop_at = stop_at
+        self.frozen_R = np.zeros(runs, dtype=bool)  # stopped learning (stop_at reached)
+        self.frozen_check_R = np.full(runs, -1)  # the check that stopped it
         self._eval_agent = None
 
     def on_episodes(self, runs: np.ndarray, counts: np.ndarray, live_or_failed: np.ndarray) -> None:
@@ -102,14 +113,30 @@ class PeriodicEval:
             result = evaluate(self._eval_agent, self.make_env(), episodes=self.episodes,
                               env_seeds=check_seeds(self.seeds, check), seeds=self.seeds)
             mean_R = result.returns_RE.mean(axis=1)
+            freeze = []
             for k in have:
                 self.scores_RC[k, check] = mean_R[k]
                 if mean_R[k] > self.best_score_R[k]:  # ties keep the earlier snapshot
                     self.best_score_R[k], self.best_check_R[k] = mean_R[k], check
                     self.best_rows[k] = have[k]
+                if self.stop_at is not None and not self.frozen_R[k] and mean_R[k] >= self.stop_at:
+                    freeze.append(k)
+            if freeze:
+                self._freeze(freeze, have, check)
             if self.on_check is not None:
                 self.on_check(check, (check + 1) * self.every, np.where(skip_R[:, None], np.nan, result.returns_RE))
             del self.pending[check]
+
+    def _freeze(self, runs: list[int], have: dict[int, dict[str, Any]], check: int) -> None:
+        """Runs ``runs`` stop learning; their live state goes back to this check's snapshot
+        (the run went on learning while slower runs reached the check), the other runs'
+        state is loaded back as it is."""
+        current = self.agent.state_dict()
+        n = len(self.seeds)
+        rows = [have[k] if k in runs else run_rows(current, k, n) for k in range(n)]
+        self.agent.load_state_dict(stack_rows(rows, current))
+        self.frozen_R[runs] = True
+        self.frozen_check_R[runs] = check
 
     def best_state(self) -> dict[str, Any]:
         """Full-batch state with each run's best snapshot (its final state where it has none)."""
@@ -124,6 +151,7 @@ class PeriodicEval:
             "best_check_R": self.best_check_R.copy(),
             "best_rows": [r if r is not None else {} for r in self.best_rows],
             "pending": [[c, [[k, rows] for k, rows in have.items()]] for c, have in self.pending.items()],
+            "frozen_R": self.frozen_R.copy(), "frozen_check_R": self.frozen_check_R.copy(),
         }
 
     def load_state(self, st: dict[str, Any]) -> None:
@@ -132,3 +160,6 @@ class PeriodicEval:
         self.best_check_R = np.array(st["best_check_R"])
         self.best_rows = [r or None for r in st["best_rows"]]
         self.pending = {int(c): {int(k): rows for k, rows in have} for c, have in st["pending"]}
+        if "frozen_R" in st:
+            self.frozen_R = np.array(st["frozen_R"], dtype=bool)
+            self.frozen_check_R = np.array(st["frozen_check_R"])

@@ -278,7 +278,9 @@ class Runner:
                 self.vector_steps += 1
                 mask_R = live_R & ~self.autoreset_R
                 if not greedy:
-                    self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R))
+                    # a run that reached runner.stop_learning_at plays on without learning
+                    learn_R = mask_R if self.periodic is None else mask_R & ~self.periodic.frozen_R
+                    self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, learn_R))
                 ep_return_R += np.where(mask_R, reward_R, 0.0)
                 ep_length_R += mask_R
                 steps_R += mask_R

@@ -148,3 +148,15 @@ def test_cli_with_a_helper_gives_the_same_curves_and_survives_ctrl_c(tmp_path):
     again = subprocess.run(cmd, cwd=two, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     pd.testing.assert_frame_equal(pd.read_csv(next(two.rglob("curves.csv"))), reference)
+
+
+def test_the_number_of_workers_is_not_part_of_an_experiments_identity():
+    """A run checkpointed with 2 processes may resume with 1 (same numbers), not with another lr."""
+    from rl_lab.checkpoint import config_hash
+
+    def resolved(**agent):
+        return {"env": {"name": "cartpole"}, "agent": {"name": "dqn", "lr": 5e-4, "workers": None, **agent},
+                "schedule": {"name": "constant"}, "runner": {"runs": 8}, "tracking": {"experiment": "x"}}
+
+    assert config_hash(resolved(workers=2)) == config_hash(resolved(workers=1)) == config_hash(resolved())
+    assert config_hash(resolved(lr=1e-3)) != config_hash(resolved())

@@ -80,7 +80,10 @@ def test_periodic_scores_are_batch_invariant(tmp_path):
     assert np.isfinite(periodic.scores_RC).all()
 
 
-def test_periodic_state_survives_a_checkpoint():
+@pytest.mark.parametrize("stop_at", [None, 0.0])
+def test_periodic_state_survives_a_checkpoint(stop_at):
+    """Scores, best snapshots, and (stop_at: every run stops at its first check) which
+    runs stopped learning: a resumed run continues exactly."""
     from rl_lab import checkpoint as ckpt
     from rl_lab.periodic import PeriodicEval
     from rl_lab.runner import Runner
@@ -91,19 +94,80 @@ def test_periodic_state_survives_a_checkpoint():
         built = build(cfg)
         periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 2),
                                 make_env=lambda: make_env(cfg.env, 2), seeds=built.seeds, every=30, episodes=4,
-                                total_episodes=120)
+                                total_episodes=120, stop_at=stop_at)
         runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
                         env_seeds=built.env_seeds, periodic=periodic, **kw)
         return runner, periodic
 
     reference_runner, reference = fresh()
-    reference_runner.run()
+    reference_result = reference_runner.run()
     saved = []
     first, _ = fresh(checkpoint=lambda: saved.append(ckpt.from_safe(ckpt.to_safe(first.checkpoint_state()))),
                      checkpoint_every=45)
     first.run()
     resumed, periodic = fresh()
     resumed.restore(saved[0])
-    resumed.run()
+    if stop_at is not None:
+        assert periodic.frozen_R.all()  # restored: both stopped at the first check, before the checkpoint
+    result = resumed.run()
+    np.testing.assert_array_equal(result.returns_RE, reference_result.returns_RE)
     np.testing.assert_array_equal(periodic.scores_RC, reference.scores_RC)
     np.testing.assert_array_equal(periodic.best_state()["q_RSA"], reference.best_state()["q_RSA"])
+
+
+def periodic_run(cfg, runs, stop_at=None):
+    from rl_lab.periodic import PeriodicEval
+    from rl_lab.runner import Runner
+
+    built = build(cfg)
+    periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * runs),
+                            make_env=lambda: make_env(cfg.env, runs), seeds=built.seeds, every=30, episodes=4,
+                            total_episodes=120, stop_at=stop_at)
+    result = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
+                    env_seeds=built.env_seeds, periodic=periodic).run()
+    return built, periodic, result
+
+
+def test_stop_learning_at_freezes_a_run_at_the_check_that_reached_it():
+    """runner.stop_learning_at: a run stops learning at its first check scoring >= the
+    threshold, with its weights set back to that check's snapshot, and plays on; the
+    other runs' numbers do not change at all."""
+    cfg = make_cfg("runner.runs=3", *OVR, "tracking.enabled=false")
+    _, reference, ref_result = periodic_run(cfg, 3)
+    best_R = reference.scores_RC.max(axis=1)
+    threshold = float(np.sort(best_R)[1])  # the middle run's best: at least one run freezes, the lowest does not
+    expect_R = best_R >= threshold
+    assert expect_R.any() and not expect_R.all()
+    built, periodic, result = periodic_run(cfg, 3, stop_at=threshold)
+    np.testing.assert_array_equal(periodic.frozen_R, expect_R)
+    for k in range(3):
+        if not expect_R[k]:  # untouched: the same run, bit for bit
+            np.testing.assert_array_equal(result.returns_RE[k], ref_result.returns_RE[k])
+            np.testing.assert_array_equal(built.agent.state_dict()["q_RSA"][k], reference.agent.state_dict()["q_RSA"][k])
+            continue
+        check = int(np.flatnonzero(reference.scores_RC[k] >= threshold)[0])
+        assert periodic.frozen_check_R[k] == check
+        upto = 30 * (check + 1)  # identical up to the check; it plays all its episodes
+        np.testing.assert_array_equal(result.returns_RE[k, :upto], ref_result.returns_RE[k, :upto])
+        assert np.isfinite(result.returns_RE[k]).all()
+        # the final weights are the snapshot that scored: its check, on its seeds, scores the same again
+        res = evaluate(built.agent, make_env(cfg.env, 3), episodes=4, env_seeds=check_seeds(built.seeds, check),
+                       seeds=built.seeds)
+        assert res.returns_RE[k].mean() == pytest.approx(reference.scores_RC[k, check])
+        assert (periodic.scores_RC[k, check:] == reference.scores_RC[k, check]).sum() >= 1
+
+
+def test_stop_learning_at_reaches_mlflow_and_needs_periodic_checks(tmp_path):
+    from rl_lab.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"runner\.stop_learning_at: =100.0 needs periodic checks"):
+        make_cfg("runner.stop_learning_at=100", "runner.eval_every=0")
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    cfg = make_cfg("runner.runs=3", *OVR, "runner.stop_learning_at=0", f"tracking.uri={uri}",
+                   f"tracking.artifact_location={tmp_path / 'art'}")
+    rep = run_experiment(cfg, output_dir=tmp_path / "out", resolved={"runner": {"runs": 3}})
+    assert rep.summary["runs_stopped_learning"] == 3  # every check scores >= 0: all stop at the first one
+    client = MlflowClient(uri)
+    for run_id in rep.child_run_ids:
+        assert client.get_run(run_id).data.metrics["stopped_learning_episode"] == 30
+    assert client.get_run(rep.parent_run_id).data.metrics["runs_stopped_learning"] == 3
