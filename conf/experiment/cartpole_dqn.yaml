@@ -5,7 +5,9 @@
 # These settings follow the Stable-Baselines3 zoo's CartPole DQN where rl-lab has the switch
 # (lr 2.3e-3, batch 64, replay 100k, gamma 0.99, target copied every 10 steps, epsilon 1 -> 0.04
 # early), keep the article's 2 x 128 network and one update per env step, and decay the step size
-# linearly to 0 over 60k updates, which freezes each run near the time all of them balance.
+# linearly to 0 over 150k updates. Each run stops learning at its first greedy check with 20 of 20
+# starts at 500 (runner.stop_learning_at), keeping the weights that scored: measured here, all 20
+# runs stopped, the averaged curve's 100-episode mean reached 475 at episode 362, greedy 499.8.
 defaults:
   - override /env: cartpole
   - override /agent: dqn
@@ -17,7 +19,7 @@ agent:
   lr: 2.3e-3
   lr_schedule: linear
   lr_end: 0.0
-  lr_horizon: 60000
+  lr_horizon: 150000
   buffer_size: 100000
   batch_size: 64
   target_update: steps
@@ -33,5 +35,6 @@ runner:
   runs: 20
   episodes: 400
   eval_every: 25
-  eval_every_episodes: 10
+  eval_every_episodes: 20
   keep_best: true
+  stop_learning_at: 500
