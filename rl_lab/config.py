@@ -330,7 +330,7 @@ class RunnerConfig:
 
     def check(self) -> list[tuple[str, str]]:
         if self.stop_learning_at is not None and self.eval_every == 0:
-            return [("stop_learning_at", f"={self.stop_learning_at} needs periodic checks: set runner.eval_every > 0")]
+            return [("stop_learning_at", f"{self.stop_learning_at} needs periodic greedy checks: set runner.eval_every > 0")]
         return []
 
 

@@ -160,7 +160,7 @@ def test_stop_learning_at_freezes_a_run_at_the_check_that_reached_it():
 def test_stop_learning_at_reaches_mlflow_and_needs_periodic_checks(tmp_path):
     from rl_lab.config import ConfigError
 
-    with pytest.raises(ConfigError, match=r"runner\.stop_learning_at: =100.0 needs periodic checks"):
+    with pytest.raises(ConfigError, match=r"runner\.stop_learning_at: 100.0 needs periodic greedy checks: set runner\.eval_every > 0"):
         make_cfg("runner.stop_learning_at=100", "runner.eval_every=0")
     uri = f"sqlite:///{tmp_path / 'm.db'}"
     cfg = make_cfg("runner.runs=3", *OVR, "runner.stop_learning_at=0", f"tracking.uri={uri}",

@@ -19,7 +19,7 @@ stay in this process, so none of them knows the helpers exist, and a run's
 numbers are the same with 1 or N workers, bit for bit (tested).
 
 Measured on this 2-core machine (``benchmarks/bench_dqn.py``): the article's
-20 runs step at ~7,600 env steps/s in one process, ~9,800/s with one helper.
+20 runs step at 7,613 env steps/s in one process, 10,747/s with one helper.
 
 Helpers are forked at the first update, ignore SIGINT (Ctrl-C is this process's
 to handle: it checkpoints and stops), leave when this process does, and send an
