@@ -79,14 +79,15 @@ def format_summary(report, cfg) -> str:
             f"{s['eval_return_ci_high']:.1f}]"
             + (f", {s['eval_success_rate']:.1%} of starts lasted the whole episode" if "eval_success_rate" in s else "")
         )
+    kind = "greedy" if cfg.runner.eval_epsilon == 0 else f"epsilon {cfg.runner.eval_epsilon:g}"
     if "best_periodic_eval_mean" in s:
         lines.append(
-            f"  periodic greedy evaluation every {cfg.runner.eval_every} episodes: best per run, averaged "
+            f"  periodic {kind} evaluation every {cfg.runner.eval_every} episodes: best per run, averaged "
             f"{s['best_periodic_eval_mean']:.1f}  [CI {s['best_periodic_eval_ci_low']:.1f}, {s['best_periodic_eval_ci_high']:.1f}]"
         )
     if "runs_stopped_learning" in s:
-        lines.append(f"  {s['runs_stopped_learning']:.0f} of {cfg.runner.runs} runs stopped learning at a greedy check "
-                     f">= {cfg.runner.stop_learning_at:g} (runner.stop_learning_at)")
+        lines.append(f"  {s['runs_stopped_learning']:.0f} of {cfg.runner.runs} runs stopped learning at a check "
+                     f"({kind}) >= {cfg.runner.stop_learning_at:g} (runner.stop_learning_at)")
     if "best_agent_eval_return_mean" in s:
         lines.append(
             f"  best agents on the final evaluation's seeds: {s['best_agent_eval_return_mean']:.1f}  "

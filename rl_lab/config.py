@@ -315,14 +315,17 @@ class RunnerConfig:
     progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
     # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher
     threads: Optional[int] = field(None, ge=1)
-    # greedy evaluation during training: every N episodes of each run, eval_every_episodes
-    # greedy episodes on fresh seeds, logged per run (0: off)
+    # evaluation during training: every N episodes of each run, eval_every_episodes
+    # greedy (see eval_epsilon) episodes on fresh seeds, logged per run (0: off)
     eval_every: int = field(0, ge=0)
     eval_every_episodes: int = field(10, ge=1)
     keep_best: bool = True  # with eval_every: the saved agent is each run's best by periodic evaluation
-    # with eval_every: a run whose periodic greedy check averages at least this stops learning, set back
+    # with eval_every: a run whose periodic check averages at least this stops learning, set back
     # to the checked weights (early stopping); it plays on, epsilon-greedy, for the curve; null: never
     stop_learning_at: Optional[float] = None
+    # with eval_every: epsilon of the periodic checks (0: greedy); the training epsilon scores each
+    # snapshot as its curve will play it, so stop_learning_at and keep_best pick noise-robust agents
+    eval_epsilon: float = field(0.0, ge=0.0, le=1.0)
     eval_episodes: int = field(100, ge=0)  # greedy (epsilon = 0) episodes per run after training, fresh seeds; 0: none
     save_agents: bool = True  # save each run's learned state (agents/run-<k>.npz) and log it
     value_slice: bool = True  # plot V(s) = max_a Q(s, a) along one state component (agents with Q values)
@@ -330,7 +333,9 @@ class RunnerConfig:
 
     def check(self) -> list[tuple[str, str]]:
         if self.stop_learning_at is not None and self.eval_every == 0:
-            return [("stop_learning_at", f"{self.stop_learning_at} needs periodic greedy checks: set runner.eval_every > 0")]
+            return [("stop_learning_at", f"{self.stop_learning_at} needs periodic checks: set runner.eval_every > 0")]
+        if self.eval_epsilon > 0 and self.eval_every == 0:
+            return [("eval_epsilon", f"{self.eval_epsilon} is the epsilon of the periodic checks: set runner.eval_every > 0")]
         return []
 
 

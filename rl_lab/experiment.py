@@ -283,7 +283,7 @@ def run_experiment(
             make_env=lambda: make_env(cfg.env, rc.runs),
             seeds=built.seeds, every=rc.eval_every, episodes=rc.eval_every_episodes, total_episodes=rc.episodes,
             on_check=lambda check, count, returns_RM: tracker.log_check(count, returns_RM),
-            stop_at=rc.stop_learning_at,
+            stop_at=rc.stop_learning_at, epsilon=rc.eval_epsilon,
         )
     runner = Runner(
         env=built.env,

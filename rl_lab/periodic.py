@@ -2,11 +2,12 @@
 
 Every ``every`` episodes of a run, its agent state is snapshotted (the
 ``state_dict`` rows of that run). Runs reach the same episode count at
-different steps of the lockstep loop, so the snapshots of one check point
-wait until every live run has one; then all are evaluated together as one
-batch (a second agent instance holding the snapshots, M greedy episodes on
-fresh per-check seeds). A run's best snapshot by mean greedy return is kept,
-like Stable-Baselines3's EvalCallback keeps ``best_model``.
+different steps of the lockstep loop, so snapshots wait and are evaluated
+together, R at a time, as one batch (a second agent instance holding the
+snapshots in its rows, M greedy episodes on fresh seeds of each run and
+check); a snapshot never waits past its run's next check (see
+:meth:`PeriodicEval.evaluate_ready`). A run's best snapshot by mean greedy
+return is kept, like Stable-Baselines3's EvalCallback keeps ``best_model``.
 
 With ``stop_at`` (``runner.stop_learning_at``), a run whose check averages at
 least that stops learning (``frozen_R``; the runner stops passing it to
@@ -14,6 +15,11 @@ least that stops learning (``frozen_R``; the runner stops passing it to
 Keras' EarlyStopping restores its best weights; SB3's
 StopTrainingOnRewardThreshold stops a whole training the same way. The run
 plays on with its exploration, so its curve continues.
+
+With ``epsilon`` (``runner.eval_epsilon``) > 0 the checks play epsilon-greedy
+on their own streams: a snapshot is then scored the way the training curve
+will see it once it stops learning; a greedy check only shows an agent is
+perfect without the noise.
 
 Run k's snapshots, seeds and scores depend only on run k, so periodic
 evaluation keeps the batch invariance of the runner.
@@ -29,6 +35,13 @@ import numpy as np
 def check_seeds(seeds: np.ndarray, check: int) -> list[int]:
     """Env seeds of check point ``check``: a SeedSequence branch no other stream uses."""
     return [int(np.random.SeedSequence(int(s), spawn_key=(3, check)).generate_state(1)[0]) for s in seeds]
+
+
+def check_explore_rngs(seeds: np.ndarray, check: int) -> list[np.random.Generator]:
+    """Exploration streams of check point ``check`` (``runner.eval_epsilon`` > 0): fresh per
+    check and per run, so a run's check never depends on how long another run's checks were."""
+    return [np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(s), spawn_key=(4, check))))
+            for s in seeds]
 
 
 def run_rows(state: dict[str, Any], k: int, runs: int) -> dict[str, Any]:
@@ -56,6 +69,8 @@ def stack_rows(rows: list[dict[str, Any]], template: dict[str, Any]) -> dict[str
 
 
 class PeriodicEval:
+    """Checks every ``every`` episodes of a run, ``episodes`` episodes each (see the module)."""
+
     def __init__(
         self,
         *,
@@ -68,6 +83,7 @@ class PeriodicEval:
         total_episodes: int,
         on_check: Optional[Callable[[int, int, np.ndarray], None]] = None,
         stop_at: Optional[float] = None,
+        epsilon: float = 0.0,
     ):
         self.agent, self.make_eval_agent, self.make_env = agent, make_eval_agent, make_env
         self.seeds = np.asarray(seeds)
@@ -81,12 +97,17 @@ class PeriodicEval:
         self.best_rows: list[Optional[dict[str, Any]]] = [None] * runs
         self.pending: dict[int, dict[int, dict[str, Any]]] = {}  # check -> run -> rows
         self.stop_at = stop_at
+        self.epsilon = epsilon  # exploration during the checks (0: greedy)
         self.frozen_R = np.zeros(runs, dtype=bool)  # stopped learning (stop_at reached)
         self.frozen_check_R = np.full(runs, -1)  # the check that stopped it
+        self.frozen_episode_R = np.full(runs, -1)  # the run's episodes when that check was scored
+        self.episodes_R = np.zeros(runs, dtype=np.int64)  # episodes each run has finished
+        self._returns: dict[int, dict[int, np.ndarray]] = {}  # check -> run -> returns, until all runs have one
         self._eval_agent = None
 
     def on_episodes(self, runs: np.ndarray, counts: np.ndarray, live_or_failed: np.ndarray) -> None:
         """Runner hook: runs ``runs`` have now finished ``counts`` episodes."""
+        self.episodes_R[runs] = counts
         due = [(int(k), int(c) // self.every - 1) for k, c in zip(runs, counts) if c % self.every == 0]
         if not due:
             return
@@ -97,46 +118,80 @@ class PeriodicEval:
         self.evaluate_ready(live_or_failed)
 
     def evaluate_ready(self, skip_R: np.ndarray) -> None:
-        """Evaluate every check point whose snapshots are complete (``skip_R``: failed runs)."""
+        """Evaluate the pending snapshots once it is worth a batch (``skip_R``: failed runs).
+
+        That is when a check point has every run's snapshot (or score), when R snapshots
+        wait, or when a run reaches its next check with the last one still pending. The
+        last rule bounds the delay to one check interval of the run's own episodes: runs
+        go at different speeds (a run of 500-step episodes is slow in episodes), and a
+        check that waited for the slowest run let a fast run learn on, unchecked, for
+        hundreds of episodes before ``stop_at`` could stop it (issue 5: measured on the
+        CartPole article's DQN, runs stopped at episode 1250 were set back at ~2100).
+        """
         runs = len(self.seeds)
-        for check in sorted(self.pending):
-            have = self.pending[check]
-            if any(k not in have and not skip_R[k] for k in range(runs)):
-                continue
-            template = self.agent.state_dict()
-            rows = [have.get(k) or run_rows(template, k, runs) for k in range(runs)]
+        per_run = np.zeros(runs, dtype=np.int64)
+        for have in self.pending.values():
+            for k in have:
+                per_run[k] += 1
+        if not per_run.any():
+            return
+        complete = any(all(k in have or skip_R[k] or np.isfinite(self.scores_RC[k, check]) for k in range(runs))
+                       for check, have in self.pending.items())
+        if not (complete or per_run.sum() >= runs or per_run.max() >= 2):
+            return
+        # any snapshots share a batch: a row's score depends only on its own snapshot and seeds
+        items = sorted((check, k) for check, have in self.pending.items() for k in have)
+        template = self.agent.state_dict()
+        for i in range(0, len(items), runs):
+            chunk = items[i : i + runs]
+            rows = [self.pending[c][k] for c, k in chunk]
+            pad = runs - len(chunk)  # unused rows repeat the first: lockstep cost is the longest row
             if self._eval_agent is None:
                 self._eval_agent = self.make_eval_agent()
-            self._eval_agent.load_state_dict(stack_rows(rows, template))
+            self._eval_agent.load_state_dict(stack_rows(rows + [rows[0]] * pad, template))
+            env_seeds = [check_seeds(self.seeds[k : k + 1], c)[0] for c, k in chunk]
+            explore = [check_explore_rngs(self.seeds[k : k + 1], c)[0] for c, k in chunk] if self.epsilon > 0 else None
             from rl_lab.runner import evaluate
 
             result = evaluate(self._eval_agent, self.make_env(), episodes=self.episodes,
-                              env_seeds=check_seeds(self.seeds, check), seeds=self.seeds)
-            mean_R = result.returns_RE.mean(axis=1)
-            freeze = []
-            for k in have:
-                self.scores_RC[k, check] = mean_R[k]
-                if mean_R[k] > self.best_score_R[k]:  # ties keep the earlier snapshot
-                    self.best_score_R[k], self.best_check_R[k] = mean_R[k], check
-                    self.best_rows[k] = have[k]
-                if self.stop_at is not None and not self.frozen_R[k] and mean_R[k] >= self.stop_at:
-                    freeze.append(k)
-            if freeze:
-                self._freeze(freeze, have, check)
-            if self.on_check is not None:
-                self.on_check(check, (check + 1) * self.every, np.where(skip_R[:, None], np.nan, result.returns_RE))
-            del self.pending[check]
+                              env_seeds=env_seeds + [env_seeds[0]] * pad, seeds=self.seeds,
+                              epsilon=self.epsilon, explore_rngs=None if explore is None else explore + [
+                                  check_explore_rngs(self.seeds[chunk[0][1] : chunk[0][1] + 1], chunk[0][0])[0]] * pad)
+            for j, (c, k) in enumerate(chunk):  # in check order, so ties keep the earlier snapshot
+                self._record(c, k, result.returns_RE[j])
+        self.pending = {}
+        for check in sorted(self._returns):
+            have = self._returns[check]
+            if all(k in have or skip_R[k] for k in range(runs)):
+                if self.on_check is not None:
+                    returns_RM = np.full((runs, self.episodes), np.nan)
+                    for k, returns_M in have.items():
+                        if not skip_R[k]:
+                            returns_RM[k] = returns_M
+                    self.on_check(check, (check + 1) * self.every, returns_RM)
+                del self._returns[check]
 
-    def _freeze(self, runs: list[int], have: dict[int, dict[str, Any]], check: int) -> None:
-        """Runs ``runs`` stop learning; their live state goes back to this check's snapshot
-        (the run went on learning while slower runs reached the check), the other runs'
-        state is loaded back as it is."""
+    def _record(self, check: int, k: int, returns_M: np.ndarray) -> None:
+        score = float(np.mean(returns_M))
+        self.scores_RC[k, check] = score
+        self._returns.setdefault(check, {})[k] = np.asarray(returns_M, dtype=float)
+        rows = self.pending[check][k]
+        if score > self.best_score_R[k]:
+            self.best_score_R[k], self.best_check_R[k] = score, check
+            self.best_rows[k] = rows
+        if self.stop_at is not None and not self.frozen_R[k] and score >= self.stop_at:
+            self._freeze(k, rows, check)
+
+    def _freeze(self, k: int, rows: dict[str, Any], check: int) -> None:
+        """Run k stops learning; its live state goes back to this check's snapshot (it went
+        on learning until the check was scored), the other runs' state is left as it is."""
         current = self.agent.state_dict()
         n = len(self.seeds)
-        rows = [have[k] if k in runs else run_rows(current, k, n) for k in range(n)]
-        self.agent.load_state_dict(stack_rows(rows, current))
-        self.frozen_R[runs] = True
-        self.frozen_check_R[runs] = check
+        all_rows = [rows if j == k else run_rows(current, j, n) for j in range(n)]
+        self.agent.load_state_dict(stack_rows(all_rows, current))
+        self.frozen_R[k] = True
+        self.frozen_check_R[k] = check
+        self.frozen_episode_R[k] = self.episodes_R[k]
 
     def best_state(self) -> dict[str, Any]:
         """Full-batch state with each run's best snapshot (its final state where it has none)."""
@@ -152,6 +207,8 @@ class PeriodicEval:
             "best_rows": [r if r is not None else {} for r in self.best_rows],
             "pending": [[c, [[k, rows] for k, rows in have.items()]] for c, have in self.pending.items()],
             "frozen_R": self.frozen_R.copy(), "frozen_check_R": self.frozen_check_R.copy(),
+            "frozen_episode_R": self.frozen_episode_R.copy(), "episodes_R": self.episodes_R.copy(),
+            "returns": [[c, [[k, r] for k, r in have.items()]] for c, have in self._returns.items()],
         }
 
     def load_state(self, st: dict[str, Any]) -> None:
@@ -163,3 +220,7 @@ class PeriodicEval:
         if "frozen_R" in st:
             self.frozen_R = np.array(st["frozen_R"], dtype=bool)
             self.frozen_check_R = np.array(st["frozen_check_R"])
+        if "frozen_episode_R" in st:
+            self.frozen_episode_R = np.array(st["frozen_episode_R"])
+            self.episodes_R = np.array(st["episodes_R"], dtype=np.int64)
+            self._returns = {int(c): {int(k): np.asarray(r) for k, r in have} for c, have in st["returns"]}

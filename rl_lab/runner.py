@@ -23,8 +23,9 @@ from dataclasses import dataclass
 from typing import Any, Callable, Optional
 
 import numpy as np
+from gymnasium.spaces import Discrete
 
-from rl_lab.agents.base import Agent, DivergenceError, Transitions
+from rl_lab.agents.base import Agent, DivergenceError, Transitions, UniformStreams
 
 log = logging.getLogger(__name__)
 
@@ -56,15 +57,21 @@ def eval_seeds(seeds: np.ndarray) -> list[int]:
     return [int(np.random.SeedSequence(int(s)).spawn(3)[2].generate_state(1)[0]) for s in seeds]
 
 
-def evaluate(agent: Agent, env, *, episodes: int, env_seeds: list[int], seeds: np.ndarray | None = None) -> "RunResult":
+def evaluate(agent: Agent, env, *, episodes: int, env_seeds: list[int], seeds: np.ndarray | None = None,
+             epsilon: float = 0.0, explore_rngs: Optional[list[np.random.Generator]] = None) -> "RunResult":
     """M greedy (epsilon = 0) episodes per run, all runs in lockstep, no learning.
 
     The training loop itself in greedy mode (same episode accounting); ``env``
-    has one sub-env per run of ``agent``.
+    has one sub-env per run of ``agent``. With ``epsilon`` > 0 each step of run
+    k is a uniformly random action with that probability, drawn from
+    ``explore_rngs[k]`` (the runner's, not the agent's: the agent only answers
+    ``greedy``, so its own streams are untouched and any agent can be checked).
     """
     seeds = np.arange(len(env_seeds)) if seeds is None else seeds
+    if epsilon > 0 and (explore_rngs is None or len(explore_rngs) != len(env_seeds)):
+        raise ValueError("evaluation with epsilon > 0 needs one explore_rngs generator per run")
     return Runner(env=env, agent=agent, schedule=None, episodes=episodes, seeds=seeds, env_seeds=env_seeds,
-                  greedy=True).run()
+                  greedy=True, eval_epsilon=epsilon, explore_rngs=explore_rngs).run()
 
 
 @dataclass
@@ -159,6 +166,8 @@ class Runner:
         checkpoint_interval_s: float = 0.0,
         on_divergence: str = "stop_experiment",
         periodic: Any = None,
+        eval_epsilon: float = 0.0,
+        explore_rngs: Optional[list[np.random.Generator]] = None,
     ):
         self.env, self.agent, self.schedule = env, agent, schedule
         self.episodes = episodes
@@ -167,6 +176,15 @@ class Runner:
         self.on_episodes = on_episodes
         self.progress_mode = progress
         self.greedy = greedy  # evaluation: agent.greedy, no learning, no schedule
+        # evaluation under exploration: a random action with this probability (runner.eval_epsilon)
+        self.eval_epsilon = float(eval_epsilon)
+        self._explore = None
+        if greedy and self.eval_epsilon > 0:
+            space = getattr(env, "single_action_space", None)
+            if not isinstance(space, Discrete):
+                raise ValueError(f"evaluation with epsilon > 0 needs a Discrete action space, got {space}")
+            self._n_actions = int(space.n)
+            self._explore = UniformStreams(explore_rngs, per_step=2)
         self.checkpoint = checkpoint  # called every `checkpoint_every` episodes of the slowest run
         self.checkpoint_every = checkpoint_every
         self.checkpoint_interval_s = checkpoint_interval_s  # and at the first episode end after this long
@@ -271,6 +289,11 @@ class Runner:
                 if greedy:
                     epsilon_R = zeros_R
                     action_R = self.agent.greedy(obs_RO)
+                    if self._explore is not None:
+                        u_R2 = self._explore.next()
+                        epsilon_R = np.full(runs, self.eval_epsilon)
+                        random_R = np.minimum((u_R2[:, 1] * self._n_actions).astype(np.int64), self._n_actions - 1)
+                        action_R = np.where(u_R2[:, 0] < self.eval_epsilon, random_R, action_R)
                 else:
                     epsilon_R = self.schedule(episodes_R if by_episode else steps_R)
                     action_R = self.agent.act(obs_RO, epsilon_R)

@@ -125,6 +125,15 @@ def test_preset_is_global_and_overridable():
     assert cfg.runner.runs == 2 and cfg.runner.episodes == 1000
 
 
+def test_article_preset_takes_another_schedule():
+    """`experiment=cartpole_dqn_article schedule=linear`: the preset's epsilon is the constant
+    schedule's default, not a key a linear schedule would refuse."""
+    article = make_cfg("experiment=cartpole_dqn_article")
+    assert article.schedule.name == "constant" and article.schedule.value == 0.1
+    cfg = make_cfg("experiment=cartpole_dqn_article", "schedule=linear", "schedule.horizon=1000")
+    assert cfg.schedule.name == "linear" and cfg.schedule.horizon == 1000 and cfg.runner.episodes == 3000
+
+
 def test_resolved_config_round_trips_to_yaml():
     dcfg = compose_cfg("agent.bins=[2]")
     text = OmegaConf.to_yaml(dcfg)

@@ -7,7 +7,7 @@
 # early), keep the article's 2 x 128 network and one update per env step, and decay the step size
 # linearly to 0 over 150k updates. Each run stops learning at its first greedy check with 20 of 20
 # starts at 500 (runner.stop_learning_at), keeping the weights that scored: measured here, all 20
-# runs stopped, the averaged curve's 100-episode mean reached 475 at episode 362, greedy 499.8.
+# runs stopped, the averaged curve's 100-episode mean reached 475 at episode 298, greedy 499.8.
 defaults:
   - override /env: cartpole
   - override /agent: dqn

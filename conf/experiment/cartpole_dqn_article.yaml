@@ -8,8 +8,8 @@ defaults:
   - override /agent: dqn
   - override /schedule: constant
 
-schedule:
-  value: 0.1
+# epsilon: the constant schedule's own 0.1 (setting schedule.value here would refuse
+# `experiment=cartpole_dqn_article schedule=linear`: a linear schedule has no value)
 
 runner:
   runs: 20
