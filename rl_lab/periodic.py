@@ -149,14 +149,16 @@ class PeriodicEval:
             if self._eval_agent is None:
                 self._eval_agent = self.make_eval_agent()
             self._eval_agent.load_state_dict(stack_rows(rows + [rows[0]] * pad, template))
-            env_seeds = [check_seeds(self.seeds[k : k + 1], c)[0] for c, k in chunk]
-            explore = [check_explore_rngs(self.seeds[k : k + 1], c)[0] for c, k in chunk] if self.epsilon > 0 else None
+            padded = chunk + [chunk[0]] * pad
+            seeds = np.array([self.seeds[k] for _, k in padded])
+            explore = None
+            if self.epsilon > 0:  # one generator object per row, padding included
+                explore = [check_explore_rngs(seeds[j : j + 1], c)[0] for j, (c, _) in enumerate(padded)]
             from rl_lab.runner import evaluate
 
             result = evaluate(self._eval_agent, self.make_env(), episodes=self.episodes,
-                              env_seeds=env_seeds + [env_seeds[0]] * pad, seeds=self.seeds,
-                              epsilon=self.epsilon, explore_rngs=None if explore is None else explore + [
-                                  check_explore_rngs(self.seeds[chunk[0][1] : chunk[0][1] + 1], chunk[0][0])[0]] * pad)
+                              env_seeds=[check_seeds(seeds[j : j + 1], c)[0] for j, (c, _) in enumerate(padded)],
+                              seeds=seeds, epsilon=self.epsilon, explore_rngs=explore)
             for j, (c, k) in enumerate(chunk):  # in check order, so ties keep the earlier snapshot
                 self._record(c, k, result.returns_RE[j])
         self.pending = {}
