@@ -32,16 +32,19 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 
-def check_seeds(seeds: np.ndarray, check: int) -> list[int]:
-    """Env seeds of check point ``check``: a SeedSequence branch no other stream uses."""
-    return [int(np.random.SeedSequence(int(s), spawn_key=(3, check)).generate_state(1)[0]) for s in seeds]
+def check_seeds(seeds: np.ndarray, check) -> list[int]:
+    """Env seeds of check point ``check`` (one, or one per seed): a SeedSequence branch no
+    other stream uses."""
+    return [int(np.random.SeedSequence(int(s), spawn_key=(3, int(c))).generate_state(1)[0])
+            for s, c in zip(seeds, np.broadcast_to(check, len(seeds)))]
 
 
-def check_explore_rngs(seeds: np.ndarray, check: int) -> list[np.random.Generator]:
-    """Exploration streams of check point ``check`` (``runner.eval_epsilon`` > 0): fresh per
-    check and per run, so a run's check never depends on how long another run's checks were."""
-    return [np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(s), spawn_key=(4, check))))
-            for s in seeds]
+def check_explore_rngs(seeds: np.ndarray, check) -> list[np.random.Generator]:
+    """Exploration streams of check point ``check`` (one, or one per seed), for
+    ``runner.eval_epsilon`` > 0: fresh per check and per run, so a run's check never
+    depends on how long another run's checks were."""
+    return [np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(s), spawn_key=(4, int(c)))))
+            for s, c in zip(seeds, np.broadcast_to(check, len(seeds)))]
 
 
 def run_rows(state: dict[str, Any], k: int, runs: int) -> dict[str, Any]:
@@ -150,15 +153,13 @@ class PeriodicEval:
                 self._eval_agent = self.make_eval_agent()
             self._eval_agent.load_state_dict(stack_rows(rows + [rows[0]] * pad, template))
             padded = chunk + [chunk[0]] * pad
+            checks = [c for c, _ in padded]
             seeds = np.array([self.seeds[k] for _, k in padded])
-            explore = None
-            if self.epsilon > 0:  # one generator object per row, padding included
-                explore = [check_explore_rngs(seeds[j : j + 1], c)[0] for j, (c, _) in enumerate(padded)]
             from rl_lab.runner import evaluate
 
             result = evaluate(self._eval_agent, self.make_env(), episodes=self.episodes,
-                              env_seeds=[check_seeds(seeds[j : j + 1], c)[0] for j, (c, _) in enumerate(padded)],
-                              seeds=seeds, epsilon=self.epsilon, explore_rngs=explore)
+                              env_seeds=check_seeds(seeds, checks), seeds=seeds, epsilon=self.epsilon,
+                              explore_rngs=check_explore_rngs(seeds, checks) if self.epsilon > 0 else None)
             for j, (c, k) in enumerate(chunk):  # in check order, so ties keep the earlier snapshot
                 self._record(c, k, result.returns_RE[j])
         self.pending = {}

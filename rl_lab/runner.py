@@ -267,6 +267,7 @@ class Runner:
         by_episode = getattr(self.schedule, "unit", "steps") == "episodes"
         greedy = self.greedy
         zeros_R = np.zeros(runs)
+        eval_epsilon_R = np.full(runs, self.eval_epsilon)
         progress = Progress(runs * E, self.progress_mode, runs)
         if self.episodes_R.any():  # resumed: the bar starts where the checkpoint was
             progress.update(int(self.episodes_R.sum()), lambda: float("nan"))
@@ -291,7 +292,7 @@ class Runner:
                     action_R = self.agent.greedy(obs_RO)
                     if self._explore is not None:
                         u_R2 = self._explore.next()
-                        epsilon_R = np.full(runs, self.eval_epsilon)
+                        epsilon_R = eval_epsilon_R
                         random_R = np.minimum((u_R2[:, 1] * self._n_actions).astype(np.int64), self._n_actions - 1)
                         action_R = np.where(u_R2[:, 0] < self.eval_epsilon, random_R, action_R)
                 else:
