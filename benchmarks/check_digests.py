@@ -1,0 +1,82 @@
+"""Same numbers before and after a change: SHA-256 digests of ``curves.csv``.
+
+Five experiments, run as a user runs them (the ``rl-lab`` command, a real
+sqlite MLflow store in a temporary directory), each with its ``curves.csv``
+(every run's every episode: return, length, epsilon) hashed and compared with
+the digests stored in ``benchmarks/digests.json``. A refactoring that changes
+no number leaves all five equal.
+
+    python benchmarks/check_digests.py            # compare; exit 1 on a difference
+    python benchmarks/check_digests.py --write    # store the current digests
+    python benchmarks/check_digests.py --only defaults linear_q
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
+STORE = Path(__file__).with_name("digests.json")
+
+EXPERIMENTS: dict[str, list[str]] = {
+    "defaults": ["runner.runs=20", "runner.episodes=1000"],
+    "dpoac_qtable_paper": ["experiment=dpoac_qtable_paper", "runner.episodes=500"],
+    "linear_q": ["agent=linear_q", "runner.episodes=300"],
+    "cartpole_dqn_article": ["experiment=cartpole_dqn_article", "runner.episodes=100"],
+    "dpoac_dqn": ["experiment=dpoac_dqn", "runner.episodes=100"],
+}
+
+
+def digest(name: str, workdir: Path) -> tuple[str, float]:
+    """Run one experiment in ``workdir``; the digest of its curves.csv and the wall time."""
+    run_dir = workdir / name
+    args = [*EXPERIMENTS[name], f"hydra.run.dir={run_dir}", "runner.progress=none",
+            f"tracking.uri=sqlite:///{workdir / 'mlflow.db'}",
+            f"tracking.artifact_location={workdir / 'mlartifacts'}"]
+    start = time.perf_counter()
+    proc = subprocess.run([RL_LAB, *args], cwd=workdir, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if proc.returncode != 0:
+        sys.exit(f"rl-lab {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    return hashlib.sha256((run_dir / "curves.csv").read_bytes()).hexdigest(), wall
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--write", action="store_true", help="store the digests instead of comparing")
+    ap.add_argument("--only", nargs="*", choices=sorted(EXPERIMENTS), help="a subset of the experiments")
+    args = ap.parse_args()
+    stored = json.loads(STORE.read_text()) if STORE.exists() else {}
+    names = args.only or list(EXPERIMENTS)
+    different = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in names:
+            value, wall = digest(name, Path(tmp))
+            expected = stored.get(name)
+            verdict = "stored" if args.write else ("equal" if value == expected else "DIFFERENT")
+            print(f"{name:22s} {value[:16]}  {verdict:9s}  ({wall:.0f} s: rl-lab {' '.join(EXPERIMENTS[name])})",
+                  flush=True)
+            if args.write:
+                stored[name] = value
+            elif value != expected:
+                different.append(name)
+    if args.write:
+        STORE.write_text(json.dumps(stored, indent=2) + "\n")
+        print(f"wrote {STORE}")
+    else:
+        print(f"{len(names) - len(different)} of {len(names)} digests equal"
+              f" (threads: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'all cores')})")
+        if different:
+            sys.exit(f"curves changed: {', '.join(different)}")
+
+
+if __name__ == "__main__":
+    main()
