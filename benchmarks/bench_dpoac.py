@@ -1,16 +1,18 @@
-"""DPOAC benchmark (issue 3): env-steps/s per integrator and the LQR reference.
+"""DPOAC benchmark: env-steps/s per integrator, the LQR reference, and (``--accuracy``) RK4's accuracy.
 
 Prints
 
 * env-steps/s of the numpy-vectorised RK4 env at N = 1, 20 and 1000 sub-envs
   (and of the single ``DPOACEnv``) and of the per-env DOP853 reference, with
-  the ratio RK4@1000 / DOP853 (the issue asks for >= 100x);
-* the success rate of the snapped LQR reference over 1000 random starts at the
-  default force settings (>= 99% asked), and a small sweep over force settings;
+  the ratio RK4@1000 / DOP853 (target >= 100x);
+* the success rate of the snapped LQR reference (rl_lab/agents/lqr.py) over
+  1000 random starts at the default force settings (target >= 99%), and a
+  small sweep over force settings;
 * with ``--accuracy``: the largest state deviation of RK4 (substeps 1, 2, 4)
   from a DOP853 reference (rtol = atol = 1e-12) over 500-step closed-loop
   episodes under the continuous LQR law (the criterion for the default
-  substeps; takes about a minute).
+  substeps) and under the snapped LQR, and the relative energy drift of RK4
+  over 10 s of free swinging (takes a minute or two).
 
 Every env is stepped with one pre-drawn stream of random actions, so episodes
 fall and autoreset as in early training. Exit status 1 if a criterion fails.
@@ -26,15 +28,8 @@ import time
 
 import numpy as np
 
-from rl_lab.envs.dpoac import (
-    DPOACEnv,
-    DPOACParams,
-    DPOACVectorEnv,
-    dop853_step,
-    lqr_action,
-    lqr_gain,
-    rk4_step,
-)
+from rl_lab.agents.lqr import lqr_action, lqr_gain, nearest_level
+from rl_lab.envs.dpoac import DPOACEnv, DPOACParams, DPOACVectorEnv, dop853_step, energy, force_values, rk4_step
 
 
 def _steps_per_s(env, n_envs: int, min_seconds: float, max_steps: int) -> float:
@@ -71,16 +66,19 @@ def lqr_success(num_starts: int = 1000, seed: int = 0, **kwargs) -> float:
     return 1.0 - failed.mean()
 
 
-def closed_loop_deviation(substeps_list=(1, 2, 4), n_random: int = 16) -> dict[int, float]:
-    """Max |RK4 - DOP853| over 500 steps under u = clip(-K s, +-30) (held per step)."""
+def closed_loop_deviation(substeps_list=(1, 2, 4), n_random: int = 16, snapped: bool = False) -> dict[int, float]:
+    """Max |RK4 - DOP853| over 500 steps under u = clip(-K s, +-30), or snapped to 2 x 30 N (held per step)."""
     p = DPOACParams()
     K = lqr_gain(p)[0]
+    forces = force_values(30.0, 2)
     rng = np.random.default_rng(123)
     corners = [[0, a, b, 0, 0, 0] for a in (-0.1, 0.1) for b in (-0.1, 0.1)]
     randoms = [np.r_[0, rng.uniform(-0.1, 0.1, 2), 0, 0, 0] for _ in range(n_random)]
     starts = np.array(corners + randoms, dtype=float)
 
     def u_of(s):
+        if snapped:
+            return forces[nearest_level(-(s @ K), forces)]
         return np.clip(-(s @ K), -30.0, 30.0)
 
     ref = [starts]
@@ -100,10 +98,37 @@ def closed_loop_deviation(substeps_list=(1, 2, 4), n_random: int = 16) -> dict[i
     return out
 
 
+def energy_drift(substeps: int) -> dict[str, float]:
+    """Largest relative drift of T + V over 10 s (500 steps of 0.02 s) with u = 0, RK4."""
+    starts = {"near upright": [0.0, 0.1, -0.05, 0.0, 0.0, 0.0], "large swing": [0.3, 2.5, -1.0, 0.5, 3.0, -2.0]}
+    out = {}
+    for name, s0 in starts.items():
+        s = np.array([s0])
+        e0 = float(energy(s[0]))
+        drift = 0.0
+        for _ in range(500):
+            s = rk4_step(s, 0.0, 0.02, substeps)
+            drift = max(drift, abs(float(energy(s[0])) - e0) / abs(e0))
+        out[name] = drift
+    return out
+
+
+def accuracy_report() -> None:
+    print("\nRK4 vs DOP853 (rtol=atol=1e-12), 500-step closed loop u = clip(-K s, +-30), 20 starts:")
+    for n, dev in closed_loop_deviation().items():
+        print(f"  substeps={n}: max state deviation {dev:.2e}")
+    print("the same under the snapped LQR (2 x 30 N: bang-bang), where no pointwise bound is expected:")
+    for n, dev in closed_loop_deviation((1, 2, 4, 8), snapped=True).items():
+        print(f"  substeps={n}: max state deviation {dev:.2e}")
+    print("RK4 relative energy drift, u = 0, 10 s of free swinging:")
+    for n in (2, 4):
+        print(f"  substeps={n}: " + ", ".join(f"{k} {v:.1e}" for k, v in energy_drift(n).items()))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seconds", type=float, default=2.0, help="minimum timing window per row")
-    parser.add_argument("--accuracy", action="store_true", help="also measure RK4 vs DOP853 (about 1 min)")
+    parser.add_argument("--accuracy", action="store_true", help="also measure RK4 vs DOP853 (a minute or two)")
     args = parser.parse_args()
 
     ok = True
@@ -138,9 +163,7 @@ def main() -> int:
         print(f"{f:>5g} " + " ".join(f"{r:>7.1%}" for r in rates))
 
     if args.accuracy:
-        print("\nRK4 vs DOP853 (rtol=atol=1e-12), 500-step closed loop u = clip(-K s, +-30), 20 starts:")
-        for n, dev in closed_loop_deviation().items():
-            print(f"  substeps={n}: max state deviation {dev:.2e}")
+        accuracy_report()
 
     print("\nALL CRITERIA MET" if ok else "\nA CRITERION FAILED")
     return 0 if ok else 1

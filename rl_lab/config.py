@@ -140,7 +140,13 @@ class CartPoleConfig(EnvConfig):
 
 @dataclass
 class DPOACConfig(EnvConfig):
-    """Double inverted pendulum on a cart (rl_lab/envs/dpoac.py has the model)."""
+    """Double inverted pendulum on a cart: every setting of the env, defined here once.
+
+    ``rl_lab.envs.dpoac`` builds its envs (``DPOACEnv(m1=0.6)``,
+    ``gym.make("rl_lab/DPOAC-v0", ...)``, rl-lab's ``env=dpoac``) from this
+    schema and :func:`validate`, so defaults and ranges live only here. The
+    ``lt=math.inf`` bounds keep the physics finite.
+    """
 
     time_limit_field: ClassVar[Optional[str]] = "max_steps"
     angle_index: ClassVar[Optional[int]] = 1
@@ -150,23 +156,37 @@ class DPOACConfig(EnvConfig):
         "cart velocity (m/s)", "theta1' (rad/s)", "theta2' (rad/s)")
 
     name: str = "dpoac"
-    m_cart: float = field(1.5, gt=0.0)  # cart mass, kg (Bogdanov 2004)
-    m1: float = field(0.5, gt=0.0)  # lower rod mass, kg
-    m2: float = field(0.75, gt=0.0)  # upper rod mass, kg
-    L1: float = field(0.5, gt=0.0)  # lower rod length, m
-    L2: float = field(0.75, gt=0.0)  # upper rod length, m
-    g: float = field(9.81, ge=0.0)  # gravity, m/s^2
-    dt: float = field(0.02, gt=0.0)  # control step, s (the paper's 0.02)
+    m_cart: float = field(1.5, gt=0.0, lt=math.inf)  # cart mass, kg (Bogdanov 2004)
+    m1: float = field(0.5, gt=0.0, lt=math.inf)  # lower rod mass, kg
+    m2: float = field(0.75, gt=0.0, lt=math.inf)  # upper rod mass, kg
+    L1: float = field(0.5, gt=0.0, lt=math.inf)  # lower rod length, m
+    L2: float = field(0.75, gt=0.0, lt=math.inf)  # upper rod length, m
+    g: float = field(9.81, ge=0.0, lt=math.inf)  # gravity, m/s^2
+    dt: float = field(0.02, gt=0.0, lt=math.inf)  # control step, s (the paper's 0.02)
     max_steps: int = field(500, ge=1)  # truncation: 500 steps = 10 s as in the paper
-    x_threshold: float = field(2.4, gt=0.0)  # |x| beyond this ends the episode, m
-    theta_threshold: float = field(math.pi / 2, gt=0.0)  # |theta_i| beyond this ends it (horizontal)
-    force_max: float = field(30.0, gt=0.0)  # F: the levels span [-F, F], N
+    x_threshold: float = field(2.4, gt=0.0, lt=math.inf)  # |x| beyond this ends the episode, m
+    # |theta_i| beyond this ends it (default: a rod below horizontal)
+    theta_threshold: float = field(math.pi / 2, gt=0.0, le=math.pi)
+    force_max: float = field(30.0, gt=0.0, lt=math.inf)  # F: the levels span [-F, F], N
     force_levels: int = field(2, ge=2)  # K evenly spaced force levels (2: push left/right)
     integrator: str = field("rk4", choices=("rk4", "dop853"))  # dop853: scipy reference
-    substeps: int = field(2, ge=1)  # RK4 substeps per dt (2 keeps 500 steps within ~2e-5 of DOP853)
-    init_noise: float = field(0.1, ge=0.0)  # start angles ~ U(-init_noise, init_noise), rad
+    # RK4 substeps per dt; why 2: rl_lab/envs/dpoac/model.py, figures: benchmarks/bench_dpoac.py --accuracy
+    substeps: int = field(2, ge=1)
+    # start angles ~ U(-init_noise, init_noise), rad; below theta_threshold (and x_threshold with perturb_all)
+    init_noise: float = field(0.1, ge=0.0)
     perturb_all: bool = False  # true: all six start states perturbed, not only the angles
     reward: str = field("alive", choices=("alive", "shaped"))  # shaped: upright/centred bonus in [0, 1]
+
+    def check(self) -> list[tuple[str, str]]:
+        # a start outside the failure bounds would end its episode at the first step
+        limit, bound = self.theta_threshold, "theta_threshold"
+        if self.perturb_all and self.x_threshold < limit:
+            limit, bound = self.x_threshold, "x_threshold"
+        problems = super().check()
+        if not self.init_noise < limit:
+            problems.append(("init_noise", f"{self.init_noise!r} is out of range: allowed 0.0 <= value < {limit:g} "
+                                           f"({bound}), so that starts lie inside the failure bounds"))
+        return problems
 
 
 # ------------------------------------------------------------------- agents
@@ -227,12 +247,17 @@ class HeuristicConfig(AgentConfig):
 
 @dataclass
 class LQRConfig(AgentConfig):
-    """DPOAC's classical-control reference: u = -K s snapped to the force levels."""
+    """DPOAC's classical-control reference (rl_lab/agents/lqr.py): u = -K s snapped to the force levels."""
 
     name: str = "lqr"
     # diagonal of the state weight Q (Bogdanov 2004): [x, th1, th2, x', th1', th2']
     q_diag: list[float] = field(factory=lambda: [5.0, 50.0, 50.0, 20.0, 700.0, 700.0], ge=0.0)
     r: float = field(1.0, gt=0.0)  # control weight R
+
+    def check(self) -> list[tuple[str, str]]:
+        if len(self.q_diag) != 6:
+            return [("q_diag", f"needs 6 entries (one per state component), got {len(self.q_diag)}")]
+        return []
 
 
 @dataclass

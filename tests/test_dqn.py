@@ -99,7 +99,7 @@ def test_one_update_equals_hand_written_single_network_update(loss, double, duel
 def test_fused_adam_and_fallback_agree_and_skip_inactive_runs(lr_schedule):
     """torch's fused kernel (one call per step size) and the per-run-coefficient fallback."""
     agents = [make_agent(runs=3, lr_schedule=lr_schedule, lr_end=1e-4, lr_horizon=3) for _ in range(2)]
-    agents[1]._fused = False
+    agents[1].learner.fused = False
     for step in range(4):
         active = np.array([True, step % 2 == 0, True])
         for agent in agents:

@@ -76,6 +76,45 @@ def test_two_processes_compute_exactly_what_one_does():
     two.act(np.zeros((8, OBS), np.float32), np.zeros(8))
 
 
+class RowCounter:
+    """A RunRangeStep that is not DQN: each run's row of a shared tensor adds lr * t when
+    active, and records the process that computed it; its "loss" is its rows' sum."""
+
+    def __init__(self, runs):
+        self.acc = torch.zeros(runs, dtype=torch.float64).share_memory_()
+        self.pid = torch.zeros(runs, dtype=torch.int64).share_memory_()
+
+    def step(self, lo, hi, rows_RB, active_R, lr_R, t_R, loss_R):
+        self.acc[lo:hi] += torch.as_tensor(np.where(active_R[lo:hi], lr_R[lo:hi] * t_R[lo:hi], 0.0))
+        self.pid[lo:hi] = os.getpid()
+        loss_R[lo:hi] = rows_RB[lo:hi].sum(axis=1)
+
+
+def test_the_pool_runs_any_run_range_step_handed_to_its_forked_helpers():
+    """workers.py knows no agent: the learner object itself reaches the forked helper, whose
+    writes to its shared tensors are seen here, and the losses of its share come back."""
+    from rl_lab.agents.workers import UpdatePool
+
+    R, B = 6, 3
+    alone, shared = RowCounter(R), RowCounter(R)
+    pool = UpdatePool(shared, num_runs=R, workers=2, batch_size=B, name="toy")
+    rng = np.random.default_rng(0)
+    try:
+        for t in range(1, 5):
+            rows, active, lr = rng.integers(100, size=(R, B)), rng.random(R) < 0.7, rng.random(R)
+            t_R = np.full(R, float(t))
+            loss_alone, loss_shared = np.full(R, np.nan), np.full(R, np.nan)
+            alone.step(0, R, rows, active, lr, t_R, loss_alone)
+            pool.step(rows, active, lr, t_R, loss_shared)
+            np.testing.assert_array_equal(loss_shared, loss_alone)
+        assert torch.equal(shared.acc, alone.acc)
+        assert pool.bounds.tolist() == [0, 3, 6] and pool.procs[0].name == "rl-lab-toy-update-1"
+        assert (shared.pid[:3] == os.getpid()).all()
+        assert (shared.pid[3:] == pool.procs[0].pid).all()  # computed in the helper
+    finally:
+        pool.close()
+
+
 def test_a_diverged_run_in_the_helpers_share_stops_only_that_run():
     agent = make_agent(workers=2, batch_size=2)
     rng = np.random.default_rng(0)

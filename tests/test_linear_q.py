@@ -111,7 +111,7 @@ def test_q_values_at_many_states_match_the_acting_values():
     obs_RNO = np.random.default_rng(2).uniform(-1, 1, (2, 3, 4))
     q_RNA = agent.q_values(obs_RNO)
     for n in range(3):
-        np.testing.assert_allclose(q_RNA[:, n], agent._q_RA(obs_RNO[:, n]), rtol=1e-12)
+        np.testing.assert_allclose(q_RNA[:, n], agent.action_values(obs_RNO[:, n]), rtol=1e-12)
 
 
 def test_repeated_terminal_updates_converge_geometrically():

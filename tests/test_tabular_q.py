@@ -6,7 +6,7 @@ import gymnasium
 import numpy as np
 import pytest
 
-from rl_lab.agents.base import Transitions, UniformStreams, epsilon_greedy
+from rl_lab.agents.base import Transitions, UniformStreams
 from rl_lab.agents.tabular_q import Discretizer, TabularQ
 from rl_lab.config import ConfigError, TabularQConfig
 
@@ -78,23 +78,6 @@ def test_bins_must_match_observation():
     with pytest.raises(ConfigError, match="agent.bins has 2 entries but the observation has 3"):
         TabularQ(config=cfg, observation_space=space, action_space=gymnasium.spaces.Discrete(2), num_runs=1,
                  rngs=[np.random.default_rng(0)])
-
-
-def test_greedy_tie_break_is_uniform():
-    q = np.zeros((20000, 4))
-    q[:, 3] = -1.0  # three tied maxima
-    u = np.random.default_rng(0).random((20000, 2))
-    counts = np.bincount(epsilon_greedy(q, np.zeros(20000), u), minlength=4)
-    assert counts[3] == 0
-    np.testing.assert_allclose(counts[:3] / 20000, 1 / 3, atol=0.02)
-
-
-def test_exploration_rate_follows_epsilon():
-    q = np.tile([0.0, 1.0], (20000, 1))  # greedy action is 1
-    u = np.random.default_rng(1).random((20000, 2))
-    actions = epsilon_greedy(q, np.full(20000, 0.4), u)
-    # action 0 only when exploring and the random draw picks 0: 0.4 * 0.5
-    assert np.mean(actions == 0) == pytest.approx(0.2, abs=0.01)
 
 
 def test_uniform_streams_depend_only_on_own_generator():

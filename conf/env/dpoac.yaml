@@ -1,11 +1,12 @@
-# Double inverted pendulum on a cart (DPOAC paper, 002 seed): Lagrangian model,
+# Double inverted pendulum on a cart (the DPOAC paper, "Machine Learning Methods for Control of a
+# Double Pendulum on A Cart", 2022): Lagrangian model,
 # RK4 (or scipy DOP853) at dt = 0.02 s, 500-step episodes, starts within 0.1 rad of upright.
 #   rl-lab env=dpoac agent=tabular_q      |  rl-lab env=dpoac agent=lqr
 defaults:
   - /schema/env/dpoac@_here_
   - _self_
 
-force_max: 30.0      # with 2 levels the snapped LQR balances 100% of starts (README, Figures)
+force_max: 30.0      # the snapped LQR's success by force setting: benchmarks/bench_dpoac.py (README)
 force_levels: 2
 integrator: rk4
 substeps: 2

@@ -26,6 +26,10 @@ and answers:
 
 Runs never share randomness: run k draws only from ``rngs[k]``, so its numbers
 do not depend on which runs share its batch.
+
+Agents that act on Q values derive from
+:class:`rl_lab.agents.value_based.ValueBasedAgent`, which supplies ``act``,
+``greedy`` and the exploration stream from the subclass's action values.
 """
 
 from __future__ import annotations
@@ -108,31 +112,6 @@ class UniformStreams:
         self._buf = np.array(state["buf"])
         for rng, s in zip(self.rngs, state["rngs"], strict=True):
             rng.bit_generator.state = s
-
-
-def epsilon_greedy(q_RA: np.ndarray, epsilon_R: np.ndarray, u_R2: np.ndarray) -> np.ndarray:
-    """Epsilon-greedy actions with uniform tie-breaking among maximal Q values.
-
-    The DPOAC paper (sec. 5.2.1) breaks ties at random; argmax would always
-    pick the first action, which biases an all-zero initial table. ``u_R2``
-    holds two uniforms per run: column 0 decides explore vs exploit, column 1
-    picks the random action or the tied maximiser.
-
-    >>> q = np.array([[1.0, 3.0, 3.0], [5.0, 0.0, 0.0]])
-    >>> epsilon_greedy(q, np.zeros(2), np.array([[0.5, 0.9], [0.5, 0.1]])).tolist()
-    [2, 0]
-    >>> epsilon_greedy(q, np.ones(2), np.array([[0.5, 0.1], [0.5, 0.9]])).tolist()
-    [0, 2]
-    """
-    n_runs, n_actions = q_RA.shape
-    explore_R = u_R2[:, 0] < epsilon_R
-    random_R = np.minimum((u_R2[:, 1] * n_actions).astype(np.int64), n_actions - 1)
-    ties_RA = q_RA == q_RA.max(axis=1, keepdims=True)
-    n_ties_R = ties_RA.sum(axis=1)
-    pick_R = np.minimum((u_R2[:, 1] * n_ties_R).astype(np.int64), n_ties_R - 1)
-    # index of the pick_R-th True in each row
-    greedy_R = np.argmax(np.cumsum(ties_RA, axis=1) > pick_R[:, None], axis=1)
-    return np.where(explore_R, random_R, greedy_R)
 
 
 class Agent:

@@ -30,7 +30,7 @@ class RandomAgent(Agent):
 
 
 class HeuristicAgent(Agent):
-    """The overview document's basic CartPole policy (001 seed).
+    """The overview document's basic CartPole policy.
 
     Push left (the lowest force level) when the angle is negative, else push
     right (the highest): on CartPole the pole angle, on DPOAC the lower rod's
@@ -55,35 +55,3 @@ class HeuristicAgent(Agent):
 
     def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
         return np.where(obs_RO[:, self.index] < 0, 0, self.n_actions - 1).astype(np.int64)
-
-    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
-        return self.act(obs_RO, np.zeros(self.num_runs))
-
-
-class LQRAgent(Agent):
-    """u = -K s from the DPOAC model's continuous-time LQR, snapped to the nearest force level.
-
-    A controller does not explore: ``act`` ignores epsilon.
-    """
-
-    def __init__(self, **kwargs):
-        super().__init__(**kwargs)
-        from rl_lab.envs import dpoac
-
-        env_cfg = self.env_config
-        if getattr(env_cfg, "name", None) != "dpoac":
-            raise ConfigError(f"agent 'lqr' controls env=dpoac only, not env={getattr(env_cfg, 'name', None)}")
-        if len(self.config.q_diag) != 6:
-            raise ConfigError(f"agent.q_diag needs 6 entries, got {len(self.config.q_diag)}")
-        params = dpoac.DPOACParams(
-            m_cart=env_cfg.m_cart, m1=env_cfg.m1, m2=env_cfg.m2, L1=env_cfg.L1, L2=env_cfg.L2, g=env_cfg.g
-        )
-        self.K = dpoac.lqr_gain(params, Q=np.diag(self.config.q_diag), R=self.config.r)
-        self.forces = dpoac.force_values(env_cfg.force_max, env_cfg.force_levels)
-        self._lqr_action = dpoac.lqr_action
-
-    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
-        return self._lqr_action(obs_RO, self.K, self.forces).astype(np.int64)
-
-    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
-        return self.act(obs_RO, np.zeros(self.num_runs))

@@ -1,7 +1,9 @@
 """DQN for all R runs at once: R networks, R replay buffers, one batched update.
 
-The CartPole article (000 seed, "Practical Implementation of Learning Using
-the DQN Algorithm") trains a Q-network Q(s, a; theta) with
+The CartPole article (Takashi Hasegawa, "Introduction to Reinforcement
+Learning for Robot Developers", its section "Practical Implementation of
+Learning Using the DQN Algorithm"; DQN itself is Mnih et al. 2013,
+https://arxiv.org/abs/1312.5602) trains a Q-network Q(s, a; theta) with
 
     L(theta) = E[(y - Q(s, a; theta))^2],   y = r + gamma max_a' Q(s', a'; theta^-)
 
@@ -9,10 +11,13 @@ one gradient step per environment step on a minibatch of 32 from a replay
 buffer of 10,000, Adam with lr 5e-4, gamma 0.98, a 2 x 128 ReLU MLP, and the
 target network theta^- synced after every 20th episode. Its update is fed
 ``terminated`` only, so a time-limit truncation bootstraps. The overview
-document (001 seed, sec. 16) adds the options implemented here:
+"Reinforcement Learning: An Evolution from Games to Real-World Impact"
+(sec. 16) adds the options implemented here:
 
-* Double DQN: y = r + gamma Q(s', argmax_a' Q(s', a'; theta); theta^-)
-* dueling:    Q(s, a) = V(s) + A(s, a) - (1/|A|) sum_a' A(s, a')
+* Double DQN (van Hasselt, Guez and Silver 2016, https://arxiv.org/abs/1509.06461):
+  y = r + gamma Q(s', argmax_a' Q(s', a'; theta); theta^-)
+* dueling (Wang et al. 2016, https://arxiv.org/abs/1511.06581):
+  Q(s, a) = V(s) + A(s, a) - (1/|A|) sum_a' A(s, a')
 
 plus a Huber loss, soft (Polyak) target updates and a linear step-size decay.
 
@@ -27,12 +32,14 @@ elementwise, so this is R independent Adams, and a run that does not update at
 a step (masked, or its buffer not yet holding a batch) keeps its parameters,
 moments and step count bit for bit.
 
-**Processes.** :class:`Learner` is the gradient step for a range of runs. With
-``agent.workers`` > 1 the tensors live in shared memory and helper processes
-compute their share of the runs at the same time as this one
-(:mod:`rl_lab.agents.workers`); the numbers do not change. A run whose loss is
-not finite takes no step and is reported (``DivergenceError``); the other runs
-step as usual, so no run's trajectory depends on another's divergence.
+**Processes.** :class:`Learner` is the gradient step for a range of runs (the
+``step`` that :class:`rl_lab.agents.workers.RunRangeStep` asks for). With
+``agent.workers`` > 1 its tensors live in shared memory and the forked helper
+processes of :class:`rl_lab.agents.workers.UpdatePool` run it on their share
+of the runs at the same time as this one; the numbers do not change. A run
+whose loss is not finite takes no step and is reported (``DivergenceError``);
+the other runs step as usual, so no run's trajectory depends on another's
+divergence.
 
 **Randomness.** Each run's generator is split (``Generator.spawn``) into an
 init stream (weights drawn in numpy as torch's default ``nn.Linear`` init,
@@ -54,8 +61,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_lab.agents.base import Agent, DivergenceError, Transitions, UniformStreams, epsilon_greedy, require_discrete
+from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, require_discrete
 from rl_lab.agents.networks import QNetwork
+from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.agents.workers import UpdatePool, update_workers
 from rl_lab.config import ConfigError, DQNConfig
 
@@ -81,8 +89,8 @@ class StackedNetwork:
     ``(R, ...)`` view of it, and :meth:`forward` is the module's forward for
     all runs at once (one ``baddbmm`` per layer). Weights are stored transposed,
     ``(R, in, out)``: ``x @ W^T`` is then a plain batched matmul on contiguous
-    memory (about twice as fast here as through a transposed view) and the
-    weight gradients come out contiguous. :meth:`module_views` gives them back
+    memory (faster than one through a transposed view) and the weight
+    gradients come out contiguous. :meth:`module_views` gives them back
     in the module's own ``(out, in)`` layout.
     """
 
@@ -186,8 +194,9 @@ class StackedNetwork:
 class Learner:
     """DQN's gradient step for a range of runs, on the agent's ``(R, ...)`` tensors:
     parameters, Adam's moments and step counts, and the replay buffer. It holds no
-    counters of its own (the agent passes each step's step sizes and Adam's t), so a
-    helper process (``agent.workers``) can run it on the same tensors in shared memory
+    counters of its own (the agent passes each step's step sizes and Adam's t), so it
+    is a :class:`rl_lab.agents.workers.RunRangeStep`: a forked helper process
+    (``agent.workers``) runs this same object on the same tensors in shared memory
     for its share of the runs."""
 
     TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t", "replay")
@@ -250,7 +259,8 @@ class Learner:
             return per_sample.mean(dim=1)
 
     def adam(self, lo: int, hi: int, step_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray) -> None:
-        """One Adam step (Kingma & Ba; torch.optim.Adam's update) for the runs of
+        """One Adam step (Kingma and Ba 2015, https://arxiv.org/abs/1412.6980, as
+        ``torch.optim.Adam`` implements it) for the runs of
         ``[lo, hi)`` where ``step_R``, at step sizes ``lr_R`` and step counts ``t_R``
         (already advanced: ``adam_t`` holds them too); the others keep their
         parameters and moments bit for bit.
@@ -314,12 +324,17 @@ class Learner:
         self.adam(lo, hi, active_R & np.isfinite(loss_R), lr_R, t_R)
 
 
-class DQN(Agent):
+class DQN(ValueBasedAgent):
     """DQN (article defaults), R runs trained together; see the module docstring."""
 
     def __init__(self, *, config: DQNConfig, observation_space, action_space, num_runs, rngs, env_config=None):
+        # three independent child streams per run: weights, exploration, replay sampling
+        # (spawning draws nothing from the generators, so the order against super() is free)
+        rngs = list(rngs)
+        children = [rng.spawn(3) for rng in rngs]
         super().__init__(config=config, observation_space=observation_space, action_space=action_space,
-                         num_runs=num_runs, rngs=rngs, env_config=env_config)
+                         num_runs=num_runs, rngs=rngs, env_config=env_config,
+                         explore_rngs=[ch[1] for ch in children])
         self.device = resolve_device(config.device)
         self.n_actions = require_discrete(action_space, "dqn")
         self.n_obs = int(np.prod(observation_space.shape))
@@ -329,15 +344,12 @@ class DQN(Agent):
             raise ConfigError(f"agent.buffer_size={C} over {R} runs needs {R * C * (2 * O + 3) * 4 / 1e9:.1f} GB "
                               "of replay; lower agent.buffer_size")
         self.net = StackedNetwork(QNetwork(O, self.n_actions, config.hidden, config.dueling), R, self.device)
-        # three independent child streams per run: weights, exploration, replay sampling
-        children = [rng.spawn(3) for rng in self.rngs]
         self.online = self.net.init_flat([ch[0] for ch in children])
         self.target = self.online.clone()  # theta^- starts as theta
         self.adam_m = self.net.zeros()
         self.adam_v = self.net.zeros()
         self.adam_t = torch.zeros(R, device=self.device)  # Adam's step count t per run (a tensor for the fused kernel)
         self.grad = self.net.zeros()  # d(sum of per-run losses)/d(online), filled each update
-        self._explore = UniformStreams([ch[1] for ch in children], per_step=2)
         self._sample = UniformStreams([ch[2] for ch in children], per_step=config.batch_size, block=SAMPLE_BLOCK)
         # replay rows: [s (O), a, r, s' (O), terminated]
         self.width = 2 * O + 3
@@ -365,14 +377,10 @@ class DQN(Agent):
         with torch.no_grad():
             return self.net.forward(self.net.views(flat), x)
 
-    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
-        q_RA = self._q(self.online, obs_RO.reshape(self.num_runs, 1, self.n_obs))[:, 0]
-        return epsilon_greedy(q_RA.cpu().numpy(), epsilon_R, self._explore.next())
-
-    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
-        # deterministic: the first maximiser, no exploration stream consumed (the article's argmax)
-        q_RA = self._q(self.online, obs_RO.reshape(self.num_runs, 1, self.n_obs))[:, 0]
-        return q_RA.argmax(dim=1).cpu().numpy()
+    def action_values(self, obs_RO: np.ndarray) -> torch.Tensor:
+        # a float32 tensor on the agent's device: greedy is then torch's argmax there
+        # (the article's), and act copies the (R, A) values to numpy for epsilon_greedy
+        return self._q(self.online, obs_RO.reshape(self.num_runs, 1, self.n_obs))[:, 0]
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self._q(self.online, obs_RNO).cpu().numpy().astype(np.float64)
@@ -447,10 +455,11 @@ class DQN(Agent):
         active_R = mask_R & (self.size_R >= self.cfg.batch_size)
         if active_R.any():
             # Adam's first moment of a parameter whose gradient is 0 (a dead ReLU unit) decays
-            # by 0.9 per step into denormal floats, which this CPU handles ~20x slower: measured
-            # here, the update took 6.2 ms after 6,000 steps against 2.7 ms with denormals
-            # flushed to zero. Flushing changes values below 1.2e-38 only. It is a per-thread
-            # CPU flag, switched on for the update and off again afterwards.
+            # by 0.9 per step into denormal floats, and arithmetic on denormals is many times
+            # slower on x86 CPUs: after some thousands of steps the update would slow down
+            # several-fold (benchmarks/bench_dqn.py prints the update time). Flushing changes
+            # values below 1.2e-38 only. It is a per-thread CPU flag, switched on for the
+            # update and off again afterwards.
             flushed = torch.set_flush_denormal(True)
             try:
                 self._update(u_RB, active_R)
@@ -467,7 +476,8 @@ class DQN(Agent):
         lr_R, t_R = self._count_step(active_R)
         if self.workers > 1:
             if self._pool is None:
-                self._pool = UpdatePool(self)
+                self._pool = UpdatePool(self.learner, num_runs=self.num_runs, workers=self.workers,
+                                        batch_size=self.cfg.batch_size)
             # the helpers take their runs' share while this process computes its own
             self._pool.step(rows_RB, active_R, lr_R, t_R, self._loss_R)
         else:
@@ -525,8 +535,7 @@ class DQN(Agent):
             for name, v in self.net.module_views(flat).items():
                 out[prefix + name] = v.detach().to("cpu", copy=True).contiguous()
         out |= {"updates_R": self.updates_R.copy(), "env_steps_R": self.env_steps_R.copy(),
-                "episodes_R": self.episodes_R.copy(),
-                "explore": self._explore.state_dict(), "sample": self._sample.state_dict()}
+                "episodes_R": self.episodes_R.copy(), **super().state_dict(), "sample": self._sample.state_dict()}
         return out
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -561,8 +570,7 @@ class DQN(Agent):
             if key in state:
                 getattr(self, key)[...] = np.asarray(state[key])
         self.adam_t.copy_(torch.as_tensor(self.updates_R, dtype=self.adam_t.dtype))
-        if "explore" in state:
-            self._explore.load_state_dict(state["explore"])
+        super().load_state_dict(state)  # the exploration stream
         if "sample" in state:
             self._sample.load_state_dict(state["sample"])
 

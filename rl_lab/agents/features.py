@@ -55,7 +55,7 @@ def link_heights(theta1: np.ndarray, theta2: np.ndarray, L1: float, L2: float) -
 
 
 class PaperFeatures:
-    """The DPOAC paper's linear-Q feature vector (002 seed, sec. 5.3), plus a bias.
+    """The DPOAC paper's linear-Q feature vector (sec. 5.3), plus a bias.
 
     ``[x, th1, th2, x', th1', th2', y2 - y1, 2L - y2, 1]`` for the DPOAC state
     ``(x, th1, th2, x', th1', th2')``.
@@ -181,7 +181,7 @@ class FourierFeatures:
         # The full grid factorises: exp(i pi c.s) = prod_d exp(i pi c_d s_d), so
         # the (n+1)^D features are the real part of outer products of D short
         # phasor tables: D (n+1) complex exponentials instead of (n+1)^D
-        # cosines (about 3x faster for CartPole's 256). The outer product with
+        # cosines, and a complex multiply is cheaper than a cosine. The outer product with
         # the last dimension varying fastest is itertools.product order, the
         # order of coeffs_FD.
         n, n_dims = s_ND.shape

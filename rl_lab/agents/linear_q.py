@@ -1,7 +1,8 @@
 """Linear Q-learning on a fixed feature map, for all runs at once.
 
 The action values are linear in features of the state, one weight vector per
-action (the DPOAC paper, 002 seed, sec. 5.3: "for any given state we
+action (the DPOAC paper: Duby et al., "Machine Learning Methods for Control
+of a Double Pendulum on A Cart", 2022, sec. 5.3: "for any given state we
 calculate the Q value for each action ... and choose the larger")::
 
     Q(s, a) = w_a . phi(s)
@@ -28,16 +29,9 @@ from typing import Any
 
 import numpy as np
 
-from rl_lab.agents.base import (
-    Agent,
-    DivergenceError,
-    Transitions,
-    UniformStreams,
-    epsilon_greedy,
-    per_dimension,
-    require_discrete,
-)
+from rl_lab.agents.base import DivergenceError, Transitions, per_dimension, require_discrete
 from rl_lab.agents.features import FourierFeatures, PaperFeatures, RawFeatures, fourier_size
+from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.config import ConfigError, LinearQConfig
 
 MAX_FEATURES = 100_000  # beyond this the basis is a config mistake (use agent.max_coupling)
@@ -90,7 +84,7 @@ class _LastFeatures:
         return phi
 
 
-class LinearQ(Agent):
+class LinearQ(ValueBasedAgent):
     """Weights ``w_RAF`` (runs x actions x features) of Q(s, a) = w_a . phi(s)."""
 
     def __init__(self, *, config: LinearQConfig, observation_space, action_space, num_runs, rngs, env_config=None):
@@ -120,7 +114,6 @@ class LinearQ(Agent):
         self._run_R = np.arange(num_runs)
         self._phi = _LastFeatures(self.features)
         self._q_cache: tuple[np.ndarray, np.ndarray] | None = None
-        self._explore = UniformStreams(self.rngs, per_step=2)
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         """(R, N, A) action values of each run at its N states (value-function plots)."""
@@ -129,8 +122,8 @@ class LinearQ(Agent):
         phi_RNF = self.features(obs_RNO.reshape(n_runs * n_states, -1)).reshape(n_runs, n_states, -1)
         return np.matmul(phi_RNF, self.w_RAF.transpose(0, 2, 1))
 
-    def _q_RA(self, obs_RO: np.ndarray) -> np.ndarray:
-        """(R, A) action values of every run at its own observation."""
+    def action_values(self, obs_RO: np.ndarray) -> np.ndarray:
+        """(R, A) action values of every run at its own observation (acting)."""
         phi_RF = self._phi(obs_RO)
         q_RA = self._q(self.w_RAF, phi_RF)
         # learn() of this step needs Q(s, .) under the same weights: keep it,
@@ -143,13 +136,6 @@ class LinearQ(Agent):
         # a stacked matmul is one (A, F) x (F, 1) product per run: row k's
         # numbers are the same for any batch size
         return np.matmul(w_RAF, phi_RF[:, :, None])[:, :, 0]
-
-    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
-        return epsilon_greedy(self._q_RA(obs_RO), epsilon_R, self._explore.next())
-
-    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
-        # deterministic: the first maximiser (no exploration stream consumed)
-        return self._q_RA(obs_RO).argmax(axis=1)
 
     def learn(self, batch: Transitions) -> None:
         full = bool(batch.mask_R.all())
@@ -187,7 +173,7 @@ class LinearQ(Agent):
         self.w_RAF[run, a] = w_a
 
     def state_dict(self) -> dict[str, Any]:
-        return {"w_RAF": self.w_RAF.copy(), "explore": self._explore.state_dict()}
+        return {"w_RAF": self.w_RAF.copy(), **super().state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         w = np.asarray(state["w_RAF"])
@@ -195,5 +181,4 @@ class LinearQ(Agent):
             raise ValueError(f"w_RAF has shape {w.shape}, this agent's is {self.w_RAF.shape}")
         self.w_RAF[...] = w
         self._q_cache = None
-        if "explore" in state:
-            self._explore.load_state_dict(state["explore"])
+        super().load_state_dict(state)

@@ -19,8 +19,11 @@ from torch import nn
 class QNetwork(nn.Module):
     """MLP Q(s, .): the CartPole article's DQN is ``QNetwork(4, 2, [128, 128])``.
 
-    With ``dueling=True`` the head is Wang et al.'s (overview document, 001
-    seed, sec. 16): Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a').
+    With ``dueling=True`` the head is Wang et al.'s ("Dueling Network
+    Architectures for Deep Reinforcement Learning", 2016,
+    https://arxiv.org/abs/1511.06581; also sec. 16 of the overview
+    "Reinforcement Learning: An Evolution from Games to Real-World Impact"):
+    Q(s, a) = V(s) + A(s, a) - mean_a' A(s, a').
     """
 
     def __init__(self, n_inputs: int, n_actions: int, hidden: Sequence[int] = (128, 128), dueling: bool = False):

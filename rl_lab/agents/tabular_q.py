@@ -2,7 +2,9 @@
 
 Each observation dimension d is clipped to ``[low_d, high_d]`` and cut into
 ``bins_d`` equal cells; the cell indices form one flat state index. The
-update is the DPOAC paper's eq. (5) (002 seed, sec. 5.2.2) with a discount:
+update is the DPOAC paper's eq. (5) (Duby, Runions-Kahler, Enerson and
+Susanto, "Machine Learning Methods for Control of a Double Pendulum on A
+Cart", 2022, sec. 5.2.2) with a discount:
 
     Q(s, a) <- (1 - alpha) Q(s, a) + alpha (r + gamma max_a' Q(s', a'))
 
@@ -16,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from rl_lab.agents.base import Agent, Transitions, UniformStreams, epsilon_greedy, per_dimension, require_discrete
+from rl_lab.agents.base import Transitions, per_dimension, require_discrete
+from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.config import ConfigError, TabularQConfig
 
 
@@ -49,11 +52,13 @@ class Discretizer:
         return np.clip(cell, 0, self.bins - 1) @ self.strides
 
 
-class TabularQ(Agent):
+class TabularQ(ValueBasedAgent):
     """Q table ``q_RSA`` (runs x states x actions) over a discretised state."""
 
     def __init__(self, **kwargs):
-        super().__init__(**kwargs)  # keyword-only: config, observation_space, action_space, num_runs, rngs, env_config
+        # keyword-only: config, observation_space, action_space, num_runs, rngs, env_config;
+        # the exploration stream draws from the runs' own generators
+        super().__init__(**kwargs)
         config: TabularQConfig = self.config
         self.discretize = Discretizer.for_agent(config, self.env_config, self.observation_space)
         n_actions = require_discrete(self.action_space, "tabular_q")
@@ -66,15 +71,9 @@ class TabularQ(Agent):
         self.alpha, self.gamma = config.alpha, config.gamma
         self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
         self._run_R = np.arange(self.num_runs)
-        self._explore = UniformStreams(self.rngs, per_step=2)
 
-    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
-        q_RA = self.q_RSA[self._run_R, self.discretize(obs_RO)]
-        return epsilon_greedy(q_RA, epsilon_R, self._explore.next())
-
-    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
-        # deterministic: the first maximiser (no exploration stream consumed)
-        return self.q_RSA[self._run_R, self.discretize(obs_RO)].argmax(axis=1)
+    def action_values(self, obs_RO: np.ndarray) -> np.ndarray:
+        return self.q_RSA[self._run_R, self.discretize(obs_RO)]
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self.q_RSA[self._run_R[:, None], self.discretize(obs_RNO)]
@@ -92,9 +91,8 @@ class TabularQ(Agent):
         self.q_RSA[run, s, a] = (1.0 - self.alpha) * self.q_RSA[run, s, a] + self.alpha * target
 
     def state_dict(self) -> dict[str, Any]:
-        return {"q_RSA": self.q_RSA.copy(), "explore": self._explore.state_dict()}
+        return {"q_RSA": self.q_RSA.copy(), **super().state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.q_RSA[...] = state["q_RSA"]
-        if "explore" in state:
-            self._explore.load_state_dict(state["explore"])
+        super().load_state_dict(state)

@@ -1,25 +1,37 @@
-"""Helper processes that share DQN's gradient step (``agent.workers``).
+"""Helper processes that share a batched gradient step over the runs (``agent.workers``).
 
-Most of a DQN experiment's time is its gradient step (about 80% on CartPole),
-and one process runs it on one core: a second torch thread splits each small
-kernel in two and mostly waits (measured here: 2 threads ran the article's
-experiment *slower* than 1). What does use a second core is a second process
-with its own share of the runs: R runs are independent, so the helper takes the
-runs ``[lo, hi)`` of the step while this process computes its own, both on the
-same tensors (parameters, Adam's state, the replay buffer) in shared memory.
+Most of a DQN experiment's time is its gradient step, and one process runs it
+on one core: a second torch thread splits each small kernel in two and mostly
+waits, so 2 threads can run the experiment *slower* than 1. What does use a
+second core is a second process with its own share of the runs: R runs are
+independent, so the helper takes the runs ``[lo, hi)`` of the step while this
+process computes its own, both on the same tensors (parameters, optimizer
+state, the replay buffer) in shared memory. ``benchmarks/bench_dqn.py`` prints
+the throughput with one process and with a helper.
+
+**The interface.** The pool runs any :class:`RunRangeStep`: an object with
+
+    step(lo, hi, rows_RB, active_R, lr_R, t_R, loss_R) -> None
+
+that computes the runs ``[lo, hi)`` only: it reads its arguments and its
+tensors, writes only those runs' rows of its tensors and ``loss_R[lo:hi]``,
+and keeps every value that changes from step to step in tensors that are in
+shared memory (``Tensor.share_memory_()``) before the pool starts; anything
+else it holds is a constant. DQN's :class:`rl_lab.agents.dqn.Learner` is one.
+The helpers are forked, so a helper gets the learner object itself (fork
+copies the process; nothing is pickled) and its tensors map the same shared
+memory as this process's; nothing is rebuilt, and this module does not know
+which agent it serves.
 
 One step is: this process samples every run's minibatch rows and advances the
 step counts (the runs' random streams stay in one place), writes them into a
 small shared control block, posts each helper's semaphore, computes its own
 runs, and takes the helpers' "done" semaphore. Both sides poll a semaphore for
-a few ms before they sleep on it: a sleeping process woken by a post started
-~0.3 ms late here (an idle virtual CPU), against a ~1.2 ms share of a step.
-The environment, acting, the replay writes, target syncs, state and checkpoints
+a few ms before they sleep on it: waking a process that sleeps on a semaphore
+can take a sizeable fraction of a step's share on an idle virtual CPU. The
+environment, acting, the replay writes, target syncs, state and checkpoints
 stay in this process, so none of them knows the helpers exist, and a run's
 numbers are the same with 1 or N workers, bit for bit (tested).
-
-Measured on this 2-core machine (``benchmarks/bench_dqn.py``): the article's
-20 runs step at 7,613 env steps/s in one process, 10,747/s with one helper.
 
 Helpers are forked at the first update, ignore SIGINT (Ctrl-C is this process's
 to handle: it checkpoints and stops), leave when this process does, and send an
@@ -35,7 +47,7 @@ import signal
 import time
 import traceback
 import weakref
-from typing import Any
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -47,7 +59,20 @@ log = logging.getLogger(__name__)
 AUTO_MIN_RUNS = 4  # runs per process below which agent.workers=null keeps one process
 _STEP, _STOP = 0, 1
 _WAIT_S = 1.0  # how often a waiting side checks that the other is still alive
-SPIN_S = 0.005  # how long a waiting side polls before it sleeps (a step is ~2 ms)
+# how long a waiting side polls before it sleeps: longer than a step's share of the
+# article's experiment (bench_dqn.py prints the update time), so a busy pool never sleeps
+SPIN_S = 0.005
+
+
+class RunRangeStep(Protocol):
+    """The gradient step a pool shares out (see the module docstring for the contract)."""
+
+    def step(self, lo: int, hi: int, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
+             t_R: np.ndarray, loss_R: np.ndarray) -> None:
+        """Steps the active runs of ``[lo, hi)`` on their minibatch rows ``rows_RB``
+        (one row of indices per run) at step sizes ``lr_R`` and optimizer step counts
+        ``t_R``; writes their losses into ``loss_R[lo:hi]``."""
+        ...
 
 
 def _shared_bytes(tensors: dict[str, torch.Tensor]) -> int:
@@ -56,10 +81,10 @@ def _shared_bytes(tensors: dict[str, torch.Tensor]) -> int:
 
 def update_workers(requested: int | None, num_runs: int, device: torch.device,
                    tensors: dict[str, torch.Tensor]) -> int:
-    """The number of processes for the gradient step. ``None`` (auto): torch's thread
-    count for this job (the CLI gives a lone job all cores, a parallel launcher's jobs
-    a share), on CPU, with at least AUTO_MIN_RUNS runs per process, if shared memory
-    has room; else 1."""
+    """The number of processes for the gradient step on ``tensors`` (the state that would
+    go to shared memory). ``None`` (auto): torch's thread count for this job (the CLI
+    gives a lone job all cores, a parallel launcher's jobs a share), on CPU, with at
+    least AUTO_MIN_RUNS runs per process, if shared memory has room; else 1."""
     need = _shared_bytes(tensors)
     shm = shutil.disk_usage("/dev/shm").free if os.path.isdir("/dev/shm") else None
     if requested is None:
@@ -95,12 +120,16 @@ def _shutdown(procs, op: np.ndarray, gos) -> None:
 
 
 class UpdatePool:
-    """This process plus ``agent.workers - 1`` helpers, each owning a contiguous share
-    of the runs of ``agent.learner`` (see the module docstring)."""
+    """This process plus ``workers - 1`` forked helpers, each running ``learner.step`` on
+    a contiguous share of the ``num_runs`` runs (see the module docstring).
 
-    def __init__(self, agent: Any):
-        R, W, B = agent.num_runs, agent.workers, agent.cfg.batch_size
-        self.learner = agent.learner
+    ``learner`` is a :class:`RunRangeStep` whose tensors are already in shared memory;
+    ``batch_size`` is the number of minibatch rows per run; ``name`` labels the helper
+    processes (``rl-lab-<name>-update-<i>``) and the errors."""
+
+    def __init__(self, learner: RunRangeStep, *, num_runs: int, workers: int, batch_size: int, name: str = "dqn"):
+        R, W, B = num_runs, workers, batch_size
+        self.learner, self.name = learner, name
         self.bounds = np.linspace(0, R, W + 1).round().astype(int)  # process i: runs [bounds[i], bounds[i+1])
         ctl = {"op": torch.zeros(1, dtype=torch.int64), "rows": torch.zeros(R, B, dtype=torch.int64),
                "active": torch.zeros(R, dtype=torch.bool), "lr": torch.zeros(R, dtype=torch.float64),
@@ -111,26 +140,26 @@ class UpdatePool:
         self.ctl = {k: v.numpy() for k, v in ctl.items()}
         # every process one thread: the cores go to processes, not to splitting small kernels
         torch.set_num_threads(1)
-        # fork: the helper starts at once, inherits the shared tensors, and needs no importable
-        # __main__ (spawn re-imports the user's script, which then must guard itself); it
-        # runs torch ops on one thread only, which is how torch's DataLoader workers use fork too
+        # fork: the helper starts at once, inherits the learner and its shared tensors as
+        # they are (no pickling, nothing rebuilt), and needs no importable __main__ (spawn
+        # re-imports the user's script, which then must guard itself); it runs torch ops on
+        # one thread only, which is how torch's DataLoader workers use fork too
         ctx = torch.multiprocessing.get_context("fork")
         self.gos = [ctx.Semaphore(0) for _ in range(W - 1)]
         self.done = ctx.Semaphore(0)
-        spec = (agent.cfg, agent.n_obs, agent.n_actions, R)
-        tensors = {name: getattr(agent.learner, name) for name in agent.learner.TENSORS}
         self.procs = []
         for i in range(1, W):
-            p = ctx.Process(target=_helper_main, name=f"rl-lab-dqn-update-{i}", daemon=True,
-                            args=(spec, int(self.bounds[i]), int(self.bounds[i + 1]), tensors, ctl,
+            p = ctx.Process(target=_helper_main, name=f"rl-lab-{name}-update-{i}", daemon=True,
+                            args=(learner, int(self.bounds[i]), int(self.bounds[i + 1]), ctl,
                                   self.gos[i - 1], self.done, os.getpid()))
             p.start()
             self.procs.append(p)
-        log.info("dqn update: %d processes, runs split %s", W, np.diff(self.bounds).tolist())
+        log.info("%s update: %d processes, runs split %s", name, W, np.diff(self.bounds).tolist())
         self._finalizer = weakref.finalize(self, _shutdown, self.procs, self.ctl["op"], self.gos)
 
     def step(self, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray,
              loss_R: np.ndarray) -> None:
+        """``learner.step`` over all runs, shared out: the same arguments and effect."""
         c = self.ctl
         c["rows"][...] = rows_RB
         c["active"][...] = active_R
@@ -145,13 +174,13 @@ class UpdatePool:
             _acquire(self.done, self._check_alive)
         if c["error"][0]:
             msg = bytes(c["error"]).rstrip(b"\0").decode(errors="replace")
-            raise RuntimeError(f"dqn update helper failed:\n{msg}")
+            raise RuntimeError(f"{self.name} update helper failed:\n{msg}")
         loss_R[mine:] = c["loss"][mine:]
 
     def _check_alive(self) -> bool:
         dead = [p for p in self.procs if not p.is_alive()]
         if dead:
-            raise RuntimeError(f"dqn update helper {dead[0].name} exited (code {dead[0].exitcode}); "
+            raise RuntimeError(f"{self.name} update helper {dead[0].name} exited (code {dead[0].exitcode}); "
                                "rerun with agent.workers=1 to compute the update in this process")
         return True
 
@@ -161,8 +190,8 @@ class UpdatePool:
 
 def _acquire(sem, alive) -> bool:
     """Takes ``sem``: polls it for up to SPIN_S first, then blocks (checking ``alive()``
-    every _WAIT_S). Polling keeps the core awake: a blocked process woken by a post took
-    ~0.3 ms here (an idle virtual CPU), against a ~1.3 ms share of a step."""
+    every _WAIT_S). Polling keeps the core awake: a process blocked on a semaphore can
+    be woken late by a post (an idle virtual CPU), which a step's share cannot afford."""
     if sem.acquire(False):
         return True
     end = time.perf_counter() + SPIN_S
@@ -175,19 +204,13 @@ def _acquire(sem, alive) -> bool:
     return True
 
 
-def _helper_main(spec, lo: int, hi: int, tensors: dict[str, torch.Tensor], ctl: dict[str, torch.Tensor],
+def _helper_main(learner: RunRangeStep, lo: int, hi: int, ctl: dict[str, torch.Tensor],
                  go, done, parent: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the main process checkpoints and stops us
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the main process's checkpointing handler
     torch.set_num_threads(1)
     # the main process flushes denormals around its update (see DQN.learn); this process only updates
     torch.set_flush_denormal(True)
-    from rl_lab.agents.dqn import Learner, StackedNetwork
-    from rl_lab.agents.networks import QNetwork
-
-    cfg, n_obs, n_actions, R = spec
-    net = StackedNetwork(QNetwork(n_obs, n_actions, cfg.hidden, cfg.dueling), R, torch.device("cpu"))
-    learner = Learner(cfg, net, tensors)
     c = {k: v.numpy() for k, v in ctl.items()}
     while True:
         # the main process gone (killed): nothing to wait for

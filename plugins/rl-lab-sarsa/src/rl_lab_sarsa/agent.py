@@ -19,8 +19,10 @@ textbook's loop. Episode ends are settled in ``learn`` right away:
   (expected SARSA at the cut; eps is the run's epsilon of that step).
 
 Every array has the run axis first and every operation is vectorised over
-runs; run k draws only from ``rngs[k]`` (through ``UniformStreams``), so run k
-alone gives bit-for-bit the numbers of run k in any batch.
+runs; run k draws only from ``rngs[k]`` (the exploration stream of
+:class:`rl_lab.agents.value_based.ValueBasedAgent`, which also supplies ``greedy``
+and random tie-breaking), so run k alone gives bit-for-bit the numbers of run k
+in any batch.
 """
 
 from __future__ import annotations
@@ -29,8 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from rl_lab.agents.base import Agent, Transitions, UniformStreams, epsilon_greedy, require_discrete
+from rl_lab.agents.base import Transitions, require_discrete
 from rl_lab.agents.tabular_q import Discretizer
+from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.config import ConfigError
 from rl_lab_sarsa.config import SarsaConfig
 
@@ -38,7 +41,7 @@ from rl_lab_sarsa.config import SarsaConfig
 _PENDING_KEYS = ("pending_R", "pending_s_R", "pending_a_R", "pending_r_R", "epsilon_R")
 
 
-class Sarsa(Agent):
+class Sarsa(ValueBasedAgent):
     """Q table ``q_RSA`` (runs x states x actions) over a discretised state."""
 
     def __init__(self, *, config: SarsaConfig, observation_space, action_space, num_runs, rngs, env_config=None):
@@ -59,7 +62,6 @@ class Sarsa(Agent):
         self.alpha, self.gamma = config.alpha, config.gamma
         self.q_RSA = np.full((num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
         self._run_R = np.arange(num_runs)
-        self._explore = UniformStreams(self.rngs, per_step=2)
         # each run's transition waiting for its next action: (s, a, r) of it
         self.pending_R = np.zeros(num_runs, dtype=bool)
         self.pending_s_R = np.zeros(num_runs, dtype=np.int64)
@@ -71,9 +73,13 @@ class Sarsa(Agent):
         # at most one transition per run, so (run, s, a) never repeats within a call
         self.q_RSA[run, s, a] += self.alpha * (target - self.q_RSA[run, s, a])
 
+    def action_values(self, obs_RO: np.ndarray) -> np.ndarray:
+        return self.q_RSA[self._run_R, self.discretize(obs_RO)]
+
     def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
+        # not action_values: the pending update below needs the cells s_R too
         s_R = self.discretize(obs_RO)
-        action_R = epsilon_greedy(self.q_RSA[self._run_R, s_R], epsilon_R, self._explore.next())
+        action_R = self.choose(self.q_RSA[self._run_R, s_R], epsilon_R)
         self.epsilon_R[:] = epsilon_R
         run = np.flatnonzero(self.pending_R)
         if run.size:
@@ -82,10 +88,6 @@ class Sarsa(Agent):
             self._update(run, self.pending_s_R[run], self.pending_a_R[run], target)
             self.pending_R[run] = False
         return action_R
-
-    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
-        # deterministic: the first maximiser (no exploration stream consumed, no learning)
-        return self.q_RSA[self._run_R, self.discretize(obs_RO)].argmax(axis=1)
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self.q_RSA[self._run_R[:, None], self.discretize(obs_RNO)]
@@ -113,7 +115,7 @@ class Sarsa(Agent):
         self.pending_r_R[go_on] = r[~ended]
 
     def state_dict(self) -> dict[str, Any]:
-        state = {"q_RSA": self.q_RSA.copy(), "explore": self._explore.state_dict()}
+        state = {"q_RSA": self.q_RSA.copy(), **super().state_dict()}
         state |= {k: getattr(self, k).copy() for k in _PENDING_KEYS}
         return state
 
@@ -124,5 +126,4 @@ class Sarsa(Agent):
         for k in _PENDING_KEYS:
             if k in state:
                 getattr(self, k)[...] = state[k]
-        if "explore" in state:
-            self._explore.load_state_dict(state["explore"])
+        super().load_state_dict(state)

@@ -1,11 +1,4 @@
-"""Tests of the DPOAC environment (issue 3): physics, LQR, Gymnasium API, vector env.
-
-The physics checks are independent of the model code where it matters: energy
-and the power balance come from the Lagrangian's own invariants, and the
-Euler-Lagrange check rebuilds the Lagrangian from the rod geometry alone
-(positions only; velocities by complex-step differentiation) and evaluates the
-residual ``d/dt dL/dq' - dL/dq - (u, 0, 0)`` by finite differences.
-"""
+"""Tests of the DPOAC envs (rl_lab/envs/dpoac/): settings, Gymnasium API, vector env, rendering."""
 
 from __future__ import annotations
 
@@ -21,212 +14,19 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
-from scipy.integrate import solve_ivp
+from omegaconf import OmegaConf
 
+from rl_lab.agents import lqr
+from rl_lab.agents.lqr import lqr_action, lqr_gain
+from rl_lab.config import DPOACConfig
 from rl_lab.envs import dpoac
-from rl_lab.envs.dpoac import (
-    DPOACEnv,
-    DPOACParams,
-    DPOACVectorEnv,
-    dop853_step,
-    dynamics,
-    energy,
-    linearize,
-    lqr_action,
-    lqr_gain,
-    make_vector,
-    nearest_level,
-    rk4_step,
-)
+from rl_lab.envs.dpoac import DPOACEnv, DPOACParams, DPOACVectorEnv, make_vector, rk4_step
+from rl_lab.envs.dpoac import env as dpoac_env
+from rl_lab.envs.dpoac import model as dpoac_model
+from rl_lab.envs.dpoac import rendering as dpoac_rendering
+from rl_lab.envs.dpoac import vector as dpoac_vector
 
 PARAMS = DPOACParams()
-SMALL = np.array([0.0, 0.1, -0.05, 0.0, 0.0, 0.0])  # near upright, u = 0: falls and swings
-LARGE = np.array([0.3, 2.5, -1.0, 0.5, 3.0, -2.0])  # a large swing
-
-
-def _integrate(s0: np.ndarray, u: float, t_end: float = 10.0) -> np.ndarray:
-    """Tight-tolerance DOP853 solution sampled every 0.02 s, (n, 6)."""
-    sol = solve_ivp(
-        lambda _t, z: dynamics(z, u, PARAMS),
-        (0.0, t_end),
-        s0,
-        method="DOP853",
-        rtol=1e-12,
-        atol=1e-12,
-        t_eval=np.linspace(0.0, t_end, int(round(t_end / 0.02)) + 1),
-    )
-    assert sol.success
-    return sol.y.T
-
-
-# ------------------------------------------------------------------ energy
-@pytest.mark.parametrize("s0", [SMALL, LARGE], ids=["small", "large"])
-def test_energy_conserved_dop853(s0):
-    e = energy(_integrate(s0, 0.0), PARAMS)
-    drift = np.max(np.abs(e - e[0])) / abs(e[0])
-    assert drift < 1e-6
-
-
-@pytest.mark.parametrize("s0", [SMALL, LARGE], ids=["small", "large"])
-def test_energy_rk4_default_substeps_within_documented_bound(s0):
-    # module docstring: relative drift below 2e-2 over 10 s of free swinging
-    env = DPOACEnv()
-    s = s0[None, :]
-    e0 = energy(s0, PARAMS)
-    drift = 0.0
-    for _ in range(500):
-        s = rk4_step(s, 0.0, env.dt, env.substeps, PARAMS)
-        drift = max(drift, abs(float(energy(s[0], PARAMS)) - e0) / abs(e0))
-    assert drift < 2e-2
-
-
-def test_power_balance_fixes_sign_of_force():
-    # d(T+V)/dt = u x', so with constant u, T + V - u x is conserved; a wrong
-    # sign on H u would make it drift by about 2 u (x(t) - x(0))
-    u = 7.5
-    traj = _integrate(np.array([0.0, 0.05, 0.02, 0.0, 0.0, 0.0]), u, t_end=2.0)
-    assert abs(traj[-1, 0] - traj[0, 0]) > 0.5  # the force actually moved the cart
-    inv = energy(traj, PARAMS) - u * traj[:, 0]
-    assert np.max(np.abs(inv - inv[0])) / abs(inv[0]) < 1e-8
-
-
-def test_force_pushes_cart_forward():
-    # at rest upright, a push to +x accelerates the cart to +x and tips the rods back
-    acc = dynamics(np.zeros(6), 10.0, PARAMS)
-    assert acc[3] > 0 and acc[4] < 0
-
-
-# --------------------------------------------------- Euler-Lagrange check
-def _positions(q: np.ndarray, p: DPOACParams) -> np.ndarray:
-    """Rod centres (x1, y1, x2, y2) from geometry alone; works for complex q."""
-    x, t1, t2 = q
-    return np.array(
-        [
-            x + p.L1 / 2 * np.sin(t1),
-            p.L1 / 2 * np.cos(t1),
-            x + p.L1 * np.sin(t1) + p.L2 / 2 * np.sin(t2),
-            p.L1 * np.cos(t1) + p.L2 / 2 * np.cos(t2),
-        ]
-    )
-
-
-def _lagrangian(q: np.ndarray, qd: np.ndarray, p: DPOACParams) -> float:
-    h = 1e-30  # complex-step derivative: exact velocities d/dt pos = J(q) qd
-    vel = np.imag(_positions(q + 1j * h * qd, p)) / h
-    pos = _positions(q, p)
-    kinetic = 0.5 * (
-        p.m_cart * qd[0] ** 2
-        + p.m1 * (vel[0] ** 2 + vel[1] ** 2)
-        + p.m2 * (vel[2] ** 2 + vel[3] ** 2)
-        + p.m1 * p.L1**2 / 12 * qd[1] ** 2
-        + p.m2 * p.L2**2 / 12 * qd[2] ** 2
-    )
-    potential = p.g * (p.m1 * pos[1] + p.m2 * pos[3])
-    return kinetic - potential
-
-
-def _momenta(q: np.ndarray, qd: np.ndarray, p: DPOACParams) -> np.ndarray:
-    # L is quadratic in qd, so a central difference with step 1 is exact
-    eye = np.eye(3)
-    return np.array([(_lagrangian(q, qd + eye[k], p) - _lagrangian(q, qd - eye[k], p)) / 2 for k in range(3)])
-
-
-@pytest.mark.parametrize("seed", range(8))
-def test_equations_of_motion_satisfy_euler_lagrange(seed):
-    rng = np.random.default_rng(seed)
-    p = DPOACParams(
-        m_cart=rng.uniform(0.5, 3), m1=rng.uniform(0.2, 1), m2=rng.uniform(0.2, 1),
-        L1=rng.uniform(0.3, 1), L2=rng.uniform(0.3, 1), g=9.81,
-    )  # fmt: skip
-    s = np.r_[rng.uniform(-1, 1), rng.uniform(-math.pi, math.pi, 2), rng.uniform(-3, 3, 3)]
-    u = rng.uniform(-30, 30)
-    q, qd = s[:3], s[3:]
-    qdd = dynamics(s, u, p)[3:]
-    h = 1e-5
-    # d/dt dL/dq' along the motion (q, q') -> (q + h q', q' + h q'')
-    dpdt = (_momenta(q + h * qd, qd + h * qdd, p) - _momenta(q - h * qd, qd - h * qdd, p)) / (2 * h)
-    eye = np.eye(3)
-    dldq = np.array(
-        [(_lagrangian(q + h * eye[k], qd, p) - _lagrangian(q - h * eye[k], qd, p)) / (2 * h) for k in range(3)]
-    )
-    residual = dpdt - dldq - np.array([u, 0.0, 0.0])
-    scale = 1.0 + np.abs(dpdt).max() + np.abs(dldq).max() + abs(u)
-    assert np.max(np.abs(residual)) / scale < 1e-7
-
-
-# --------------------------------------------------------------------- LQR
-def test_linearisation_unstable_and_lqr_closes_loop():
-    A, B = linearize(PARAMS)
-    assert A.shape == (6, 6) and B.shape == (6, 1)
-    eig = np.linalg.eigvals(A)
-    assert np.any((eig.real > 1.0) & (np.abs(eig.imag) < 1e-9))  # a positive real eigenvalue
-    # the linearisation matches the full model near upright
-    s = np.array([0.01, 0.002, -0.003, 0.004, -0.002, 0.001])
-    assert np.allclose(dynamics(s, 0.3, PARAMS), A @ s + B[:, 0] * 0.3, atol=1e-5)
-    K = lqr_gain(PARAMS)
-    assert K.shape == (1, 6)
-    assert np.all(np.linalg.eigvals(A - B @ K).real < 0)
-
-
-def test_lqr_gain_follows_parameters():
-    assert not np.allclose(lqr_gain(DPOACParams(m2=1.0)), lqr_gain(PARAMS))
-
-
-@pytest.mark.parametrize("corner", [(a, b) for a in (-0.1, 0.1) for b in (-0.1, 0.1)])
-def test_lqr_balances_nonlinear_from_corners(corner):
-    env = DPOACEnv()
-    env.reset(seed=0)
-    env.unwrapped.state = np.array([0.0, corner[0], corner[1], 0.0, 0.0, 0.0])
-    K = lqr_gain(env.unwrapped.params)
-    for t in range(500):
-        action = int(lqr_action(env.unwrapped.state, K, env.unwrapped.forces))
-        _, _, terminated, truncated, _ = env.step(action)
-        assert not terminated, f"fell at step {t}"
-    assert truncated
-    assert np.abs(env.unwrapped.state[1:3]).max() < 0.1
-
-
-def test_lqr_success_rate_vectorised():
-    venv = DPOACVectorEnv(num_envs=200)
-    venv.reset(seed=list(range(200)))
-    K = lqr_gain(venv.params)
-    failed = np.zeros(200, dtype=bool)
-    for _ in range(500):
-        _, _, terminated, truncated, _ = venv.step(lqr_action(venv.state, K, venv.forces))
-        failed |= terminated
-    assert truncated.all()
-    assert failed.mean() <= 0.01
-
-
-def test_nearest_level_and_lqr_action_shapes():
-    forces = np.linspace(-30, 30, 5)
-    assert nearest_level(np.array([-100.0, -23.0, -22.0, 0.1, 29.0, 100.0]), forces).tolist() == [0, 0, 1, 2, 4, 4]
-    K = lqr_gain(PARAMS)
-    states = np.random.default_rng(0).uniform(-0.1, 0.1, (7, 6))
-    a = lqr_action(states, K, forces)
-    assert a.shape == (7,)
-    assert a.tolist() == [int(lqr_action(s, K, forces)) for s in states]
-
-
-# -------------------------------------------------------------- integrators
-def test_rk4_step_close_to_dop853_one_step():
-    s = np.array([0.1, 0.3, -0.2, 0.5, -1.0, 2.0])
-    ref = dop853_step(s, 12.0, 0.02, PARAMS, rtol=1e-12, atol=1e-12)
-    assert np.max(np.abs(rk4_step(s, 12.0, 0.02, 2, PARAMS) - ref)) < 1e-6
-
-
-def test_rk4_closed_loop_within_1e4_of_dop853():
-    # the docstring's criterion for the default substeps, on one corner start:
-    # smooth LQR (clipped, held per step) so both runs see the same control law
-    sub = DPOACEnv().substeps
-    K = lqr_gain(PARAMS)[0]
-    y_rk = y_ref = np.array([0.0, 0.1, -0.1, 0.0, 0.0, 0.0])
-    worst = 0.0
-    for _ in range(500):
-        y_rk = rk4_step(y_rk, float(np.clip(-K @ y_rk, -30, 30)), 0.02, sub, PARAMS)
-        y_ref = dop853_step(y_ref, float(np.clip(-K @ y_ref, -30, 30)), 0.02, PARAMS, rtol=1e-12, atol=1e-12)
-        worst = max(worst, np.abs(y_rk - y_ref).max())
-    assert worst < 1e-4
 
 
 # ---------------------------------------------------------- Gymnasium API
@@ -325,8 +125,10 @@ BAD = [
     ("dt", 0.0), ("max_steps", 0), ("x_threshold", -1.0), ("theta_threshold", 4.0),
     ("force_max", 0.0), ("force_max", float("nan")), ("force_levels", 1), ("force_levels", 2.5),
     ("integrator", "euler"), ("substeps", 0), ("init_noise", -0.1), ("init_noise", 2.0),
-    ("perturb_all", "yes"), ("reward", "sparse"), ("render_mode", "ansi"),
+    ("perturb_all", "maybe"), ("reward", "sparse"), ("render_mode", "ansi"), ("m1", math.inf),
+    ("force_levels", "many"),
 ]  # fmt: skip
+# ("perturb_all", "yes") is not here: OmegaConf reads "yes" as True, as rl-lab's env.perturb_all=yes does
 
 
 @pytest.mark.parametrize("cls", [DPOACEnv, DPOACVectorEnv])
@@ -342,10 +144,46 @@ def test_bad_num_envs():
 
 
 def test_error_message_gives_range():
-    with pytest.raises(ValueError, match=r"force_levels must be an integer >= 2"):
+    with pytest.raises(ValueError, match=r"^force_levels=1 is out of range: allowed 2 <= value$"):
         DPOACEnv(force_levels=1)
-    with pytest.raises(ValueError, match=r"integrator must be one of \['rk4', 'dop853'\]"):
+    with pytest.raises(ValueError, match=r"^integrator='rk45' is out of range: allowed one of 'rk4', 'dop853'$"):
         DPOACEnv(integrator="rk45")
+    with pytest.raises(ValueError, match=r"^theta_threshold=4.0 is out of range: allowed 0.0 < value <= 3.14159"):
+        DPOACEnv(theta_threshold=4.0)
+    with pytest.raises(ValueError, match=r"^force_levels=2.5: .*could not be converted to Integer"):
+        DPOACEnv(force_levels=2.5)
+
+
+def test_init_noise_must_keep_starts_inside_the_failure_bounds():
+    below = r"^init_noise: {} is out of range: allowed 0.0 <= value < {} \({}\), so that starts lie inside"
+    with pytest.raises(ValueError, match=below.format("0.2", "0.1", "theta_threshold")):
+        DPOACEnv(theta_threshold=0.1, init_noise=0.2)
+    DPOACEnv(x_threshold=0.05, init_noise=0.1)  # only the angles are perturbed: fine
+    with pytest.raises(ValueError, match=below.format("0.1", "0.05", "x_threshold")):
+        DPOACVectorEnv(x_threshold=0.05, init_noise=0.1, perturb_all=True)
+
+
+def test_unknown_setting_is_a_type_error():
+    with pytest.raises(TypeError, match="unknown DPOAC setting 'force_level'; known: .*force_levels"):
+        DPOACEnv(force_level=3)
+
+
+# ------------------------------------------------------- one source of truth
+def test_settings_are_the_config_schema():
+    assert DPOACEnv().settings == DPOACConfig()
+    env = DPOACVectorEnv(num_envs=2, m1=0.6, force_levels=np.int64(3), init_noise=np.float64(0.05))
+    assert env.settings == DPOACConfig(m1=0.6, force_levels=3, init_noise=0.05)
+    assert env.params == DPOACParams.of(env.settings)
+    assert type(DPOACEnv(max_steps=7, dt=1).settings.dt) is float  # OmegaConf converts to the field's type
+    env.settings.m1 = 99.0  # a copy: the env's own settings do not change
+    assert env.settings.m1 == 0.6
+
+
+def test_make_vector_takes_the_composed_config():
+    cfg = DPOACConfig(force_levels=4, bounds=[[-1.0, 1.0]] * 6)
+    for config in (cfg, OmegaConf.structured(cfg)):
+        venv = make_vector(config, num_envs=2)
+        assert venv.settings == cfg and venv.single_action_space.n == 4
 
 
 # -------------------------------------------------------------- vector env
@@ -531,6 +369,10 @@ def test_render_without_pygame_raises(monkeypatch):
 
 # ----------------------------------------------------------------- doctest
 def test_docstring_examples():
-    result = doctest.testmod(dpoac, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
-    assert result.attempted >= 8
-    assert result.failed == 0
+    attempted = 0
+    for module in (dpoac, dpoac_model, dpoac_env, dpoac_vector, dpoac_rendering, lqr):
+        result = doctest.testmod(module, optionflags=doctest.ELLIPSIS | doctest.NORMALIZE_WHITESPACE)
+        assert result.failed == 0, module.__name__
+        attempted += result.attempted
+    assert attempted >= 8
+
