@@ -25,7 +25,8 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 FORMAT = "rl-lab-checkpoint"
-VERSION = 1
+# 2: the runner with callbacks (callback states under "callbacks", runner.learning_R)
+VERSION = 2
 NAME = "checkpoint.pt"
 PREVIOUS = "checkpoint.prev.pt"
 
@@ -63,15 +64,19 @@ def from_safe(obj: Any) -> Any:
     return obj
 
 
+# Settings that change how an experiment runs but not its numbers: a resume may change them.
+VOLATILE_RUNNER = ("progress", "threads", "resume", "checkpoint_every", "checkpoint_interval_s", "log_every")
+# how many processes share DQN's update does not change its numbers (tests/test_dqn_workers.py)
+VOLATILE_AGENT = ("workers",)
+VOLATILE_KEYS = (*(f"runner.{k}" for k in VOLATILE_RUNNER), *(f"agent.{k}" for k in VOLATILE_AGENT),
+                 "tracking.uri", "tracking.run_name", "tracking.artifact")
+
+
 def config_hash(resolved: dict[str, Any]) -> str:
     """Identity of an experiment: its config without the keys that do not change results."""
     keep = {k: v for k, v in resolved.items() if k in ("env", "agent", "schedule", "runner")}
-    runner = dict(keep.get("runner", {}))
-    for volatile in ("progress", "threads", "resume", "checkpoint_every", "checkpoint_interval_s", "log_every"):
-        runner.pop(volatile, None)
-    keep["runner"] = runner
-    # how many processes share DQN's update does not change its numbers (tests/test_dqn_workers.py)
-    keep["agent"] = {k: v for k, v in dict(keep.get("agent", {})).items() if k != "workers"}
+    keep["runner"] = {k: v for k, v in dict(keep.get("runner", {})).items() if k not in VOLATILE_RUNNER}
+    keep["agent"] = {k: v for k, v in dict(keep.get("agent", {})).items() if k not in VOLATILE_AGENT}
     keep["experiment"] = resolved.get("tracking", {}).get("experiment")
     text = json.dumps(keep, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
@@ -95,6 +100,12 @@ def save(directory: str | Path, payload: dict[str, Any]) -> Path:
     return path
 
 
+def remove(directory: str | Path) -> None:
+    """Delete ``directory``'s checkpoints (a finished experiment's saved agents are what stays)."""
+    for name in (NAME, PREVIOUS):
+        (Path(directory) / name).unlink(missing_ok=True)
+
+
 def load_file(path: str | Path) -> dict[str, Any]:
     """One checkpoint file, or :class:`CheckpointError` saying why not."""
     import torch
@@ -110,7 +121,10 @@ def load_file(path: str | Path) -> dict[str, Any]:
     if not isinstance(data, dict) or data.get("format") != FORMAT:
         raise CheckpointError(f"{path} is not an rl-lab checkpoint")
     if data.get("version") != VERSION:
-        raise CheckpointError(f"{path} has checkpoint version {data.get('version')}, this rl-lab reads {VERSION}")
+        raise CheckpointError(
+            f"{path} has checkpoint version {data.get('version')}, this rl-lab reads version {VERSION} only "
+            "(checkpoints written before the runner's callbacks cannot be continued); "
+            "pass runner.resume=never to start the experiment afresh")
     return from_safe(data)
 
 

@@ -330,12 +330,19 @@ class RunnerConfig:
     save_agents: bool = True  # save each run's learned state (agents/run-<k>.npz) and log it
     value_slice: bool = True  # plot V(s) = max_a Q(s, a) along one state component (agents with Q values)
     value_slice_index: Optional[int] = field(None, ge=0)  # that component; null: the env's angle
+    # extra callbacks (rl_lab.callbacks.Callback), each a Hydra `_target_` entry with its arguments:
+    # [{_target_: my_pkg.LogLength, every: 50}]; called after the built-in ones, before checkpointing
+    callbacks: list[Any] = field(factory=list)
 
     def check(self) -> list[tuple[str, str]]:
         if self.stop_learning_at is not None and self.eval_every == 0:
             return [("stop_learning_at", f"{self.stop_learning_at} needs periodic checks: set runner.eval_every > 0")]
         if self.eval_epsilon > 0 and self.eval_every == 0:
             return [("eval_epsilon", f"{self.eval_epsilon} is the epsilon of the periodic checks: set runner.eval_every > 0")]
+        for i, entry in enumerate(self.callbacks):
+            if not (isinstance(entry, dict) and isinstance(entry.get("_target_"), str)):
+                return [(f"callbacks[{i}]", f"{entry!r} must be a mapping with a `_target_` (e.g. "
+                         "{_target_: my_pkg.MyCallback, every: 50})")]
         return []
 
 

@@ -26,7 +26,10 @@ from omegaconf import DictConfig, OmegaConf
 
 from rl_lab.config import ConfigError, EvaluateAppConfig, EvaluateConfig, RLLabConfig, register_configs, to_object
 from rl_lab.registry import PluginLoadError, RegistryError
-from rl_lab.saving import AgentFileError
+from rl_lab.experiment import build, make_env, with_time_limit
+from rl_lab.runner import evaluate
+from rl_lab.saving import AgentFileError, load_agents
+from rl_lab.seeding import eval_seeds, run_seeds
 
 log = logging.getLogger("rl_lab.evaluate")
 
@@ -102,8 +105,6 @@ def record_video(agent, env_cfg, *, run: int, seed: int, path: Path, fmt: str) -
 
     import imageio.v2 as imageio
 
-    from rl_lab.experiment import make_env
-
     if "DISPLAY" not in os.environ:
         os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # off-screen rendering, no display needed
 
@@ -144,9 +145,6 @@ def describe(result, seeds: np.ndarray) -> pd.DataFrame:
 
 def run_evaluation(app: EvaluateAppConfig, *, output_dir: Path) -> dict[str, Any]:
     """Evaluate; returns the pooled statistics (and writes/logs everything)."""
-    from rl_lab.experiment import build, with_time_limit
-    from rl_lab.runner import eval_seeds, evaluate, run_seeds
-    from rl_lab.saving import load_agents
 
     ev: EvaluateConfig = app.evaluate
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -163,8 +161,6 @@ def run_evaluation(app: EvaluateAppConfig, *, output_dir: Path) -> dict[str, Any
     seeds = run_seeds(cfg.runner.seed, runs)
     env_seeds = eval_seeds(seeds) if ev.seed is None else [ev.seed + k for k in range(runs)]
     built.env.close()
-    from rl_lab.experiment import make_env
-
     result = evaluate(built.agent, make_env(cfg.env, runs), episodes=ev.episodes, env_seeds=env_seeds, seeds=seeds)
     table = describe(result, seeds)
     table_path = output_dir / "evaluate.csv"

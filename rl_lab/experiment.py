@@ -1,4 +1,16 @@
-"""Build an experiment from a validated config, run it, report it."""
+"""One experiment, in four phases: set up -> fit (train) -> evaluate and select -> report.
+
+:func:`run_experiment` reads top to bottom::
+
+    setup = set_up(cfg, ...)                     # env, agent, schedule, tracker, resume, run lock
+    trained = fit(setup, tags)                   # MLflow runs, the runner and its callbacks
+    selected = evaluate_and_select(setup, trained)   # greedy evaluation, best agents, summary
+    return report(setup, trained, selected)      # agents, CSVs, plots, MLflow artifacts
+
+Everything that can reject the config (registries, agent/env construction,
+callbacks, the resume lookup) runs in :func:`set_up`, before any MLflow run
+is created, so bad input leaves no run.
+"""
 
 from __future__ import annotations
 
@@ -7,19 +19,32 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import numpy as np
+import yaml
 
-from rl_lab import registry
+from rl_lab import aggregate, registry
+from rl_lab import checkpoint as ckpt
 from rl_lab.agents.base import Agent
+from rl_lab.callbacks.base import Callback, instantiate_callbacks
+from rl_lab.callbacks.checkpoint import CheckpointCallback
+from rl_lab.callbacks.evaluation import EvalCallback
+from rl_lab.callbacks.progress import progress_callback
+from rl_lab.callbacks.tracking import TrackingCallback
 from rl_lab.config import ConfigError, RLLabConfig
-from rl_lab.runner import Runner, eval_seeds, evaluate, run_seeds, run_streams
+from rl_lab.resume import Resume, RunLock, find_resume
+from rl_lab.runner import Runner, RunResult, evaluate, stop_on_signals
+from rl_lab.saving import save_agents
 from rl_lab.schedules import make_schedule
+from rl_lab.seeding import eval_seeds, run_seeds, run_streams
+from rl_lab.summary import Summary
+from rl_lab.tracking import flatten, git_commit, make_tracker
 
 log = logging.getLogger(__name__)
 
 
+# ----------------------------------------------------------------- building
 @dataclass
 class Built:
     env: Any
@@ -39,27 +64,15 @@ def with_time_limit(env_cfg: Any, max_steps: int | None) -> Any:
     return dataclasses.replace(env_cfg, **{field_name: max_steps})
 
 
+def time_limit(env_cfg: Any) -> Optional[int]:
+    """The env's episode time limit, if it has one."""
+    field_name = getattr(env_cfg, "time_limit_field", None)
+    return getattr(env_cfg, field_name) if field_name else None
+
+
 def make_env(env_cfg: Any, num_envs: int, render_mode: str | None = None):
     factory = registry.envs.load(env_cfg.name)
     return factory(env_cfg, num_envs) if render_mode is None else factory(env_cfg, num_envs, render_mode=render_mode)
-
-
-def build(cfg: RLLabConfig, *, runs: int | None = None) -> Built:
-    """Env, agent and schedule for all runs; raises before anything is logged."""
-    runs = cfg.runner.runs if runs is None else runs
-    # load both factories first: an unknown name must fail before any construction
-    registry.envs.load(cfg.env.name)
-    agent_cls = registry.agents.load(cfg.agent.name)
-    schedule = make_schedule(cfg.schedule)
-    seeds = run_seeds(cfg.runner.seed, runs)
-    env_seeds, agent_rngs = run_streams(seeds)
-    env = make_env(cfg.env, runs)
-    try:
-        agent = make_agent(cfg, env, agent_rngs)
-    except Exception:
-        env.close()
-        raise
-    return Built(env, agent, schedule, seeds, env_seeds)
 
 
 def make_agent(cfg: RLLabConfig, env, rngs: list) -> Any:
@@ -73,19 +86,195 @@ def make_agent(cfg: RLLabConfig, env, rngs: list) -> Any:
     )
 
 
-def train(built: Built, episodes: int, *, on_episodes=None, progress: str = "none"):
-    return Runner(
-        env=built.env,
-        agent=built.agent,
-        schedule=built.schedule,
-        episodes=episodes,
-        seeds=built.seeds,
-        env_seeds=built.env_seeds,
-        on_episodes=on_episodes,
-        progress=progress,
-    ).run()
+def make_eval_agent(cfg: RLLabConfig, env, runs: int) -> Any:
+    """A second agent to load states into; greedy evaluation draws no randomness, so its
+    generators are never used."""
+    return make_agent(cfg, env, [np.random.default_rng(0) for _ in range(runs)])
 
 
+def build(cfg: RLLabConfig, *, runs: int | None = None) -> Built:
+    """Env, agent and schedule for all runs; raises before anything is logged."""
+    runs = cfg.runner.runs if runs is None else runs
+    # load both factories first: an unknown name must fail before any construction
+    registry.envs.load(cfg.env.name)
+    registry.agents.load(cfg.agent.name)
+    schedule = make_schedule(cfg.schedule)
+    seeds = run_seeds(cfg.runner.seed, runs)
+    env_seeds, agent_rngs = run_streams(seeds)
+    env = make_env(cfg.env, runs)
+    try:
+        agent = make_agent(cfg, env, agent_rngs)
+    except Exception:
+        env.close()
+        raise
+    return Built(env, agent, schedule, seeds, env_seeds)
+
+
+def train(built: Built, episodes: int, *, callbacks: tuple[Callback, ...] = ()) -> RunResult:
+    """Train ``built`` for ``episodes`` episodes per run, untracked (tests, notebooks, plugins)."""
+    return Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=episodes,
+                  seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks).run()
+
+
+# ----------------------------------------------------------------- phase 1: set up
+@dataclass
+class Setup:
+    """Everything the later phases share."""
+
+    cfg: RLLabConfig
+    resolved: dict[str, Any]  # the resolved config (MLflow params, config.yaml, the identity)
+    built: Built
+    tracker: Any  # rl_lab.tracking.MlflowTracker or NullTracker
+    identity: str  # config hash: which experiments a resume may continue
+    resume: Optional[Resume]
+    output_dir: Path
+    lock: RunLock
+    user_callbacks: list[Callback]
+
+
+def set_up(cfg: RLLabConfig, *, output_dir: Path, resolved: dict[str, Any]) -> Setup:
+    """Build everything and find the checkpoint to resume; takes the run lock."""
+    built = build(cfg)
+    try:
+        user_callbacks = instantiate_callbacks(cfg.runner.callbacks)
+        tracker = make_tracker(cfg.tracking, cfg.runner.log_every)
+        identity = ckpt.config_hash(resolved)
+        resume = find_resume(cfg.runner.resume, resolved, identity, tracker, cfg.tracking.uri)
+    except Exception:
+        built.env.close()
+        raise
+    # a resumed experiment keeps its first home: outputs, checkpoints, MLflow runs
+    output_dir = resume.output_dir if resume else Path(output_dir)
+    output_dir.mkdir(parents=True, exist_ok=True)
+    lock = RunLock(output_dir)  # tells a later auto-resume that this experiment is running
+    return Setup(cfg, resolved, built, tracker, identity, resume, output_dir, lock, user_callbacks)
+
+
+def experiment_tags(setup: Setup, overrides: list[str] | None, extra: dict[str, str] | None) -> dict[str, str]:
+    cfg = setup.cfg
+    tags = {
+        "rl_lab.env": cfg.env.name,
+        "rl_lab.agent": cfg.agent.name,
+        "rl_lab.schedule": cfg.schedule.name,
+        "rl_lab.runs": str(cfg.runner.runs),
+        "rl_lab.episodes": str(cfg.runner.episodes),
+        "rl_lab.overrides": " ".join(overrides or []),
+        "rl_lab.output_dir": str(setup.output_dir.resolve()),
+        "rl_lab.config_hash": setup.identity,
+        **(extra or {}),
+    }
+    commit = git_commit(Path.cwd(), Path(__file__).resolve().parent)
+    if commit:
+        tags["mlflow.source.git.commit"] = commit
+    return tags
+
+
+# ----------------------------------------------------------------- phase 2: fit (train)
+@dataclass
+class Trained:
+    result: RunResult
+    periodic: Optional[EvalCallback]  # the periodic checks, with each run's best agent
+
+
+def make_callbacks(setup: Setup) -> tuple[list[Callback], Optional[EvalCallback]]:
+    """Built-in callbacks in their order (MLflow, periodic checks, progress), the user's,
+    and the checkpoint last (it saves what the others did at the same episode end)."""
+    cfg, built, rc = setup.cfg, setup.built, setup.cfg.runner
+    periodic = None
+    if rc.eval_every > 0:
+        periodic = EvalCallback(
+            agent=built.agent, make_eval_agent=lambda: make_eval_agent(cfg, built.env, rc.runs),
+            make_env=lambda: make_env(cfg.env, rc.runs), seeds=built.seeds, every=rc.eval_every,
+            episodes=rc.eval_every_episodes, total_episodes=rc.episodes, stop_at=rc.stop_learning_at,
+            epsilon=rc.eval_epsilon, on_check=lambda check, count, returns_RM: setup.tracker.log_check(count, returns_RM),
+        )
+    callbacks = [TrackingCallback(setup.tracker), periodic, progress_callback(rc.progress), *setup.user_callbacks,
+                 checkpoint_callback(setup)]
+    return [cb for cb in callbacks if cb is not None], periodic
+
+
+def checkpoint_callback(setup: Setup) -> Optional[CheckpointCallback]:
+    """Checkpoints, for an env that can snapshot itself (``get_state``/``set_state``)."""
+    rc, env = setup.cfg.runner, setup.built.env
+    if not (hasattr(env, "get_state") and hasattr(env, "set_state")):
+        if rc.checkpoint_every or rc.checkpoint_interval_s or rc.resume not in ("auto", "never"):
+            log.warning("env %r has no get_state()/set_state(): no checkpoints, so this experiment cannot resume",
+                        setup.cfg.env.name)
+        return None
+    tracker = setup.tracker
+    return CheckpointCallback(setup.output_dir, every=rc.checkpoint_every, interval_s=rc.checkpoint_interval_s,
+                              metadata=lambda: {"config_hash": setup.identity, "config": setup.resolved,
+                                                "mlflow": {"parent": tracker.parent_run_id,
+                                                           "children": list(tracker.run_ids)}})
+
+
+def open_runs(setup: Setup, runner: Runner, tags: dict[str, str]) -> None:
+    """MLflow: a new parent and children, or, resuming, the checkpoint's (the runner restored first)."""
+    cfg, tracker = setup.cfg, setup.tracker
+    if setup.resume:
+        payload = setup.resume.payload
+        runner.restore(payload["runner"])
+        tracker.resume(parent_run_id=payload["mlflow"]["parent"], run_ids=payload["mlflow"]["children"],
+                       result_arrays=runner)
+        log.info("resuming %s from its checkpoint at episode %d of the slowest run",
+                 setup.output_dir, int(runner.episodes_R.min()))
+    else:
+        run_name = cfg.tracking.run_name or f"{cfg.env.name}-{cfg.agent.name}-{cfg.schedule.name}"
+        tracker.start(params=flatten(setup.resolved), tags=tags, run_name=run_name, seeds=setup.built.seeds,
+                      result_arrays=runner)
+    if tracker.parent_run_id:
+        (setup.output_dir / "mlflow_run_id").write_text(tracker.parent_run_id + "\n")
+
+
+def fit(setup: Setup, tags: dict[str, str]) -> Trained:
+    """The training loop over all runs, logged to MLflow, stoppable by a signal."""
+    built, rc = setup.built, setup.cfg.runner
+    callbacks, periodic = make_callbacks(setup)
+    runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=rc.episodes,
+                    seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks,
+                    on_divergence=rc.on_divergence, logger=setup.tracker)
+    (setup.output_dir / "config.yaml").write_text(yaml.safe_dump(setup.resolved, sort_keys=False))
+    open_runs(setup, runner, tags)
+    with stop_on_signals(runner):
+        return Trained(runner.run(), periodic)
+
+
+# ----------------------------------------------------------------- phase 3: evaluate and select
+@dataclass
+class Selected:
+    summary: Summary
+    eval_result: Optional[RunResult]  # greedy evaluation of the final agents
+    saved_agent: Any  # what agents/ holds: each run's best agent (keep_best) or its final one
+
+
+def evaluate_and_select(setup: Setup, trained: Trained) -> Selected:
+    """Greedy evaluation of the final agents and, with periodic checks, of each run's best
+    one, on the same fresh seeds; picks the agents to save."""
+    cfg, built, rc = setup.cfg, setup.built, setup.cfg.runner
+    threshold = rc.threshold if rc.threshold is not None else getattr(cfg.env, "reward_threshold", None)
+    summary = Summary(trained.result, runner=rc, threshold=threshold)
+    limit = time_limit(cfg.env)
+
+    def greedy(agent: Any) -> RunResult:
+        return evaluate(agent, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
+                        env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
+
+    eval_result = greedy(built.agent) if rc.eval_episodes > 0 else None
+    if eval_result is not None:
+        summary.add_evaluation("eval", eval_result, limit)
+    saved_agent = built.agent
+    if trained.periodic is not None:
+        best = make_eval_agent(cfg, built.env, rc.runs)
+        best.load_state_dict(trained.periodic.best_state())
+        summary.add_periodic(trained.periodic, rc)
+        if rc.eval_episodes > 0:
+            summary.add_evaluation("best_agent_eval", greedy(best), limit)
+        if rc.keep_best:
+            saved_agent = best
+    return Selected(summary, eval_result, saved_agent)
+
+
+# ----------------------------------------------------------------- phase 4: report
 @dataclass
 class Report:
     """What an experiment produced (returned by :func:`run_experiment`)."""
@@ -103,9 +292,8 @@ class Report:
     value_slice_path: Path | None = None
 
 
-def _value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | None:
-    from rl_lab import aggregate
-
+def value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | None:
+    """V(s) = max_a Q(s, a) along one observation component, the others at 0 (agents with Q values)."""
     if not cfg.runner.value_slice or type(built.agent).q_values is Agent.q_values:
         return None
     index = cfg.runner.value_slice_index
@@ -128,312 +316,62 @@ def _value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | Non
     )
 
 
-def _hold_lock(directory: Path):
-    """An exclusive lock on ``directory/.rl_lab.lock`` held while the experiment runs."""
-    import fcntl
-
-    handle = open(directory / ".rl_lab.lock", "a")
-    try:
-        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        handle.close()
-        raise ConfigError(f"another rl-lab process is running the experiment in {directory}") from None
-    return handle
-
-
-def _is_running(directory: Path) -> bool:
-    import fcntl
-
-    path = directory / ".rl_lab.lock"
-    if not path.exists():
-        return False
-    with open(path, "a") as handle:
-        try:
-            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            return True
-        fcntl.flock(handle, fcntl.LOCK_UN)
-    return False
+def saved_agent_files(setup: Setup, selected: Selected) -> tuple[list[Path], list[Path]]:
+    """Writes agents/ (the selected agents) and, when those are the best ones, agents_final/;
+    returns (agents/ files, every file written)."""
+    cfg, built = setup.cfg, setup.built
+    if not cfg.runner.save_agents:
+        return [], []
+    paths = save_agents(selected.saved_agent, setup.output_dir / "agents", agent_name=cfg.agent.name, seeds=built.seeds)
+    files = list(paths)
+    if selected.saved_agent is not built.agent:  # the final agents too, beside the best
+        files += save_agents(built.agent, setup.output_dir / "agents_final", agent_name=cfg.agent.name,
+                             seeds=built.seeds)
+    return paths, files
 
 
-@contextlib.contextmanager
-def _stop_on_signals(runner: Runner):
-    """SIGTERM (schedulers, SLURM preemption) and SIGINT (Ctrl-C) stop the loop at the
-    next step boundary, after a checkpoint; a second SIGINT interrupts at once."""
-    import signal
-    import threading
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def handler(signum, frame):
-        if signum == signal.SIGINT and runner.stop_requested is not None:
-            raise KeyboardInterrupt
-        runner.stop_requested = signum
-
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        yield
-    finally:
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-
-def find_resume(cfg: RLLabConfig, resolved: dict, identity: str, tracker) -> dict | None:
-    """The checkpoint this experiment continues from, per ``runner.resume``.
-
-    ``never``: none. A path (a run's output dir or its checkpoint file) or an
-    MLflow parent run id: that one, refused if its config differs (the keys
-    are listed). ``auto``: the newest unfinished MLflow parent run with the
-    same config identity whose checkpoint exists and whose process is gone.
-    """
-    from rl_lab import checkpoint as ckpt
-
-    mode = cfg.runner.resume
-    if mode == "never":
-        return None
-    if mode == "auto":
-        for directory in tracker.unfinished_output_dirs(identity):
-            directory = Path(directory)
-            if (directory / ckpt.NAME).exists() or (directory / ckpt.PREVIOUS).exists():
-                if not _is_running(directory):
-                    payload = ckpt.load_latest(directory)
-                    return {"output_dir": directory, "payload": payload}
-        return None
-    path = Path(mode).expanduser()
-    if not path.exists():
-        directory = tracker.output_dir_of(mode)
-        if directory is None:
-            raise ConfigError(f"runner.resume={mode} is neither a checkpoint path nor an MLflow run id in {cfg.tracking.uri}")
-        path = Path(directory)
-    directory = path.parent if path.is_file() else path
-    payload = ckpt.load_file(path) if path.is_file() else ckpt.load_latest(directory)
-    if payload["config_hash"] != identity:
-        diff = ckpt.config_diff(payload["config"], resolved)
-        diff = [d for d in diff if not d.split(":")[0].startswith(("runner.progress", "runner.threads", "runner.resume",
-                                                                  "runner.checkpoint_every", "runner.checkpoint_interval_s", "runner.log_every", "agent.workers",
-                                                                  "tracking.uri", "tracking.run_name", "tracking.artifact"))]
-        raise ConfigError(
-            f"runner.resume={mode}: the config differs from the checkpoint's ({'; '.join(diff)}); MLflow params "
-            f"cannot change, so resume with the same config or pass runner.resume=never to start a new experiment"
-        )
-    if _is_running(directory):
-        raise ConfigError(f"runner.resume={mode}: another rl-lab process is still running it")
-    return {"output_dir": directory, "payload": payload}
-
-
-def run_experiment(
-    cfg: RLLabConfig,
-    *,
-    output_dir: str | Path,
-    resolved: dict[str, Any],
-    overrides: list[str] | None = None,
-    extra_tags: dict[str, str] | None = None,
-) -> Report:
-    """Build, train, evaluate greedily, save, aggregate, plot and log one experiment.
-
-    Everything that can reject the config (registries, agent/env construction)
-    runs before the MLflow runs are created, so bad input leaves no run.
-    """
-    import yaml
-
-    from rl_lab import aggregate
-    from rl_lab.saving import save_agents
-    from rl_lab.tracking import flatten, git_commit, make_tracker
-
-    from rl_lab import checkpoint as ckpt
-
-    built = build(cfg)
-    rc = cfg.runner
-    try:
-        tracker = make_tracker(cfg.tracking, rc.log_every)
-        identity = ckpt.config_hash(resolved)
-        resume = find_resume(cfg, resolved, identity, tracker)
-    except Exception:
-        built.env.close()
-        raise
-    # a resumed experiment keeps its first home: outputs, checkpoints, MLflow runs
-    output_dir = Path(resume["output_dir"] if resume else output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
-    alive = _hold_lock(output_dir)  # tells a later auto-resume that this experiment is running
-
-    resumable = hasattr(built.env, "get_state") and hasattr(built.env, "set_state")
-    if not resumable and (rc.checkpoint_every or rc.checkpoint_interval_s or rc.resume not in ("auto", "never")):
-        log.warning("env %r has no get_state()/set_state(): no checkpoints, so this experiment cannot resume",
-                    cfg.env.name)
-
-    def save_checkpoint() -> str | None:
-        if not resumable:
-            return None
-        # no flush here: a resume skips whatever MLflow already has, so checkpoints stay cheap
-        return str(ckpt.save(output_dir, {
-            "config_hash": identity, "config": resolved, "runner": runner.checkpoint_state(),
-            "mlflow": {"parent": tracker.parent_run_id, "children": list(tracker.run_ids)},
-        }))
-
-    periodic = None
-    if rc.eval_every > 0:
-        from rl_lab.periodic import PeriodicEval
-
-        periodic = PeriodicEval(
-            agent=built.agent,
-            # greedy evaluation draws no randomness; these generators are never used
-            make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0) for _ in range(rc.runs)]),
-            make_env=lambda: make_env(cfg.env, rc.runs),
-            seeds=built.seeds, every=rc.eval_every, episodes=rc.eval_every_episodes, total_episodes=rc.episodes,
-            on_check=lambda check, count, returns_RM: tracker.log_check(count, returns_RM),
-            stop_at=rc.stop_learning_at, epsilon=rc.eval_epsilon,
-        )
-    runner = Runner(
-        env=built.env,
-        agent=built.agent,
-        schedule=built.schedule,
-        episodes=rc.episodes,
-        seeds=built.seeds,
-        env_seeds=built.env_seeds,
-        progress=rc.progress,
-        checkpoint=save_checkpoint,
-        checkpoint_every=rc.checkpoint_every,
-        checkpoint_interval_s=rc.checkpoint_interval_s,
-        on_divergence=rc.on_divergence,
-        periodic=periodic,
+def report(setup: Setup, trained: Trained, selected: Selected) -> Report:
+    """Agents, curves and plots on disk; summary, artifacts and final statuses in MLflow."""
+    cfg, out, summary = setup.cfg, setup.output_dir, selected.summary
+    agent_paths, artifacts = saved_agent_files(setup, selected)
+    curves_path = out / "curves.csv"
+    aggregate.curves_frame(trained.result).to_csv(curves_path, index=False)
+    summary.curve.to_csv(out / "curve_aggregate.csv", index=False)
+    plot_path = aggregate.plot_learning_curve(
+        summary.completed.returns_RE, summary.curve, out / "learning_curve.png", window=cfg.runner.window,
+        confidence=cfg.runner.ci,
+        title=f"{cfg.agent.name} on {cfg.env.name}: {cfg.runner.runs} runs x {cfg.runner.episodes} episodes",
     )
-    runner.on_episodes = tracker.log_episodes
-    run_name = cfg.tracking.run_name or f"{cfg.env.name}-{cfg.agent.name}-{cfg.schedule.name}"
-    tags = {
-        "rl_lab.env": cfg.env.name,
-        "rl_lab.agent": cfg.agent.name,
-        "rl_lab.schedule": cfg.schedule.name,
-        "rl_lab.runs": str(rc.runs),
-        "rl_lab.episodes": str(rc.episodes),
-        "rl_lab.overrides": " ".join(overrides or []),
-        "rl_lab.output_dir": str(output_dir.resolve()),
-        "rl_lab.config_hash": identity,
-        **(extra_tags or {}),
-    }
-    commit = git_commit(Path.cwd(), Path(__file__).resolve().parent)
-    if commit:
-        tags["mlflow.source.git.commit"] = commit
-    config_path = output_dir / "config.yaml"
-    config_path.write_text(yaml.safe_dump(resolved, sort_keys=False))
+    slice_path = value_slice(cfg, setup.built, out)
+    artifacts += [curves_path, out / "curve_aggregate.csv", plot_path, out / "config.yaml"]
+    if slice_path is not None:
+        artifacts.append(slice_path)
+    setup.tracker.finish(curve=summary.curve, summary=summary.metrics, child_summaries=summary.children,
+                         artifacts=artifacts, output_dir=out, failed=trained.result.failed)
+    return Report(result=trained.result, curve=summary.curve, summary=summary.metrics, output_dir=out,
+                  plot_path=plot_path, curves_path=curves_path, parent_run_id=setup.tracker.parent_run_id,
+                  child_run_ids=list(setup.tracker.run_ids), eval_result=selected.eval_result,
+                  agent_paths=agent_paths, value_slice_path=slice_path)
+
+
+# ----------------------------------------------------------------- the experiment
+@contextlib.contextmanager
+def runs_marked_on_failure(tracker: Any):
+    """An exception ends the MLflow runs FAILED (KILLED on a signal), keeping what they logged."""
     try:
-        if resume:
-            runner.restore(resume["payload"]["runner"])
-            tracker.resume(parent_run_id=resume["payload"]["mlflow"]["parent"],
-                           run_ids=resume["payload"]["mlflow"]["children"], result_arrays=runner)
-            log.info("resuming %s from its checkpoint at episode %d of the slowest run",
-                     output_dir, int(runner.episodes_R.min()))
-        else:
-            tracker.start(
-                params=flatten(resolved), tags=tags, run_name=run_name, seeds=built.seeds, result_arrays=runner
-            )
-        if tracker.parent_run_id:
-            (output_dir / "mlflow_run_id").write_text(tracker.parent_run_id + "\n")
-        with _stop_on_signals(runner):
-            result = runner.run()
-        # statistics over the runs that completed; a diverged run keeps its own
-        # logged history (and FAILED status) but does not enter the averages
-        ok = result.ok_R
-        completed = dataclasses.replace(result, seeds=result.seeds[ok], returns_RE=result.returns_RE[ok],
-                                        lengths_RE=result.lengths_RE[ok], epsilon_RE=result.epsilon_RE[ok])
-        stats = dict(confidence=rc.ci, n_resamples=rc.bootstrap_resamples, seed=rc.seed)
-        curve = aggregate.aggregate_curve(completed.returns_RE, **stats)
-        threshold = rc.threshold if rc.threshold is not None else getattr(cfg.env, "reward_threshold", None)
-        summary = aggregate.summarize(completed, final_episodes=rc.final_episodes, threshold=threshold, **stats)
-        summary["runs_failed"] = float(len(result.failed))
-        final_R = result.returns_RE[:, -rc.final_episodes :].mean(axis=1)
-        child_summaries = [{"final_return_mean": float(v)} if ok[k] else {} for k, v in enumerate(final_R)]
-        eval_result = None
-        limit_field = getattr(cfg.env, "time_limit_field", None)
-        time_limit = getattr(cfg.env, limit_field) if limit_field else None
-
-        def report_eval(prefix: str, res) -> None:
-            """Greedy evaluation ``res`` into the summary and the children: mean return with
-            its CI and, for an env with a time limit, the fraction of starts that lasted the
-            whole episode (issue 5's figure: balanced for max_steps)."""
-            value_R = res.returns_RE.mean(axis=1)
-            low, high = aggregate.bootstrap_ci(value_R[ok], method="BCa", **stats)
-            summary.update({f"{prefix}_return_mean": float(value_R[ok].mean()),
-                            f"{prefix}_return_ci_low": float(low[0]), f"{prefix}_return_ci_high": float(high[0])})
-            per_run = {f"{prefix}_return_mean": value_R}
-            if time_limit is not None:
-                rate_R = (res.lengths_RE >= time_limit).mean(axis=1)
-                summary[f"{prefix}_success_rate"] = float(rate_R[ok].mean())
-                per_run[f"{prefix}_success_rate"] = rate_R
-            for k, child in enumerate(child_summaries):
-                if ok[k]:
-                    child.update({name: float(v[k]) for name, v in per_run.items()})
-
-        if rc.eval_episodes > 0:
-            eval_result = evaluate(built.agent, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
-                                   env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
-            report_eval("eval", eval_result)
-        saved_agent = built.agent
-        if periodic is not None:
-            best = make_agent(cfg, built.env, [np.random.default_rng(0) for _ in range(rc.runs)])
-            best.load_state_dict(periodic.best_state())
-            valid = np.isfinite(periodic.best_score_R) & ok
-            if valid.any():
-                low, high = aggregate.bootstrap_ci(periodic.best_score_R[valid], method="BCa", **stats)
-                summary |= {"best_periodic_eval_mean": float(periodic.best_score_R[valid].mean()),
-                            "best_periodic_eval_ci_low": float(low[0]), "best_periodic_eval_ci_high": float(high[0])}
-            for k, child in enumerate(child_summaries):
-                if ok[k] and np.isfinite(periodic.best_score_R[k]):
-                    child["best_periodic_eval"] = float(periodic.best_score_R[k])
-                    child["best_check_episode"] = float((periodic.best_check_R[k] + 1) * rc.eval_every)
-                if rc.stop_learning_at is not None and periodic.frozen_R[k]:
-                    child["stopped_learning_episode"] = float((periodic.frozen_check_R[k] + 1) * rc.eval_every)
-            if rc.stop_learning_at is not None:
-                summary["runs_stopped_learning"] = float(periodic.frozen_R[ok].sum())
-            if rc.eval_episodes > 0:  # the best agents on the same fresh seeds as the final ones
-                best_eval = evaluate(best, make_env(cfg.env, rc.runs), episodes=rc.eval_episodes,
-                                     env_seeds=eval_seeds(built.seeds), seeds=built.seeds)
-                report_eval("best_agent_eval", best_eval)
-            if rc.keep_best:
-                saved_agent = best
-        artifacts = []
-        agent_paths = []
-        if rc.save_agents:
-            agent_paths = save_agents(saved_agent, output_dir / "agents", agent_name=cfg.agent.name, seeds=built.seeds)
-            artifacts += agent_paths
-            if saved_agent is not built.agent:  # the final agents too, beside the best
-                artifacts += save_agents(built.agent, output_dir / "agents_final", agent_name=cfg.agent.name,
-                                         seeds=built.seeds)
-        curves_path = output_dir / "curves.csv"
-        aggregate.curves_frame(result).to_csv(curves_path, index=False)
-        curve.to_csv(output_dir / "curve_aggregate.csv", index=False)
-        plot_path = aggregate.plot_learning_curve(
-            completed.returns_RE,
-            curve,
-            output_dir / "learning_curve.png",
-            window=rc.window,
-            confidence=rc.ci,
-            title=f"{cfg.agent.name} on {cfg.env.name}: {rc.runs} runs x {rc.episodes} episodes",
-        )
-        value_slice_path = _value_slice(cfg, built, output_dir)
-        artifacts += [curves_path, output_dir / "curve_aggregate.csv", plot_path, config_path]
-        if value_slice_path is not None:
-            artifacts.append(value_slice_path)
-        tracker.finish(curve=curve, summary=summary, child_summaries=child_summaries, artifacts=artifacts,
-                       output_dir=output_dir, failed=result.failed)
+        yield
     except BaseException as exc:
         tracker.fail(exc)
         raise
-    finally:
-        alive.close()
-    for name in (ckpt.NAME, ckpt.PREVIOUS):  # finished: the saved agents are what stays
-        (output_dir / name).unlink(missing_ok=True)
-    return Report(
-        result=result,
-        curve=curve,
-        summary=summary,
-        output_dir=output_dir,
-        plot_path=plot_path,
-        curves_path=curves_path,
-        parent_run_id=tracker.parent_run_id,
-        child_run_ids=list(tracker.run_ids),
-        eval_result=eval_result,
-        agent_paths=agent_paths,
-        value_slice_path=value_slice_path,
-    )
+
+
+def run_experiment(cfg: RLLabConfig, *, output_dir: str | Path, resolved: dict[str, Any],
+                   overrides: list[str] | None = None, extra_tags: dict[str, str] | None = None) -> Report:
+    """Set up, train, evaluate and select, report: one experiment of ``cfg.runner.runs`` runs."""
+    setup = set_up(cfg, output_dir=Path(output_dir), resolved=resolved)
+    with setup.lock, runs_marked_on_failure(setup.tracker):
+        trained = fit(setup, experiment_tags(setup, overrides, extra_tags))
+        selected = evaluate_and_select(setup, trained)
+        result = report(setup, trained, selected)
+    ckpt.remove(setup.output_dir)  # finished: the saved agents are what stays
+    return result

@@ -24,6 +24,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from rl_lab.config import TrackingConfig
+from rl_lab.runner import Interrupted
 
 log = logging.getLogger(__name__)
 
@@ -145,6 +146,7 @@ class NullTracker:
         return None
     def log_episodes(self, *_: Any) -> None: ...
     def log_check(self, *_: Any) -> None: ...
+    def log_metrics(self, *_: Any) -> None: ...
     def flush(self) -> None: ...
     def finish(self, **_: Any) -> None: ...
     def fail(self, exc: BaseException) -> None: ...
@@ -318,6 +320,13 @@ class MlflowTracker:
         if finite.size and count > self._last_check.get(self.parent_run_id, -1):
             self._log_metrics(self.parent_run_id, [Metric("periodic_eval_mean", float(finite.mean()), now, int(count))])
 
+    def log_metrics(self, metrics: Mapping[str, float], step: int) -> None:
+        """A callback's own metrics (``Runner.log_metrics``), on the parent run at ``step``."""
+        from mlflow.entities import Metric
+
+        now = int(time.time() * 1000)
+        self._log_metrics(self.parent_run_id, [Metric(k, float(v), now, int(step)) for k, v in metrics.items()])
+
     def _log_metrics(self, run_id: str, metrics: list) -> None:
         for i in range(0, len(metrics), MAX_METRICS_PER_BATCH):
             self.client.log_batch(run_id, metrics=metrics[i : i + MAX_METRICS_PER_BATCH])
@@ -364,8 +373,6 @@ class MlflowTracker:
         """Keep what was logged, record the error, end every run FAILED/KILLED."""
         if self.parent_run_id is None:
             return
-        from rl_lab.runner import Interrupted
-
         status = "KILLED" if isinstance(exc, (KeyboardInterrupt, Interrupted)) else "FAILED"
         try:
             self.flush()

@@ -11,6 +11,8 @@ import pytest
 from hydra import compose, initialize_config_module
 
 import rl_lab  # noqa: F401  (registers envs and agents)
+from rl_lab import checkpoint as ckpt
+from rl_lab.callbacks.checkpoint import CheckpointCallback
 from rl_lab.config import RLLabConfig, register_configs, to_object
 
 register_configs()
@@ -41,3 +43,17 @@ def rl_lab_cli(*args: str, cwd: Path, timeout: float = 300) -> subprocess.Comple
     return subprocess.run(
         [str(exe), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env
     )
+
+
+class RecordedCheckpoints(CheckpointCallback):
+    """The real checkpoint callback (files in ``directory``); each checkpoint's runner state
+    is also read back from disk and kept, in order, in ``saved``."""
+
+    def __init__(self, directory: Path, **kwargs):
+        super().__init__(directory, **kwargs)
+        self.saved: list[dict] = []
+
+    def save(self, runner) -> str:
+        path = super().save(runner)
+        self.saved.append(ckpt.load_file(path)["runner"])
+        return path

@@ -18,7 +18,7 @@ from rl_lab import checkpoint as ckpt
 from rl_lab.config import ConfigError
 from rl_lab.experiment import build
 from rl_lab.runner import Runner
-from tests.conftest import make_cfg
+from tests.conftest import RecordedCheckpoints, make_cfg
 
 EXE = str(Path(sys.executable).with_name("rl-lab"))
 
@@ -31,17 +31,15 @@ def runner_for(cfg, **kw):
 
 @pytest.mark.parametrize("agent,env", [("tabular_q", "cartpole"), ("tabular_q", "dpoac"), ("random", "dpoac"),
                                        ("linear_q", "cartpole"), ("dqn", "cartpole")])
-def test_restore_continues_bit_for_bit(agent, env):
+def test_restore_continues_bit_for_bit(agent, env, tmp_path):
     """Same device and thread settings: DQN's optimizer, replay and streams resume exactly too (no tolerance)."""
     cfg = make_cfg(f"agent={agent}", f"env={env}", "runner.runs=3", "runner.episodes=40", "schedule.horizon=1500")
     reference = runner_for(cfg).run()
-    saved = []
-    first = runner_for(cfg, checkpoint=lambda: saved.append(ckpt.from_safe(ckpt.to_safe(first.checkpoint_state()))),
-                       checkpoint_every=15)
-    first.run()
-    assert len(saved) == 2  # at 15 and 30 episodes of the slowest run
+    checkpoints = RecordedCheckpoints(tmp_path, every=15)
+    runner_for(cfg, callbacks=[checkpoints]).run()
+    assert [int(s["episodes_R"].min()) for s in checkpoints.saved] == [15, 30]  # every 15 episodes of the slowest run
     resumed = runner_for(cfg)
-    resumed.restore(saved[0])
+    resumed.restore(checkpoints.saved[0])
     assert resumed.episodes_R.min() == 15
     result = resumed.run()
     np.testing.assert_array_equal(result.returns_RE, reference.returns_RE)
@@ -201,11 +199,11 @@ def test_bad_resume_target_is_a_clear_error(tmp_path):
         run_experiment(cfg, output_dir=tmp_path / "o", resolved={})
 
 
-def test_time_based_checkpoints():
+def test_time_based_checkpoints(tmp_path):
     cfg = make_cfg("runner.runs=2", "runner.episodes=6")
-    calls = []
-    runner_for(cfg, checkpoint=lambda: calls.append(1), checkpoint_interval_s=1e-9).run()
-    assert len(calls) >= 5  # due at every episode end while a run is still live
-    calls.clear()
-    runner_for(cfg, checkpoint=lambda: calls.append(1), checkpoint_interval_s=3600).run()
-    assert calls == []  # a short experiment never pays for a checkpoint
+    often = RecordedCheckpoints(tmp_path / "often", interval_s=1e-9)
+    runner_for(cfg, callbacks=[often]).run()
+    assert len(often.saved) >= 5  # due at every episode end while a run is still live
+    rarely = RecordedCheckpoints(tmp_path / "rarely", interval_s=3600)
+    runner_for(cfg, callbacks=[rarely]).run()
+    assert rarely.saved == [] and not (tmp_path / "rarely" / ckpt.NAME).exists()  # a short experiment never pays

@@ -44,7 +44,8 @@ def test_in_training_evaluation_is_greedy_on_fresh_seeds(trained):
     agent = build(cfg).agent
     agent.load_state_dict(load_agents(report.agent_paths, agent_name="tabular_q"))
     from rl_lab.experiment import make_env
-    from rl_lab.runner import eval_seeds, evaluate, run_streams
+    from rl_lab.runner import evaluate
+    from rl_lab.seeding import eval_seeds, run_streams
 
     again = evaluate(agent, make_env(cfg.env, 3), episodes=7, env_seeds=eval_seeds(report.result.seeds))
     np.testing.assert_array_equal(again.returns_RE, ev.returns_RE)

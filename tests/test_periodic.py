@@ -8,10 +8,11 @@ from mlflow.tracking import MlflowClient
 
 from rl_lab.agents.base import Agent
 from rl_lab.experiment import build, make_agent, make_env, run_experiment
-from rl_lab.periodic import check_seeds
-from rl_lab.runner import evaluate
+from rl_lab.callbacks.evaluation import EvalCallback
+from rl_lab.runner import Runner, evaluate
+from rl_lab.seeding import check_seeds
 from rl_lab.saving import load_agents
-from tests.conftest import make_cfg
+from tests.conftest import RecordedCheckpoints, make_cfg
 
 OVR = ["runner.episodes=120", "schedule.horizon=3000", "runner.eval_every=30", "runner.eval_every_episodes=4",
        "runner.eval_episodes=5", "runner.progress=none"]
@@ -72,45 +73,38 @@ def test_periodic_scores_are_batch_invariant(tmp_path, eval_epsilon):
     alone = scores(1, 2)["best_periodic_eval_mean"]
     cfg = make_cfg("runner.runs=3", *OVR, "tracking.enabled=false", "runner.save_agents=false")
     built = build(cfg)
-    from rl_lab.periodic import PeriodicEval
-    from rl_lab.runner import Runner
-
-    periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
+    periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
                             make_env=lambda: make_env(cfg.env, 3), seeds=built.seeds, every=30, episodes=4,
                             total_episodes=120, epsilon=eval_epsilon)
     Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
-           env_seeds=built.env_seeds, periodic=periodic).run()
+           env_seeds=built.env_seeds, callbacks=[periodic]).run()
     assert periodic.best_score_R[2] == pytest.approx(alone)
     assert np.isfinite(periodic.scores_RC).all()
 
 
 @pytest.mark.parametrize("stop_at", [None, 0.0])
-def test_periodic_state_survives_a_checkpoint(stop_at):
+def test_periodic_state_survives_a_checkpoint(stop_at, tmp_path):
     """Scores, best snapshots, and (stop_at: every run stops at its first check) which
     runs stopped learning: a resumed run continues exactly."""
     from rl_lab import checkpoint as ckpt
-    from rl_lab.periodic import PeriodicEval
-    from rl_lab.runner import Runner
-
     cfg = make_cfg("runner.runs=2", *OVR, "tracking.enabled=false")
 
-    def fresh(**kw):
+    def fresh(*extra):
         built = build(cfg)
-        periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 2),
+        periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 2),
                                 make_env=lambda: make_env(cfg.env, 2), seeds=built.seeds, every=30, episodes=4,
                                 total_episodes=120, stop_at=stop_at)
         runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
-                        env_seeds=built.env_seeds, periodic=periodic, **kw)
+                        env_seeds=built.env_seeds, callbacks=[periodic, *extra])
         return runner, periodic
 
     reference_runner, reference = fresh()
     reference_result = reference_runner.run()
-    saved = []
-    first, _ = fresh(checkpoint=lambda: saved.append(ckpt.from_safe(ckpt.to_safe(first.checkpoint_state()))),
-                     checkpoint_every=45)
+    checkpoints = RecordedCheckpoints(tmp_path, every=45)
+    first, _ = fresh(checkpoints)
     first.run()
     resumed, periodic = fresh()
-    resumed.restore(saved[0])
+    resumed.restore(checkpoints.saved[0])
     if stop_at is not None:
         assert periodic.frozen_R.all()  # restored: both stopped at the first check, before the checkpoint
     result = resumed.run()
@@ -120,15 +114,12 @@ def test_periodic_state_survives_a_checkpoint(stop_at):
 
 
 def periodic_run(cfg, runs, stop_at=None, epsilon=0.0):
-    from rl_lab.periodic import PeriodicEval
-    from rl_lab.runner import Runner
-
     built = build(cfg)
-    periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * runs),
+    periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * runs),
                             make_env=lambda: make_env(cfg.env, runs), seeds=built.seeds, every=30, episodes=4,
                             total_episodes=120, stop_at=stop_at, epsilon=epsilon)
     result = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
-                    env_seeds=built.env_seeds, periodic=periodic).run()
+                    env_seeds=built.env_seeds, callbacks=[periodic]).run()
     return built, periodic, result
 
 
@@ -261,23 +252,21 @@ def test_a_check_is_scored_before_its_run_reaches_the_next_one():
     """Runs go at different speeds in episodes; a check does not wait for the slowest run,
     so a run that reaches stop_learning_at stops within one check interval of its own
     episodes (it used to learn on until the slowest run got there)."""
-    from rl_lab.periodic import PeriodicEval
-
     cfg = make_cfg("runner.runs=3", *OVR, "tracking.enabled=false")
     built = build(cfg)
     logged = []
-    periodic = PeriodicEval(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
+    periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
                             make_env=lambda: make_env(cfg.env, 3), seeds=built.seeds, every=3, episodes=2,
                             total_episodes=30, stop_at=-1.0, on_check=lambda c, n, r: logged.append((c, n, r)))
     none = np.zeros(3, dtype=bool)
-    periodic.on_episodes(np.array([0]), np.array([3]), none)  # run 0 at its first check: waits
+    periodic.episodes_finished(np.array([0]), np.array([3]), none)  # run 0 at its first check: waits
     assert np.isnan(periodic.scores_RC).all() and not periodic.frozen_R.any()
-    periodic.on_episodes(np.array([0, 2]), np.array([6, 3]), none)  # run 0 at its second, check 0 pending
+    periodic.episodes_finished(np.array([0, 2]), np.array([6, 3]), none)  # run 0 at its second, check 0 pending
     assert np.isfinite(periodic.scores_RC[0, :2]).all() and np.isfinite(periodic.scores_RC[2, 0])
     assert periodic.frozen_R.tolist() == [True, False, True]
     assert periodic.frozen_check_R[0] == 0 and periodic.frozen_episode_R[0] == 6
     assert not logged  # MLflow gets a check once every run has its score
-    periodic.on_episodes(np.array([1]), np.array([3]), none)  # the last run reaches check 0
+    periodic.episodes_finished(np.array([1]), np.array([3]), none)  # the last run reaches check 0
     assert [(c, n) for c, n, _ in logged] == [(0, 3)] and np.isfinite(logged[0][2]).all()
     # a snapshot's score does not depend on the batch it was evaluated in
     alone = evaluate(make_agent(cfg, built.env, [np.random.default_rng(0)] * 3), make_env(cfg.env, 3), episodes=2,

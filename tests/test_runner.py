@@ -71,7 +71,8 @@ class Recorder(Agent):
 
 
 def run_recorder(runs, episodes, max_steps):
-    from rl_lab.runner import Runner, run_seeds, run_streams
+    from rl_lab.runner import Runner
+    from rl_lab.seeding import run_seeds, run_streams
 
     seeds = run_seeds(0, runs)
     env_seeds, rngs = run_streams(seeds)

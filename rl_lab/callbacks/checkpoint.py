@@ -1,0 +1,56 @@
+"""Checkpoints during training: by episodes, by time, and on a stop signal."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+from rl_lab import checkpoint as ckpt
+from rl_lab.callbacks.base import Callback
+
+
+class CheckpointCallback(Callback):
+    """Writes ``directory/checkpoint.pt`` (see :mod:`rl_lab.checkpoint`) at an episode end
+    once every ``every`` episodes of the slowest run (0: never by episodes) or once
+    ``interval_s`` seconds have passed since the last one (0: never by time), and when
+    a signal stops training. Like Stable-Baselines3's ``CheckpointCallback``, but the
+    file holds everything to continue bit for bit: the runner's loop, env, agent and
+    callback state, plus ``metadata()`` (config identity, MLflow run ids).
+
+    Put it last in the callback list, so the state it saves includes what the other
+    callbacks did at the same episode end.
+    """
+
+    def __init__(self, directory: str | Path, *, every: int = 0, interval_s: float = 0.0,
+                 metadata: Callable[[], dict[str, Any]] = dict):
+        self.directory, self.every, self.interval_s, self.metadata = Path(directory), every, interval_s, metadata
+        self.next_at: Optional[int] = None
+        self.last_time = 0.0
+        self.last_path: Optional[str] = None
+
+    def save(self, runner) -> str:
+        """Write a checkpoint now; returns its path."""
+        self.last_path = str(ckpt.save(self.directory, {**self.metadata(), "runner": runner.checkpoint_state()}))
+        return self.last_path
+
+    def on_start(self, runner) -> None:
+        slowest = int(runner.episodes_R.min())
+        self.next_at = (slowest // self.every + 1) * self.every if self.every else None
+        self.last_time = time.perf_counter()
+
+    def on_episodes(self, runner, runs_K, episodes_K) -> None:
+        if not runner.live_R.any():  # finished: the saved agents are what stays
+            return
+        slowest = runner.episodes_R.min()
+        now = time.perf_counter()
+        due_episodes = self.next_at is not None and slowest >= self.next_at
+        due_time = self.interval_s > 0 and now - self.last_time >= self.interval_s
+        if due_episodes or due_time:
+            self.save(runner)
+            self.last_time = now
+            while self.next_at is not None and slowest >= self.next_at:
+                self.next_at += self.every
+
+    def on_interrupt(self, runner) -> Optional[str]:
+        return self.save(runner)
