@@ -1,4 +1,4 @@
-"""DPOAC: DQN against the paper's tabular Q (issue 5), printed, never asserted by the tests.
+"""DPOAC: DQN against the paper's tabular Q, printed, never asserted by the tests.
 
 The figure: the fraction of fresh starts a greedy agent (epsilon = 0) keeps
 balanced for the whole 500-step episode, per run, averaged over runs. It is
@@ -8,7 +8,7 @@ measured for
   by periodic greedy evaluation during training) and its final agents
   (``agents_final/``);
 * the reference, measured in the same invocation: the DPOAC paper's tabular Q
-  set-up, ``experiment=dpoac_qtable_paper`` (002 seed: 55 of 500 steps on
+  set-up, ``experiment=dpoac_qtable_paper`` (55 of 500 steps on
   average after 8000 episodes, no start balanced).
 
 All agents face the same starts: ``--starts`` episodes per run from env seeds

@@ -1,4 +1,4 @@
-"""DQN throughput figures (issue 5), printed, never asserted by the test suite.
+"""DQN throughput figures, printed, never asserted by the test suite.
 
 1. The reference: the article's loop (benchmarks/reference_dqn_loop.py), one run
    per process, run the way a user would use this 2-core machine: two processes
@@ -117,7 +117,7 @@ def update_flops(agent, peak: float, calls: int = 200) -> dict:
     fwd = 2 * B * macs * (3 if agent.cfg.double else 2)
     flops = R * (fwd + 2 * B * macs + 2 * B * macs_no_first)
     # the tail of an experiment: a quarter of the runs still playing, the others done (masked);
-    # learn() computes only the live runs, against the whole stack as it did before (issue 5)
+    # learn() computes only the live runs, against the whole stack as it did before
     out = {"update_ms": per_call * 1e3, "update_gflops": flops / per_call / 1e9, "matmul_peak_gflops": peak,
            "update_mflop": flops / 1e6}
     if agent.workers > 1:  # the switch below reaches this process only, not a helper

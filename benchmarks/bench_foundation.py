@@ -1,4 +1,4 @@
-"""Foundation figures (issue 2), printed, never asserted by the test suite.
+"""Foundation figures, printed, never asserted by the test suite.
 
 1. The default tabular_q config on CartPole-v1, 20 runs x 1000 episodes, run as
    a user runs it (`rl-lab experiment=cartpole_tabular`): whole-command wall

@@ -1,6 +1,6 @@
 """The CartPole article's DQN loop, one run, written the article's way (the yardstick).
 
-Written from the article (000 seed, "Practical Implementation of Learning Using
+Written from the article ("Introduction to Reinforcement Learning for Robot Developers", "Practical Implementation of Learning Using
 the DQN Algorithm", its main.py and get_action): one ``gym.make("CartPole-v1")``,
 epsilon-greedy actions from the Q-network, ``agent.update(obs, action, reward,
 next_obs, terminated)`` after every env step (a gradient step on a minibatch of

@@ -262,7 +262,8 @@ class LQRConfig(AgentConfig):
 
 @dataclass
 class DQNConfig(AgentConfig):
-    """DQN (the CartPole article, 000 seed; options from the overview, 001 seed, sec. 16)."""
+    """DQN (the CartPole article, "Introduction to Reinforcement Learning for Robot Developers"; options from
+    the overview, "Reinforcement Learning: An Evolution from Games to Real-World Impact", sec. 16)."""
 
     name: str = "dqn"
     hidden: list[int] = field(factory=lambda: [128, 128], ge=1)  # hidden layer widths (ReLU); the article: 2 x 128
@@ -296,7 +297,8 @@ class ScheduleConfig:
 
 @dataclass
 class LinearScheduleConfig(ScheduleConfig):
-    """DPOAC paper (002 seed, sec. 5.2.1): r = max((N-n)/N, 0), eps = (s-e) r + e."""
+    """The DPOAC paper's decay ("Machine Learning Methods for Control of a Double Pendulum on A Cart",
+    sec. 5.2.1): r = max((N-n)/N, 0), eps = (s-e) r + e."""
 
     name: str = "linear"
     start: float = field(1.0, ge=0.0, le=1.0)  # s: epsilon at n = 0
@@ -325,7 +327,7 @@ class RunnerConfig:
     bootstrap_resamples: int = field(2000, ge=100)  # scipy.stats.bootstrap n_resamples
     window: int = field(1, ge=1)  # moving-average window of the plot (display only)
     # flush per-episode metrics to MLflow every N episodes of all runs; 333 fills MLflow's
-    # 1000-metric log_batch with 3 metrics per episode (each call costs ~50 ms on sqlite)
+    # 1000-metric log_batch with 3 metrics per episode (each call is a sqlite transaction: fewer, fuller calls are cheaper)
     log_every: int = field(333, ge=1)
     checkpoint_every: int = field(0, ge=0)  # checkpoint every N episodes of the slowest run; 0: by time only
     # also checkpoint at the first episode end after this many seconds (a crash costs minutes, not

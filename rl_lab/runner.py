@@ -29,6 +29,7 @@ import numpy as np
 from gymnasium.spaces import Discrete
 
 from rl_lab.agents.base import Agent, DivergenceError, Transitions, UniformStreams
+from rl_lab.agents.value_based import explore
 from rl_lab.callbacks.base import Callback, CallbackList
 
 log = logging.getLogger(__name__)
@@ -116,9 +117,7 @@ class Evaluation:
         action_R = self.agent.greedy(obs_RO)
         if self.explore is None:
             return action_R, self.epsilon_R
-        u_R2 = self.explore.next()
-        random_R = np.minimum((u_R2[:, 1] * self.n_actions).astype(np.int64), self.n_actions - 1)
-        return np.where(u_R2[:, 0] < self.epsilon, random_R, action_R), self.epsilon_R
+        return explore(action_R, self.epsilon, self.explore.next(), self.n_actions), self.epsilon_R
 
 
 # ----------------------------------------------------------------- runner

@@ -17,7 +17,7 @@ from rl_lab.registry import schedules
 
 
 class LinearSchedule:
-    """The DPOAC paper's decay (002 seed, sec. 5.2.1).
+    """The DPOAC paper's decay ("Machine Learning Methods for Control of a Double Pendulum on A Cart", sec. 5.2.1).
 
     r = max((N - n) / N, 0) and eps = (s - e) r + e: epsilon falls linearly
     from ``start`` (s) at n = 0 to ``end`` (e) at n = N and stays there.

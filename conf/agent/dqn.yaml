@@ -1,7 +1,7 @@
-# DQN (the CartPole article, 000 seed): a 2 x 128 ReLU MLP Q(s, .; theta), replay, a target net theta^-,
+# DQN (the CartPole article, "Introduction to Reinforcement Learning for Robot Developers"): a 2 x 128 ReLU MLP Q(s, .; theta), replay, a target net theta^-,
 #   loss = mean_batch (y - Q(s, a; theta))^2,   y = r + gamma max_a' Q(s', a'; theta^-)   (no bootstrap on termination)
 # one gradient step (Adam) per env step once the buffer holds a batch; all runs train as one batched computation.
-# Options (overview, 001 seed): double (Double DQN target), dueling (V + A - mean A), loss=huber,
+# Options (the overview, "Reinforcement Learning: An Evolution from Games to Real-World Impact"): double (Double DQN target), dueling (V + A - mean A), loss=huber,
 # tau < 1 (soft/Polyak target updates), lr_schedule=linear.
 defaults:
   - /schema/agent/dqn@_here_

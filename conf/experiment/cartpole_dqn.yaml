@@ -1,13 +1,13 @@
 # @package _global_
-# A tuned DQN on CartPole-v1 (issue 5), beside the article's own set-up (cartpole_dqn_article):
+# A tuned DQN on CartPole-v1, beside the article's own set-up (cartpole_dqn_article):
 #   rl-lab experiment=cartpole_dqn
-# The article's agent peaks and then forgets (its runs drift off the track after ~120-200 steps).
+# The article's agent peaks and then forgets (its runs drift off the track).
 # These settings follow the Stable-Baselines3 zoo's CartPole DQN where rl-lab has the switch
 # (lr 2.3e-3, batch 64, replay 100k, gamma 0.99, target copied every 10 steps, epsilon 1 -> 0.04
 # early), keep the article's 2 x 128 network and one update per env step, and decay the step size
 # linearly to 0 over 150k updates. Each run stops learning at its first greedy check with 20 of 20
-# starts at 500 (runner.stop_learning_at), keeping the weights that scored: measured here, all 20
-# runs stopped, the averaged curve's 100-episode mean reached 475 at episode 298, greedy 499.8.
+# starts at 500 (runner.stop_learning_at), keeping the weights that scored. Its figures are in the
+# README (Figures).
 defaults:
   - override /env: cartpole
   - override /agent: dqn

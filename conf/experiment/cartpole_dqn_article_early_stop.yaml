@@ -4,8 +4,8 @@
 #   rl-lab experiment=cartpole_dqn_article_early_stop
 # Every 50 episodes a run's agent plays 20 fresh starts at the training epsilon (0.1), so a check
 # scores it as its curve will play it; at CartPole-v1's reward threshold (a mean of 475) the run
-# stops learning, set back to the weights that scored, and plays on. Measured here: the averaged
-# curve's 100-episode mean passes 475 (see the README's figures); the article's preset peaks at 315.
+# stops learning, set back to the weights that scored, and plays on. The figures, beside the
+# article preset's, are in the README (Figures).
 defaults:
   - cartpole_dqn_article
   - _self_

@@ -1,8 +1,8 @@
 # @package _global_
-# DQN on the double inverted pendulum on a cart (issue 5): beat the DPOAC paper's tabular Q
-# (002 seed: 55 of 500 steps on average after 8000 episodes, no start balanced).
+# DQN on the double inverted pendulum on a cart: beat the DPOAC paper's tabular Q
+# (55 of 500 steps on average after 8000 episodes, no start balanced).
 #   rl-lab experiment=dpoac_dqn
-# Research settings from issue 5: 2 x 128 ReLU, Double DQN, Adam, batch 64, target copied every
+# Settings: 2 x 128 ReLU, Double DQN, Adam, batch 64, target copied every
 # 1000 env steps, gamma 0.99, a large replay and the step size decayed linearly from 5e-4 to 0
 # over 300k updates: a plain DQN here peaks and then forgets; the decay freezes it near its best.
 # Periodic greedy evaluation keeps each run's best agent (agents/), the final ones beside it

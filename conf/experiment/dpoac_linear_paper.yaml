@@ -1,5 +1,6 @@
 # @package _global_
-# The DPOAC paper's linear Q-learning set-up (002 seed, sec. 5.3 and Algorithm 1) on the
+# The DPOAC paper's linear Q-learning set-up ("Machine Learning Methods for Control of a
+# Double Pendulum on A Cart", sec. 5.3 and Algorithm 1) on the
 # double inverted pendulum on a cart:
 #   rl-lab experiment=dpoac_linear_paper
 # The paper describes this method but never ran it (its sec. 7.2), so it gives no step size,

@@ -1,5 +1,6 @@
 # @package _global_
-# The DPOAC paper's tabular Q-learning set-up (002 seed, sec. 5 and 7.1), to
+# The DPOAC paper's tabular Q-learning set-up ("Machine Learning Methods
+# for Control of a Double Pendulum on A Cart", sec. 5 and 7.1), to
 # reproduce its result (55 of 500 steps on average after 8000 episodes):
 #   rl-lab experiment=dpoac_qtable_paper
 # From the paper: DPOAC with dt 0.02 s, 500-step episodes, starts within
@@ -7,8 +8,8 @@
 # from 1 over the whole training (N = the training length); 8000 episodes.
 # The paper gives no bins, bounds, alpha or gamma: those below are ours. It
 # integrated with scipy's order-8 Runge-Kutta; RK4 with 2 substeps stays
-# within 2e-5 of it over a closed-loop episode and is ~1000x faster
-# (env.integrator=dop853 for the paper's integrator).
+# close to it at a fraction of the cost (benchmarks/bench_dpoac.py prints both;
+# env.integrator=dop853 for the paper's integrator).
 defaults:
   - override /env: dpoac
   - override /agent: tabular_q

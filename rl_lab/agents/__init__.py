@@ -5,6 +5,6 @@ from rl_lab.registry import agents
 agents.register("tabular_q", "rl_lab.agents.tabular_q:TabularQ", description="tabular Q-learning on discretised bins")
 agents.register("linear_q", "rl_lab.agents.linear_q:LinearQ", description="linear Q-learning on fixed features (Fourier, raw, paper)")
 agents.register("random", "rl_lab.agents.baselines:RandomAgent", description="uniform random actions")
-agents.register("heuristic", "rl_lab.agents.baselines:HeuristicAgent", description="push towards the lean (001 seed)")
+agents.register("heuristic", "rl_lab.agents.baselines:HeuristicAgent", description="push towards the lean (the overview's basic policy)")
 agents.register("lqr", "rl_lab.agents.lqr:LQRAgent", description="DPOAC LQR controller (reference)")
 agents.register("dqn", "rl_lab.agents.dqn:DQN", description="DQN, all runs batched in torch (Double, dueling, Huber, soft target options)")

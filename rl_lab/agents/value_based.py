@@ -24,6 +24,17 @@ import numpy as np
 from rl_lab.agents.base import Agent, UniformStreams
 
 
+def explore(action_R: np.ndarray, epsilon_R: np.ndarray | float, u_R2: np.ndarray, n_actions: int) -> np.ndarray:
+    """Each run's ``action_R``, or with probability ``epsilon_R`` a uniformly random action
+    of ``n_actions``: column 0 of ``u_R2`` decides, column 1 picks the random action.
+
+    >>> explore(np.array([1, 1]), 0.5, np.array([[0.2, 0.1], [0.7, 0.1]]), 3).tolist()
+    [0, 1]
+    """
+    random_R = np.minimum((u_R2[:, 1] * n_actions).astype(np.int64), n_actions - 1)
+    return np.where(u_R2[:, 0] < epsilon_R, random_R, action_R)
+
+
 def epsilon_greedy(q_RA: np.ndarray, epsilon_R: np.ndarray, u_R2: np.ndarray) -> np.ndarray:
     """Epsilon-greedy actions with uniform tie-breaking among maximal Q values.
 
@@ -39,14 +50,12 @@ def epsilon_greedy(q_RA: np.ndarray, epsilon_R: np.ndarray, u_R2: np.ndarray) ->
     [0, 2]
     """
     n_runs, n_actions = q_RA.shape
-    explore_R = u_R2[:, 0] < epsilon_R
-    random_R = np.minimum((u_R2[:, 1] * n_actions).astype(np.int64), n_actions - 1)
     ties_RA = q_RA == q_RA.max(axis=1, keepdims=True)
     n_ties_R = ties_RA.sum(axis=1)
     pick_R = np.minimum((u_R2[:, 1] * n_ties_R).astype(np.int64), n_ties_R - 1)
     # index of the pick_R-th True in each row
     greedy_R = np.argmax(np.cumsum(ties_RA, axis=1) > pick_R[:, None], axis=1)
-    return np.where(explore_R, random_R, greedy_R)
+    return explore(greedy_R, epsilon_R, u_R2, n_actions)
 
 
 def _torch_tensor(q_RA: Any) -> bool:
