@@ -8,11 +8,15 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 from pathlib import Path
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
+from threadpoolctl import threadpool_limits
 
 from rl_lab.agents.base import DivergenceError
 from rl_lab.checkpoint import CheckpointError
@@ -31,12 +35,8 @@ def job_threads(requested: int | None) -> int:
     Parallel launchers (joblib ``n_jobs``) run several jobs at once; each one
     using every core would oversubscribe the machine.
     """
-    import os
-
     if requested is not None:
         return requested
-    from hydra.core.hydra_config import HydraConfig
-
     n_jobs = 1
     try:
         n_jobs = int(HydraConfig.get().launcher.get("n_jobs", 1) or 1)
@@ -48,9 +48,6 @@ def job_threads(requested: int | None) -> int:
 
 def _hydra_context() -> tuple[Path, list[str], dict[str, str]]:
     """Output dir, override strings and sweep tags of the current Hydra job."""
-    from hydra.core.hydra_config import HydraConfig
-    from hydra.types import RunMode
-
     hc = HydraConfig.get()
     tags = {}
     if hc.mode == RunMode.MULTIRUN:
@@ -112,36 +109,36 @@ def format_summary(report, cfg) -> str:
     return "\n".join(lines)
 
 
+def limit_threads(requested: int | None) -> int:
+    """Sizes the thread pools of this job's numerical libraries; returns the count.
+
+    Libraries loaded later (torch, when a DQN agent is built) size their pools
+    from the environment; a user's own OMP_NUM_THREADS wins unless
+    ``runner.threads`` is set.
+    """
+    threads = job_threads(requested)
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        if requested is not None or var not in os.environ:
+            os.environ[var] = str(threads)
+    threadpool_limits(threads)  # those already loaded (numpy's BLAS)
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(threads)
+    return threads
+
+
 @hydra.main(version_base="1.3", config_path="pkg://rl_lab.conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     """Run one experiment; returns its final mean return (for sweepers)."""
+    # imported here, not at the top: `rl-lab --help` and config errors stay fast (scipy, pandas)
     from rl_lab.experiment import run_experiment
 
     try:
         cfg_obj = to_object(cfg)
         output_dir, overrides, tags = _hydra_context()
-        threads = job_threads(cfg_obj.runner.threads)
-        import os
-
-        from threadpoolctl import threadpool_limits
-
-        # libraries loaded later (torch, when a DQN agent is built) size their pools from these
-        # (a user's own OMP_NUM_THREADS wins unless runner.threads is set)
-        for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-            if cfg_obj.runner.threads is not None or var not in os.environ:
-                os.environ[var] = str(threads)
-        threadpool_limits(threads)  # those already loaded (numpy's BLAS)
-        if "torch" in sys.modules:
-            sys.modules["torch"].set_num_threads(threads)
-        tags["rl_lab.threads"] = str(threads)
-        report = run_experiment(
-            cfg_obj,
-            output_dir=output_dir,
-            resolved=OmegaConf.to_container(cfg, resolve=True),
-            overrides=overrides,
-            extra_tags=tags,
-        )
-    except (ConfigError, RegistryError, PluginLoadError) as exc:
+        tags["rl_lab.threads"] = str(limit_threads(cfg_obj.runner.threads))
+        report = run_experiment(cfg_obj, output_dir=output_dir, resolved=OmegaConf.to_container(cfg, resolve=True),
+                                overrides=overrides, extra_tags=tags)
+    except (ConfigError, RegistryError, PluginLoadError, CheckpointError) as exc:
         # bad input or a broken plugin: one clear line, non-zero exit, no traceback
         print(f"rl-lab: error: {exc}", file=sys.stderr)
         sys.exit(2)
@@ -151,9 +148,6 @@ def main(cfg: DictConfig) -> float:
     except Interrupted as exc:  # checkpointed; the MLflow runs are KILLED and a re-run resumes
         print(f"rl-lab: {exc}. Re-run the same command to resume.", file=sys.stderr)
         sys.exit(128 + exc.signum)
-    except CheckpointError as exc:
-        print(f"rl-lab: error: {exc}", file=sys.stderr)
-        sys.exit(2)
     print(format_summary(report, cfg_obj))
     return report.summary["final_return_mean"]
 

@@ -207,3 +207,17 @@ def test_time_based_checkpoints(tmp_path):
     rarely = RecordedCheckpoints(tmp_path / "rarely", interval_s=3600)
     runner_for(cfg, callbacks=[rarely]).run()
     assert rarely.saved == [] and not (tmp_path / "rarely" / ckpt.NAME).exists()  # a short experiment never pays
+
+
+def test_a_checkpoint_from_before_the_callbacks_is_refused_in_one_line(tmp_path):
+    """Version 1 (the runner before callbacks) cannot be continued; the error says what to do."""
+    old = tmp_path / "old"
+    old.mkdir()
+    torch.save({"format": ckpt.FORMAT, "version": 1, "config_hash": "x", "runner": {}}, old / ckpt.NAME)
+    proc = subprocess.run([EXE, "runner.runs=1", "runner.episodes=2", "tracking.enabled=false",
+                           f"runner.resume={old / ckpt.NAME}", f"hydra.run.dir={tmp_path / 'new'}"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("rl-lab: error: ")
+    assert "checkpoint version 1" in lines[0] and "runner.resume=never" in lines[0], lines[0]

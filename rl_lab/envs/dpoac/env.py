@@ -141,6 +141,22 @@ class SettingsViews:
     integrator = _setting("integrator")
     substeps = _setting("substeps")
 
+    def _state_shape(self) -> tuple[int, ...]:
+        raise NotImplementedError
+
+    @property
+    def state(self) -> np.ndarray | None:
+        """The current state ``(x, th1, th2, x', th1', th2')``, float64 (one row per sub-env of a
+        vector env); settable."""
+        return self._state
+
+    @state.setter
+    def state(self, value: np.ndarray) -> None:
+        s = np.array(value, dtype=np.float64)
+        if s.shape != self._state_shape():
+            raise ValueError(f"state must have shape {self._state_shape()}, got {s.shape}")
+        self._state = s
+
 
 class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
     """Double inverted pendulum on a cart (DPOAC), balance task.
@@ -263,17 +279,8 @@ class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
         self._screen: Any = None
         self._clock: Any = None
 
-    @property
-    def state(self) -> np.ndarray | None:
-        """The current state (6,) float64 ``(x, th1, th2, x', th1', th2')``; settable."""
-        return self._state
-
-    @state.setter
-    def state(self, value: np.ndarray) -> None:
-        s = np.array(value, dtype=np.float64)
-        if s.shape != (6,):
-            raise ValueError(f"state must have shape (6,), got {s.shape}")
-        self._state = s
+    def _state_shape(self) -> tuple[int, ...]:
+        return (6,)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)

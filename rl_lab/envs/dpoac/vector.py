@@ -72,17 +72,8 @@ class DPOACVectorEnv(SettingsViews, VectorEnv[np.ndarray, np.ndarray, np.ndarray
         self._last_force = np.zeros(self.num_envs)
         self._surfaces: list[Any] | None = None
 
-    @property
-    def state(self) -> np.ndarray | None:
-        """The current states (N, 6) float64; settable (in place or whole)."""
-        return self._state
-
-    @state.setter
-    def state(self, value: np.ndarray) -> None:
-        s = np.array(value, dtype=np.float64)
-        if s.shape != (self.num_envs, 6):
-            raise ValueError(f"state must have shape ({self.num_envs}, 6), got {s.shape}")
-        self._state = s
+    def _state_shape(self) -> tuple[int, ...]:
+        return (self.num_envs, 6)
 
     def reset(
         self,
