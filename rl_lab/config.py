@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Optional
 
+import gymnasium
 from omegaconf import MISSING, DictConfig, OmegaConf
 
 
@@ -125,16 +126,20 @@ class EnvConfig:
         return _check_bounds("bounds", self.bounds)
 
 
+# Gymnasium's registration of CartPole-v1 is the source of its time limit and "solved" return
+_CARTPOLE_V1 = gymnasium.spec("CartPole-v1")
+
+
 @dataclass
 class CartPoleConfig(EnvConfig):
     time_limit_field: ClassVar[Optional[str]] = "max_episode_steps"
     angle_index: ClassVar[Optional[int]] = 2
-    reward_threshold: ClassVar[Optional[float]] = 475.0  # Gymnasium's CartPole-v1 spec
+    reward_threshold: ClassVar[Optional[float]] = _CARTPOLE_V1.reward_threshold
     observation_names: ClassVar[tuple[str, ...]] = (
         "cart position x (m)", "cart velocity (m/s)", "pole angle theta (rad)", "pole angular velocity (rad/s)")
 
     name: str = "cartpole"
-    max_episode_steps: int = field(500, ge=1)  # time limit; CartPole-v1 uses 500
+    max_episode_steps: int = field(_CARTPOLE_V1.max_episode_steps, ge=1)  # time limit (CartPole-v1's spec)
     sutton_barto_reward: bool = False  # Gymnasium's option: 0 per step, -1 on failure
 
 

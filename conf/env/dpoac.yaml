@@ -2,14 +2,11 @@
 # Double Pendulum on A Cart", 2022): Lagrangian model,
 # RK4 (or scipy DOP853) at dt = 0.02 s, 500-step episodes, starts within 0.1 rad of upright.
 #   rl-lab env=dpoac agent=tabular_q      |  rl-lab env=dpoac agent=lqr
+# Every setting, its default and its range: DPOACConfig in rl_lab/config.py (written only there).
 defaults:
   - /schema/env/dpoac@_here_
   - _self_
 
-force_max: 30.0      # the snapped LQR's success by force setting: benchmarks/bench_dpoac.py (README)
-force_levels: 2
-integrator: rk4
-substeps: 2
 # typical ranges of [x, th1, th2, x', th1', th2'] for discretising/normalising agents
 bounds: [[-2.4, 2.4], [-0.5, 0.5], [-0.5, 0.5], [-3.0, 3.0], [-5.0, 5.0], [-8.0, 8.0]]
 # default grid of discretising agents (tabular_q): 3 x 6^4 x 3 = 11664 cells

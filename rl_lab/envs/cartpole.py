@@ -37,8 +37,8 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
     observation with reward 0 and ignores that sub-env's action.
     """
 
-    def __init__(self, num_envs: int = 1, max_episode_steps: int = 500, **kwargs: Any):
-        super().__init__(num_envs=num_envs, max_episode_steps=max_episode_steps, **kwargs)
+    def __init__(self, num_envs: int = 1, **kwargs: Any):
+        super().__init__(num_envs=num_envs, **kwargs)  # Gymnasium's arguments and defaults
         self.sub_rngs: list[np.random.Generator] = [
             seeding.np_random(None)[0] for _ in range(num_envs)
         ]
