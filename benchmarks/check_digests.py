@@ -4,7 +4,9 @@ Five experiments, run as a user runs them (the ``rl-lab`` command, a real
 sqlite MLflow store in a temporary directory), each with its ``curves.csv``
 (every run's every episode: return, length, epsilon) hashed and compared with
 the digests stored in ``benchmarks/digests.json``. A refactoring that changes
-no number leaves all five equal.
+no number leaves all five equal. The digests are of the file's text without
+the ``env_steps`` column, which ``curves.csv`` gained after they were stored
+(it is the running sum of ``length``, so it carries no number of its own).
 
     python benchmarks/check_digests.py            # compare; exit 1 on a difference
     python benchmarks/check_digests.py --write    # store the current digests
@@ -46,7 +48,21 @@ def digest(name: str, workdir: Path) -> tuple[str, float]:
     wall = time.perf_counter() - start
     if proc.returncode != 0:
         sys.exit(f"rl-lab {' '.join(args)} failed:\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
-    return hashlib.sha256((run_dir / "curves.csv").read_bytes()).hexdigest(), wall
+    return hashlib.sha256(without_column((run_dir / "curves.csv").read_text(), "env_steps").encode()).hexdigest(), wall
+
+
+def without_column(csv_text: str, name: str) -> str:
+    """The CSV text with column ``name`` removed (the other fields as they were, byte for byte)."""
+    lines = csv_text.splitlines(keepends=True)
+    header = lines[0].rstrip("\n").split(",")
+    if name not in header:
+        return csv_text
+    i = header.index(name)
+    out = []
+    for line in lines:
+        fields = line.rstrip("\n").split(",")
+        out.append(",".join(fields[:i] + fields[i + 1 :]) + "\n")
+    return "".join(out)
 
 
 def main() -> None:

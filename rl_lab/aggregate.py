@@ -13,18 +13,37 @@ from rl_lab.runner import RunResult
 
 
 def curves_frame(result: RunResult) -> pd.DataFrame:
-    """Long table, one row per run and episode: run, seed, episode, return, length, epsilon."""
-    runs, episodes = result.returns_RE.shape
+    """Long table, one row per run and finished episode: run, seed, episode, return, length,
+    epsilon, env_steps (the run's transitions when the episode ended)."""
+    runs, width = result.returns_RE.shape
+    have_RE = np.arange(width)[None, :] < result.episodes_R[:, None]  # a step budget's runs differ in episodes
     return pd.DataFrame(
         {
-            "run": np.repeat(np.arange(runs), episodes),
-            "seed": np.repeat(result.seeds, episodes),
-            "episode": np.tile(np.arange(episodes), runs),
+            "run": np.repeat(np.arange(runs), width),
+            "seed": np.repeat(result.seeds, width),
+            "episode": np.tile(np.arange(width), runs),
             "return": result.returns_RE.ravel(),
             "length": result.lengths_RE.ravel(),
             "epsilon": result.epsilon_RE.ravel(),
+            "env_steps": result.env_steps_RE.ravel(),
         }
-    )
+    )[have_RE.ravel()]
+
+
+def result_from_curves(curves: pd.DataFrame) -> RunResult:
+    """A :class:`RunResult` from a ``curves.csv`` table (one row per run and finished episode);
+    a table without ``env_steps`` gets each run's running sum of episode lengths."""
+    curves = curves.sort_values(["run", "episode"])
+    if "env_steps" not in curves:
+        curves = curves.assign(env_steps=curves.groupby("run")["length"].cumsum())
+    wide = {col: curves.pivot(index="run", columns="episode", values=col)
+            for col in ("return", "length", "epsilon", "env_steps")}
+    episodes_R = curves.groupby("run")["episode"].size().to_numpy()
+    return RunResult(seeds=curves.groupby("run")["seed"].first().to_numpy(),
+                     returns_RE=wide["return"].to_numpy(dtype=float), lengths_RE=wide["length"].fillna(0).to_numpy(dtype=np.int64),
+                     epsilon_RE=wide["epsilon"].to_numpy(dtype=float), env_steps=int(curves["length"].sum()),
+                     vector_steps=0, wall_time_s=0.0,
+                     env_steps_RE=wide["env_steps"].fillna(0).to_numpy(dtype=np.int64), episodes_R=episodes_R)
 
 
 def iqm(x: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -63,12 +82,14 @@ def bootstrap_ci(
     return low_N, high_N
 
 
-def aggregate_curve(returns_RE: np.ndarray, *, confidence: float, n_resamples: int, seed: int = 0) -> pd.DataFrame:
-    """Per-episode mean, std, bootstrap CI and IQM of the return over runs."""
+def aggregate_curve(returns_RE: np.ndarray, *, confidence: float, n_resamples: int, seed: int = 0,
+                    x: np.ndarray | None = None, x_name: str = "episode") -> pd.DataFrame:
+    """Mean, std, bootstrap CI and IQM of the return over runs at each column: per episode,
+    or at the points ``x`` named ``x_name`` (the env-step grid of :func:`values_at_steps`)."""
     low, high = bootstrap_ci(returns_RE, confidence=confidence, n_resamples=n_resamples, seed=seed)
     return pd.DataFrame(
         {
-            "episode": np.arange(returns_RE.shape[1]),
+            x_name: np.arange(returns_RE.shape[1]) if x is None else x,
             "return_mean": returns_RE.mean(axis=0),
             "return_std": returns_RE.std(axis=0, ddof=1) if returns_RE.shape[0] > 1 else 0.0,
             "return_ci_low": low,
@@ -76,6 +97,38 @@ def aggregate_curve(returns_RE: np.ndarray, *, confidence: float, n_resamples: i
             "return_iqm": iqm(returns_RE, axis=0),
         }
     )
+
+
+def common_episodes(result: RunResult) -> np.ndarray:
+    """(R, E') returns of the episodes every run finished (all E under an episode budget)."""
+    return result.returns_RE[:, : int(result.episodes_R.min())]
+
+
+def step_grid(result: RunResult, points: int) -> np.ndarray:
+    """``points`` evenly spaced env-step counts where every run has finished an episode:
+    from the latest first episode end to the earliest last one (all runs share the grid)."""
+    first = int(result.env_steps_RE[:, 0].max())
+    last = int(min(result.env_steps_RE[k, n - 1] for k, n in enumerate(result.episodes_R)))
+    return np.unique(np.linspace(first, max(first, last), points).round().astype(np.int64))
+
+
+def values_at_steps(result: RunResult, grid_G: np.ndarray, window: int = 1) -> np.ndarray:
+    """(R, G): at each grid step, the mean return of the run's last ``window`` episodes
+    finished by then (window 1: the last one's return), a step function of env steps."""
+    out = np.empty((len(result.seeds), grid_G.size))
+    for k, n in enumerate(result.episodes_R):  # a loop over runs, after training: each row is vectorised
+        smoothed_E = moving_average(result.returns_RE[k, :n], window)
+        last_G = np.searchsorted(result.env_steps_RE[k, :n], grid_G, side="right") - 1
+        out[k] = smoothed_E[last_G]
+    return out
+
+
+def aggregate_steps_curve(result: RunResult, *, points: int, confidence: float, n_resamples: int,
+                          seed: int = 0) -> pd.DataFrame:
+    """:func:`aggregate_curve` on the common env-step grid (column ``env_step``)."""
+    grid_G = step_grid(result, points)
+    return aggregate_curve(values_at_steps(result, grid_G), confidence=confidence, n_resamples=n_resamples,
+                           seed=seed, x=grid_G, x_name="env_step")
 
 
 def episodes_to_threshold(mean_E: np.ndarray, threshold: float, window: int) -> int | None:
@@ -92,22 +145,30 @@ def summarize(
     n_resamples: int,
     seed: int = 0,
     threshold: float | None = None,
+    grid_G: np.ndarray | None = None,
 ) -> dict[str, float]:
     """Summary metrics for comparison tables.
 
     ``final_return_*``: each run's mean over its last ``final_episodes``
-    episodes, then mean/CI/IQM over runs. ``return_auc``: the area under the
-    mean curve per episode (the mean return over all episodes: learning speed
-    and level in one number). ``episodes_to_threshold``: see
-    :func:`episodes_to_threshold` (absent when never reached).
+    episodes, then mean/CI/IQM over runs. ``return_auc``: the mean return over
+    all episodes of all runs (learning speed and level in one number).
+    ``episodes_to_threshold``: see :func:`episodes_to_threshold`;
+    ``steps_to_threshold``: the first point of the env-step grid ``grid_G``
+    where the mean over runs of each run's last-``final_episodes`` average
+    reaches ``threshold`` (both absent when never reached).
     """
-    final_R = result.returns_RE[:, -final_episodes:].mean(axis=1)
+    final_R = result.last_means(final_episodes)
     low, high = bootstrap_ci(final_R, confidence=confidence, n_resamples=n_resamples, seed=seed, method="BCa")
-    extra: dict[str, float] = {"return_auc": float(result.returns_RE.mean())}
+    extra: dict[str, float] = {"return_auc": float(np.nanmean(result.returns_RE))}
     if threshold is not None:
-        hit = episodes_to_threshold(result.returns_RE.mean(axis=0), threshold, min(final_episodes, result.returns_RE.shape[1]))
+        common_RE = common_episodes(result)
+        hit = episodes_to_threshold(common_RE.mean(axis=0), threshold, min(final_episodes, common_RE.shape[1]))
         if hit is not None:
             extra["episodes_to_threshold"] = float(hit)
+        if grid_G is not None:
+            reached = np.flatnonzero(values_at_steps(result, grid_G, final_episodes).mean(axis=0) >= threshold)
+            if reached.size:
+                extra["steps_to_threshold"] = float(grid_G[reached[0]])
     return extra | {
         "final_return_mean": float(final_R.mean()),
         "final_return_ci_low": float(low[0]),
@@ -131,6 +192,15 @@ def moving_average(x: np.ndarray, window: int) -> np.ndarray:
     return out / n
 
 
+def _draw_curve(ax: Any, x: np.ndarray, runs_RX: np.ndarray, mean_X: np.ndarray, low_X: np.ndarray,
+                high_X: np.ndarray, confidence: float) -> None:
+    for run_curve in runs_RX:
+        ax.plot(x, run_curve, color="tab:blue", alpha=0.12, linewidth=0.7)
+    ax.fill_between(x, low_X, high_X, color="tab:blue", alpha=0.3, linewidth=0,
+                    label=f"{confidence:.0%} bootstrap CI of the mean")
+    ax.plot(x, mean_X, color="tab:blue", linewidth=2, label=f"mean of {runs_RX.shape[0]} runs")
+
+
 def plot_learning_curve(
     returns_RE: np.ndarray,
     curve: pd.DataFrame,
@@ -140,27 +210,43 @@ def plot_learning_curve(
     title: str = "",
     confidence: float = 0.95,
     reference: dict[str, Any] | None = None,
+    result: RunResult | None = None,
+    x: str = "episodes",
+    points: int = 200,
+    n_resamples: int = 2000,
+    seed: int = 0,
 ) -> Path:
-    """Mean (solid), CI band, and each run drawn faintly behind (as the CartPole article's figure)."""
+    """Mean (solid), CI band, and each run drawn faintly behind (as the CartPole article's figure).
+
+    ``x="episodes"``: ``returns_RE`` and its per-episode ``curve``, smoothed by a
+    ``window``-episode moving average. ``x="steps"``: the runs of ``result`` on
+    their common env-step grid, each run's value the mean of its last ``window``
+    episodes (:func:`values_at_steps`), mean and band computed from those values.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    episodes = curve["episode"].to_numpy()
     fig, ax = plt.subplots(figsize=(8, 4.5), dpi=120)
-    for run_curve in moving_average(returns_RE, window):
-        ax.plot(episodes, run_curve, color="tab:blue", alpha=0.12, linewidth=0.7)
-    band_low = moving_average(curve["return_ci_low"].to_numpy(), window)
-    band_high = moving_average(curve["return_ci_high"].to_numpy(), window)
-    ax.fill_between(episodes, band_low, band_high, color="tab:blue", alpha=0.3, linewidth=0,
-                    label=f"{confidence:.0%} bootstrap CI of the mean")
-    ax.plot(episodes, moving_average(curve["return_mean"].to_numpy(), window), color="tab:blue",
-            linewidth=2, label=f"mean of {returns_RE.shape[0]} runs")
+    if x == "steps":
+        grid_G = step_grid(result, points)
+        v_RG = values_at_steps(result, grid_G, window)
+        low, high = bootstrap_ci(v_RG, confidence=confidence, n_resamples=n_resamples, seed=seed)
+        _draw_curve(ax, grid_G, v_RG, v_RG.mean(axis=0), low, high, confidence)
+        ax.set_xlabel("env steps per run")
+        ylabel = "return" + (f" (mean of the last {window} episodes)" if window > 1 else " (last episode)")
+    else:
+        episodes = curve["episode"].to_numpy()
+        _draw_curve(ax, episodes, moving_average(returns_RE, window),
+                    moving_average(curve["return_mean"].to_numpy(), window),
+                    moving_average(curve["return_ci_low"].to_numpy(), window),
+                    moving_average(curve["return_ci_high"].to_numpy(), window), confidence)
+        ax.set_xlabel("episode")
+        ylabel = "return" + (f" ({window}-episode moving average)" if window > 1 else "")
     for label, value in (reference or {}).items():
         ax.axhline(value, color="gray", linestyle="--", linewidth=1, label=label)
-    ax.set_xlabel("episode")
-    ax.set_ylabel("return" + (f" ({window}-episode moving average)" if window > 1 else ""))
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
     ax.legend(loc="upper left")

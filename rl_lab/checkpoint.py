@@ -65,7 +65,8 @@ def from_safe(obj: Any) -> Any:
 
 
 # Settings that change how an experiment runs but not its numbers: a resume may change them.
-VOLATILE_RUNNER = ("progress", "threads", "resume", "checkpoint_every", "checkpoint_interval_s", "log_every")
+VOLATILE_RUNNER = ("progress", "threads", "resume", "checkpoint_every", "checkpoint_interval_s", "log_every",
+                   "plot_x", "curve_points")
 # how many processes share DQN's update does not change its numbers (tests/test_dqn_workers.py)
 VOLATILE_AGENT = ("workers",)
 VOLATILE_KEYS = (*(f"runner.{k}" for k in VOLATILE_RUNNER), *(f"agent.{k}" for k in VOLATILE_AGENT),

@@ -56,19 +56,22 @@ def _hydra_context() -> tuple[Path, list[str], dict[str, str]]:
 
 
 def format_summary(report, cfg) -> str:
-    s = report.summary
+    s, rc = report.summary, cfg.runner
+    budget = f"{rc.episodes} episodes" if rc.episodes is not None else f"{rc.steps} env steps"
+    final = min(rc.final_episodes, rc.episodes or rc.final_episodes)
     lines = [
         "",
-        f"rl-lab: {cfg.agent.name} on {cfg.env.name}, {cfg.runner.runs} runs x {cfg.runner.episodes} episodes",
-        f"  final return (mean of each run's last {min(cfg.runner.final_episodes, cfg.runner.episodes)} episodes): "
-        f"{s['final_return_mean']:.1f}  [{cfg.runner.ci:.0%} CI {s['final_return_ci_low']:.1f}, "
+        f"rl-lab: {cfg.agent.name} on {cfg.env.name}, {rc.runs} runs x {budget}",
+        f"  final return (mean of each run's last {final} episodes): "
+        f"{s['final_return_mean']:.1f}  [{rc.ci:.0%} CI {s['final_return_ci_low']:.1f}, "
         f"{s['final_return_ci_high']:.1f}], IQM {s['final_return_iqm']:.1f}",
         f"  wall time {s['wall_time_s']:.1f} s, {s['env_steps']:.0f} env steps ({s['env_steps_per_s']:.0f}/s)",
     ]
     if report.result.failed:
         lines.append(f"  {len(report.result.failed)} run(s) stopped, not averaged: " + "; ".join(report.result.failed.values()))
     if "episodes_to_threshold" in s:
-        lines.append(f"  the {min(cfg.runner.final_episodes, cfg.runner.episodes)}-episode average of the mean first reached the threshold at episode {s['episodes_to_threshold']:.0f}")
+        lines.append(f"  the {final}-episode average of the mean first reached the threshold at episode {s['episodes_to_threshold']:.0f}"
+                     + (f" ({s['steps_to_threshold']:.0f} env steps per run)" if "steps_to_threshold" in s else ""))
     if "eval_return_mean" in s:
         lines.append(
             f"  greedy evaluation ({cfg.runner.eval_episodes} episodes per run, epsilon 0, fresh seeds): "

@@ -8,7 +8,8 @@
 
 Arguments are ``key=value`` like the other rl-lab commands; ``tracking_uri``
 (default ``sqlite:///outputs/mlflow.db``), ``experiment`` (``rl-lab``),
-``window`` (moving average for display), ``out`` (folder) and ``log``
+``window`` (moving average for display), ``x`` (``episodes`` or ``steps``: the
+curves by episode or on the env-step grid), ``out`` (folder) and ``log``
 (``true``: log the figure and table to a new MLflow run tagged
 ``rl_lab.mode=compare``) complete them.
 
@@ -43,7 +44,9 @@ DEFAULTS = {
     "out": None,
     "log": "true",
     "ci": "0.95",
+    "x": "episodes",
 }
+X_AXES = {"episodes": ("", "episode"), "steps": ("_by_step", "env steps per run")}
 SUMMARY_COLUMNS = [
     "final_return_mean", "final_return_ci_low", "final_return_ci_high", "final_return_iqm",
     "return_auc", "episodes_to_threshold", "eval_return_mean", "eval_return_ci_low", "eval_return_ci_high",
@@ -62,6 +65,8 @@ def parse_args(argv: Sequence[str]) -> dict[str, Any]:
         if not sep or key not in DEFAULTS:
             raise CompareError(f"argument {item!r}: expected key=value with key one of {', '.join(DEFAULTS)}")
         args[key] = value
+    if args["x"] not in X_AXES:
+        raise CompareError(f"x={args['x']}: allowed {', '.join(X_AXES)}")
     if sum(args[k] is not None for k in ("sweep", "runs", "filter")) != 1:
         raise CompareError("give exactly one of sweep=<dir or tag>, runs=<id,id,...>, filter=<MLflow filter>")
     return args
@@ -107,10 +112,13 @@ def labels(parents: Sequence[Any], ignore: Sequence[str] = ()) -> list[str]:
     return [", ".join(f"{k}={o.get(k, '-')}" for k in differing) for o in ovs]
 
 
-def curves_of(client: Any, run_id: str, metric: str) -> pd.DataFrame:
-    """Per-episode mean and CI band of one experiment, from its MLflow metric history."""
+def curves_of(client: Any, run_id: str, metric: str, x: str = "episodes") -> pd.DataFrame:
+    """Mean and CI band of one experiment per episode (``x=episodes``) or on its env-step
+    grid (``x=steps``: the ``*_by_step`` metrics), from its MLflow metric history."""
+    suffix = X_AXES[x][0]
+
     def history(name: str) -> pd.Series:
-        pts = client.get_metric_history(run_id, name)
+        pts = client.get_metric_history(run_id, name + suffix)
         return pd.Series({m.step: m.value for m in pts}, dtype=float).sort_index()
 
     df = pd.DataFrame({"mean": history(metric)})
@@ -119,11 +127,26 @@ def curves_of(client: Any, run_id: str, metric: str) -> pd.DataFrame:
     return df
 
 
-def pooled_runs(client: Any, run_id: str, workdir: Path) -> np.ndarray:
-    """(R, E) per-run returns of one experiment, from its curves.csv artifact."""
+def pooled_runs(client: Any, run_id: str, workdir: Path) -> pd.DataFrame:
+    """One experiment's curves.csv artifact (a row per run and episode)."""
     local = Path(client.download_artifacts(run_id, "curves.csv", str(workdir / run_id)))
-    curves = pd.read_csv(local)
-    return curves.pivot(index="run", columns="episode", values="return").to_numpy()
+    return pd.read_csv(local)
+
+
+def pooled_curve(frames: Sequence[pd.DataFrame], x: str, confidence: float) -> tuple[pd.DataFrame, Any]:
+    """The runs of several experiments as one (runs renumbered): their curve and RunResult."""
+    offset, parts = 0, []
+    for df in frames:
+        parts.append(df.assign(run=df["run"] + offset))
+        offset += int(df["run"].max()) + 1
+    result = aggregate.result_from_curves(pd.concat(parts))
+    stats = dict(confidence=confidence, n_resamples=2000)
+    if x == "steps":
+        curve = aggregate.aggregate_steps_curve(result, points=200, **stats).set_index("env_step")
+    else:
+        curve = aggregate.aggregate_curve(aggregate.common_episodes(result), **stats).set_index("episode")
+    return pd.DataFrame({"mean": curve["return_mean"], "low": curve["return_ci_low"],
+                         "high": curve["return_ci_high"]}), result
 
 
 def compare(args: dict[str, Any]) -> dict[str, Any]:
@@ -142,25 +165,25 @@ def compare(args: dict[str, Any]) -> dict[str, Any]:
         # pool the runs of jobs that share a label (differ only in group_by)
         for label in dict.fromkeys(names):
             members = [p for p, n in zip(parents, names) if n == label]
-            returns_RE = np.concatenate([pooled_runs(client, p.info.run_id, out / "artifacts") for p in members])
-            curve = aggregate.aggregate_curve(returns_RE, confidence=confidence, n_resamples=2000)
-            curves.append((label, pd.DataFrame({"mean": curve["return_mean"], "low": curve["return_ci_low"],
-                                                "high": curve["return_ci_high"]})))
-            final_R = returns_RE[:, -min(100, returns_RE.shape[1]):].mean(axis=1)
+            curve, result = pooled_curve([pooled_runs(client, p.info.run_id, out / "artifacts") for p in members],
+                                         args["x"], confidence)
+            curves.append((label, curve))
+            final_R = result.last_means(100)
             low, high = aggregate.bootstrap_ci(final_R, confidence=confidence, n_resamples=2000, seed=0, method="BCa")
-            rows.append({"label": label, "jobs": len(members), "runs": returns_RE.shape[0],
+            rows.append({"label": label, "jobs": len(members), "runs": len(final_R),
                          "final_return_mean": final_R.mean(), "final_return_ci_low": low[0],
-                         "final_return_ci_high": high[0], "return_auc": returns_RE.mean(),
+                         "final_return_ci_high": high[0], "return_auc": float(np.nanmean(result.returns_RE)),
                          "run_ids": ",".join(p.info.run_id for p in members)})
     else:
         for parent, label in zip(parents, names):
-            curves.append((label, curves_of(client, parent.info.run_id, metric)))
+            curves.append((label, curves_of(client, parent.info.run_id, metric, args["x"])))
             m = parent.data.metrics
             rows.append({"label": label, "runs": int(parent.data.params.get("runner.runs", 0)),
                          **{c: m.get(c, np.nan) for c in SUMMARY_COLUMNS}, "run_ids": parent.info.run_id})
     table = pd.DataFrame(rows).sort_values("final_return_mean", ascending=False, na_position="last")
     table = table.dropna(axis=1, how="all").reset_index(drop=True)
-    plot_path = plot_curves(curves, out / "compare.png", metric=metric, window=window, confidence=confidence)
+    plot_path = plot_curves(curves, out / "compare.png", metric=metric, window=window, confidence=confidence,
+                            x_label=X_AXES[args["x"]][1])
     csv_path, md_path = out / "compare.csv", out / "compare.md"
     table.to_csv(csv_path, index=False)
     md_path.write_text(table.drop(columns=["run_ids"]).to_markdown(index=False, floatfmt=".1f") + "\n")
@@ -182,7 +205,8 @@ def compare(args: dict[str, Any]) -> dict[str, Any]:
     return result
 
 
-def plot_curves(curves: Sequence[tuple[str, pd.DataFrame]], path: Path, *, metric: str, window: int, confidence: float) -> Path:
+def plot_curves(curves: Sequence[tuple[str, pd.DataFrame]], path: Path, *, metric: str, window: int, confidence: float,
+                x_label: str = "episode") -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -197,8 +221,8 @@ def plot_curves(curves: Sequence[tuple[str, pd.DataFrame]], path: Path, *, metri
         if "low" in df:
             ax.fill_between(x, aggregate.moving_average(df["low"].to_numpy(), window),
                             aggregate.moving_average(df["high"].to_numpy(), window), color=color, alpha=0.2, linewidth=0)
-    ax.set_xlabel("episode")
-    ax.set_ylabel(metric + (f" ({window}-episode moving average)" if window > 1 else ""))
+    ax.set_xlabel(x_label)
+    ax.set_ylabel(metric + (f" ({window}-point moving average)" if window > 1 else ""))
     ax.set_title(f"mean over runs with {confidence:.0%} bootstrap CI" if metric == "return_mean" else metric)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)

@@ -322,7 +322,10 @@ class ConstantScheduleConfig(ScheduleConfig):
 @dataclass
 class RunnerConfig:
     runs: int = field(20, ge=1)  # R independent runs, trained together as one batch
-    episodes: int = field(1000, ge=1)  # E episodes per run; a run stops at exactly E
+    # the budget per run, exactly one of the two: E episodes (a run stops at exactly E) or N env
+    # steps (transitions; the episode running at the N-th is cut off and not logged)
+    episodes: Optional[int] = field(1000, ge=1)
+    steps: Optional[int] = field(None, ge=1)
     seed: int = field(0, ge=0)  # run k uses seed + k
     final_episodes: int = field(100, ge=1)  # last episodes averaged for the final return
     # return that counts as solved, for `episodes_to_threshold` (first episode whose
@@ -330,10 +333,14 @@ class RunnerConfig:
     threshold: Optional[float] = None
     ci: float = field(0.95, gt=0.0, lt=1.0)  # confidence level of bootstrap intervals
     bootstrap_resamples: int = field(2000, ge=100)  # scipy.stats.bootstrap n_resamples
-    window: int = field(1, ge=1)  # moving-average window of the plot (display only)
-    # flush per-episode metrics to MLflow every N episodes of all runs; 333 fills MLflow's
-    # 1000-metric log_batch with 3 metrics per episode (each call is a sqlite transaction: fewer, fuller calls are cheaper)
-    log_every: int = field(333, ge=1)
+    window: int = field(1, ge=1)  # moving-average window of the plot, in episodes (display only)
+    # x axis of learning_curve.png: auto follows the budget (episodes or steps)
+    plot_x: str = field("auto", choices=("auto", "episodes", "steps"))
+    # env-step grid of the curve by steps (`return_mean_by_step` ...): this many evenly spaced points
+    curve_points: int = field(200, ge=2)
+    # flush per-episode metrics to MLflow every N episodes of all runs; 250 fills MLflow's
+    # 1000-metric log_batch with 4 metrics per episode (each call is a sqlite transaction: fewer, fuller calls are cheaper)
+    log_every: int = field(250, ge=1)
     checkpoint_every: int = field(0, ge=0)  # checkpoint every N episodes of the slowest run; 0: by time only
     # also checkpoint at the first episode end after this many seconds (a crash costs minutes, not
     # the experiment; short experiments never pay for a checkpoint); 0: off. Signals always checkpoint.
@@ -367,6 +374,9 @@ class RunnerConfig:
     callbacks: list[Any] = field(factory=list)
 
     def check(self) -> list[tuple[str, str]]:
+        if (self.episodes is None) == (self.steps is None):
+            return [("steps", f"{self.steps} and runner.episodes={self.episodes}: give exactly one budget per run "
+                     "(runner.steps=N runner.episodes=null, or runner.episodes=E)")]
         if self.stop_learning_at is not None and self.eval_every == 0:
             return [("stop_learning_at", f"{self.stop_learning_at} needs periodic checks: set runner.eval_every > 0")]
         if self.eval_epsilon > 0 and self.eval_every == 0:

@@ -158,6 +158,7 @@ def experiment_tags(setup: Setup, overrides: list[str] | None, extra: dict[str, 
         "rl_lab.schedule": cfg.schedule.name,
         "rl_lab.runs": str(cfg.runner.runs),
         "rl_lab.episodes": str(cfg.runner.episodes),
+        "rl_lab.steps": str(cfg.runner.steps),
         "rl_lab.overrides": " ".join(overrides or []),
         "rl_lab.output_dir": str(setup.output_dir.resolve()),
         "rl_lab.config_hash": setup.identity,
@@ -185,7 +186,8 @@ def make_callbacks(setup: Setup) -> tuple[list[Callback], Optional[EvalCallback]
         periodic = EvalCallback(
             agent=built.agent, make_eval_agent=lambda: make_eval_agent(cfg, built.env, rc.runs),
             make_env=lambda: make_env(cfg.env, rc.runs), seeds=built.seeds, every=rc.eval_every,
-            episodes=rc.eval_every_episodes, total_episodes=rc.episodes, stop_at=rc.stop_learning_at,
+            # a step budget's episode count is unknown; it is at most the steps (each episode >= 1 step)
+            episodes=rc.eval_every_episodes, total_episodes=rc.episodes or rc.steps, stop_at=rc.stop_learning_at,
             epsilon=rc.eval_epsilon, on_check=lambda check, count, returns_RM: setup.tracker.log_check(count, returns_RM),
         )
     callbacks = [TrackingCallback(setup.tracker), periodic, progress_callback(rc.progress), *setup.user_callbacks,
@@ -230,7 +232,7 @@ def fit(setup: Setup, tags: dict[str, str]) -> Trained:
     """The training loop over all runs, logged to MLflow, stoppable by a signal."""
     built, rc = setup.built, setup.cfg.runner
     callbacks, periodic = make_callbacks(setup)
-    runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=rc.episodes,
+    runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=rc.episodes, steps=rc.steps,
                     seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks,
                     on_divergence=rc.on_divergence, logger=setup.tracker)
     (setup.output_dir / "config.yaml").write_text(yaml.safe_dump(setup.resolved, sort_keys=False))
@@ -316,6 +318,13 @@ def value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | None
     )
 
 
+def plot_x(runner: Any) -> str:
+    """The learning curve's x axis: ``runner.plot_x``, or (auto) the budget's unit."""
+    if runner.plot_x != "auto":
+        return runner.plot_x
+    return "episodes" if runner.episodes is not None else "steps"
+
+
 def saved_agent_files(setup: Setup, selected: Selected) -> tuple[list[Path], list[Path]]:
     """Writes agents/ (the selected agents) and, when those are the best ones, agents_final/;
     returns (agents/ files, every file written)."""
@@ -337,16 +346,19 @@ def report(setup: Setup, trained: Trained, selected: Selected) -> Report:
     curves_path = out / "curves.csv"
     aggregate.curves_frame(trained.result).to_csv(curves_path, index=False)
     summary.curve.to_csv(out / "curve_aggregate.csv", index=False)
+    rc = cfg.runner
+    budget = f"{rc.episodes} episodes" if rc.episodes is not None else f"{rc.steps} env steps"
     plot_path = aggregate.plot_learning_curve(
-        summary.completed.returns_RE, summary.curve, out / "learning_curve.png", window=cfg.runner.window,
-        confidence=cfg.runner.ci,
-        title=f"{cfg.agent.name} on {cfg.env.name}: {cfg.runner.runs} runs x {cfg.runner.episodes} episodes",
+        aggregate.common_episodes(summary.completed), summary.curve, out / "learning_curve.png", window=rc.window,
+        confidence=rc.ci, title=f"{cfg.agent.name} on {cfg.env.name}: {rc.runs} runs x {budget}",
+        result=summary.completed, x=plot_x(rc), points=rc.curve_points, n_resamples=rc.bootstrap_resamples,
+        seed=rc.seed,
     )
     slice_path = value_slice(cfg, setup.built, out)
     artifacts += [curves_path, out / "curve_aggregate.csv", plot_path, out / "config.yaml"]
     if slice_path is not None:
         artifacts.append(slice_path)
-    setup.tracker.finish(curve=summary.curve, summary=summary.metrics, child_summaries=summary.children,
+    setup.tracker.finish(curve=summary.curve, curve_by_step=summary.curve_by_step, summary=summary.metrics, child_summaries=summary.children,
                          artifacts=artifacts, output_dir=out, failed=trained.result.failed)
     return Report(result=trained.result, curve=summary.curve, summary=summary.metrics, output_dir=out,
                   plot_path=plot_path, curves_path=curves_path, parent_run_id=setup.tracker.parent_run_id,

@@ -10,8 +10,11 @@ Gymnasium 1.x vector envs autoreset on the *next* step: after sub-env k
 reports terminated or truncated, the following ``step`` ignores k's action and
 returns its reset observation. That step is not a transition: it is masked
 out of ``learn``, of the step counters and of the episode's return. A run that
-has finished its E episodes keeps being stepped (the batch has a fixed shape)
-but is masked the same way, so it logs exactly E episodes.
+has finished its budget keeps being stepped (the batch has a fixed shape) but
+is masked the same way. The budget is per run: ``episodes`` (a run logs exactly
+E episodes) or ``steps`` (a run takes exactly N transitions; the episode still
+running at its N-th is cut off and not logged, as Stable-Baselines3's
+``Monitor`` logs only finished episodes).
 """
 
 from __future__ import annotations
@@ -37,7 +40,9 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class RunResult:
-    """Per-episode results of R runs x E episodes."""
+    """Per-episode results of R runs. With an episode budget every run has E episodes;
+    with a step budget run k has ``episodes_R[k]`` and the rows are NaN (0 for the
+    integer arrays) past that."""
 
     seeds: np.ndarray  # (R,) run seeds
     returns_RE: np.ndarray  # (R, E) undiscounted episode returns
@@ -47,6 +52,22 @@ class RunResult:
     vector_steps: int  # calls to the vector env's step
     wall_time_s: float  # time in the training loop
     failed: dict = dataclasses.field(default_factory=dict)  # run index -> why it was stopped (divergence)
+    env_steps_RE: np.ndarray | None = None  # (R, E) the run's transitions so far when the episode ended
+    episodes_R: np.ndarray | None = None  # (R,) finished episodes per run (None: all E)
+
+    def __post_init__(self) -> None:
+        if self.episodes_R is None:
+            self.episodes_R = np.full(len(self.seeds), self.returns_RE.shape[1], dtype=np.int64)
+        if self.env_steps_RE is None:
+            self.env_steps_RE = np.cumsum(self.lengths_RE, axis=1)
+
+    def last_means(self, window: int) -> np.ndarray:
+        """Each run's mean return over its last ``window`` finished episodes (NaN: none)."""
+        out = np.full(len(self.seeds), np.nan)
+        for k, n in enumerate(self.episodes_R):
+            if n > 0:
+                out[k] = self.returns_RE[k, max(0, n - window) : n].mean()
+        return out
 
     @property
     def ok_R(self) -> np.ndarray:
@@ -59,7 +80,8 @@ class RunResult:
         """The same result restricted to the runs that completed."""
         ok = self.ok_R
         return dataclasses.replace(self, seeds=self.seeds[ok], returns_RE=self.returns_RE[ok],
-                                   lengths_RE=self.lengths_RE[ok], epsilon_RE=self.epsilon_RE[ok])
+                                   lengths_RE=self.lengths_RE[ok], epsilon_RE=self.epsilon_RE[ok],
+                                   env_steps_RE=self.env_steps_RE[ok], episodes_R=self.episodes_R[ok])
 
 
 class Interrupted(Exception):
@@ -122,7 +144,8 @@ class Evaluation:
 
 # ----------------------------------------------------------------- runner
 class Runner:
-    """Trains R runs of ``agent`` on the vector ``env`` for ``episodes`` episodes each.
+    """Trains R runs of ``agent`` on the vector ``env`` for ``episodes`` episodes or
+    ``steps`` transitions each (exactly one of the two budgets).
 
     The loop's state (counters, the current observations, the results so far)
     lives on the runner, so :meth:`checkpoint_state` can capture it between
@@ -130,14 +153,16 @@ class Runner:
     ``acting`` is :class:`Training` (the default) or :class:`Evaluation`.
     """
 
-    _LOOP_ARRAYS = ("returns_RE", "lengths_RE", "epsilon_RE", "obs_RO", "episodes_R", "steps_R",
+    _LOOP_ARRAYS = ("returns_RE", "lengths_RE", "epsilon_RE", "env_steps_RE", "obs_RO", "episodes_R", "steps_R",
                     "ep_return_R", "ep_length_R", "live_R", "autoreset_R", "learning_R")
 
-    def __init__(self, *, env, agent: Agent, schedule: Any, episodes: int, seeds: np.ndarray,
-                 env_seeds: list[int], callbacks: Iterable[Callback] = (), on_divergence: str = "stop_experiment",
-                 acting: Any = None, logger: Optional[Logger] = None):
+    def __init__(self, *, env, agent: Agent, schedule: Any, episodes: Optional[int], seeds: np.ndarray,
+                 env_seeds: list[int], steps: Optional[int] = None, callbacks: Iterable[Callback] = (),
+                 on_divergence: str = "stop_experiment", acting: Any = None, logger: Optional[Logger] = None):
+        if (episodes is None) == (steps is None):
+            raise ValueError(f"give exactly one budget: episodes={episodes}, steps={steps}")
         self.env, self.agent, self.schedule = env, agent, schedule
-        self.episodes, self.seeds, self.env_seeds = episodes, np.asarray(seeds), env_seeds
+        self.episodes, self.steps, self.seeds, self.env_seeds = episodes, steps, np.asarray(seeds), env_seeds
         self.callbacks = CallbackList(callbacks)
         self.on_divergence = on_divergence  # "stop_run": mask a diverged run, the others go on
         self.acting = acting if acting is not None else Training(agent, schedule)
@@ -147,15 +172,18 @@ class Runner:
         runs = len(self.seeds)
         if getattr(env, "num_envs", runs) != runs:
             raise ValueError(f"env has {env.num_envs} sub-envs for {runs} runs")
-        self.returns_RE = np.full((runs, episodes), np.nan)
-        self.lengths_RE = np.zeros((runs, episodes), dtype=np.int64)
-        self.epsilon_RE = np.full((runs, episodes), np.nan)
+        # a step budget's episode count is unknown: the arrays grow (each episode is >= 1 step)
+        capacity = episodes if episodes is not None else min(steps, 1024)
+        self.returns_RE = np.full((runs, capacity), np.nan)
+        self.lengths_RE = np.zeros((runs, capacity), dtype=np.int64)
+        self.epsilon_RE = np.full((runs, capacity), np.nan)
+        self.env_steps_RE = np.zeros((runs, capacity), dtype=np.int64)
         self.obs_RO: Optional[np.ndarray] = None  # None until reset
         self.episodes_R = np.zeros(runs, dtype=np.int64)  # finished episodes per run
         self.steps_R = np.zeros(runs, dtype=np.int64)  # transitions per run (the schedule's n)
         self.ep_return_R = np.zeros(runs)
         self.ep_length_R = np.zeros(runs, dtype=np.int64)
-        self.live_R = np.ones(runs, dtype=bool)  # run still has episodes to play
+        self.live_R = np.ones(runs, dtype=bool)  # run still has budget left
         self.autoreset_R = np.zeros(runs, dtype=bool)  # the next step only resets that sub-env
         self.learning_R = np.ones(runs, dtype=bool)  # false: the run plays on without learning (early stop)
         self.vector_steps = 0
@@ -195,17 +223,32 @@ class Runner:
         self.callbacks.on_step(self)
         if done_R.any():
             self._end_episodes(done_R, epsilon_R)
+        if self.steps is not None:  # a run's N-th transition ends its budget (after its episode's end, if it was one)
+            self.live_R &= self.steps_R < self.steps
+
+    def _grow(self) -> None:
+        """Doubles the per-episode arrays (step budgets only; at most ``steps`` episodes)."""
+        extra = min(self.returns_RE.shape[1], self.steps - self.returns_RE.shape[1])
+        pad = ((0, 0), (0, extra))
+        self.returns_RE = np.pad(self.returns_RE, pad, constant_values=np.nan)
+        self.lengths_RE = np.pad(self.lengths_RE, pad)
+        self.epsilon_RE = np.pad(self.epsilon_RE, pad, constant_values=np.nan)
+        self.env_steps_RE = np.pad(self.env_steps_RE, pad)
 
     def _end_episodes(self, done_R: np.ndarray, epsilon_R: np.ndarray) -> None:
         k = np.flatnonzero(done_R)
         e = self.episodes_R[k]
+        if e.max() >= self.returns_RE.shape[1]:
+            self._grow()
         self.returns_RE[k, e] = self.ep_return_R[k]
         self.lengths_RE[k, e] = self.ep_length_R[k]
         self.epsilon_RE[k, e] = epsilon_R[k]
+        self.env_steps_RE[k, e] = self.steps_R[k]
         self.episodes_R[k] += 1
         self.ep_return_R[k] = 0.0
         self.ep_length_R[k] = 0
-        self.live_R &= self.episodes_R < self.episodes
+        if self.episodes is not None:
+            self.live_R &= self.episodes_R < self.episodes
         if self.acting.learns:
             self.agent.end_episodes(done_R)
         self.callbacks.on_episodes(self, k, e)
@@ -249,9 +292,12 @@ class Runner:
         return self.elapsed_s + (time.perf_counter() - self._start if self._start is not None else 0.0)
 
     def result(self) -> RunResult:
-        return RunResult(seeds=self.seeds, returns_RE=self.returns_RE, lengths_RE=self.lengths_RE,
-                         epsilon_RE=self.epsilon_RE, env_steps=int(self.steps_R.sum()),
-                         vector_steps=self.vector_steps, wall_time_s=self.elapsed(), failed=dict(self.failed))
+        """The results so far, the per-episode arrays cut to the longest run's episodes."""
+        e = int(self.episodes_R.max()) if self.episodes is None else self.episodes
+        return RunResult(seeds=self.seeds, returns_RE=self.returns_RE[:, :e], lengths_RE=self.lengths_RE[:, :e],
+                         epsilon_RE=self.epsilon_RE[:, :e], env_steps=int(self.steps_R.sum()),
+                         vector_steps=self.vector_steps, wall_time_s=self.elapsed(), failed=dict(self.failed),
+                         env_steps_RE=self.env_steps_RE[:, :e], episodes_R=self.episodes_R.copy())
 
     # ------------------------------------------------------------ checkpoints
     def checkpoint_state(self) -> dict:

@@ -25,11 +25,15 @@ class Summary:
         self.ok_R = result.ok_R
         self.stats = dict(confidence=runner.ci, n_resamples=runner.bootstrap_resamples, seed=runner.seed)
         self.completed = result.completed()
-        self.curve = aggregate.aggregate_curve(self.completed.returns_RE, **self.stats)
+        # per episode (those every run finished) and on the common env-step grid
+        self.curve = aggregate.aggregate_curve(aggregate.common_episodes(self.completed), **self.stats)
+        grid_G = aggregate.step_grid(self.completed, runner.curve_points)
+        self.curve_by_step = aggregate.aggregate_curve(aggregate.values_at_steps(self.completed, grid_G), **self.stats,
+                                                       x=grid_G, x_name="env_step")
         self.metrics = aggregate.summarize(self.completed, final_episodes=runner.final_episodes,
-                                           threshold=threshold, **self.stats)
+                                           threshold=threshold, grid_G=grid_G, **self.stats)
         self.metrics["runs_failed"] = float(len(result.failed))
-        final_R = result.returns_RE[:, -runner.final_episodes :].mean(axis=1)
+        final_R = result.last_means(runner.final_episodes)
         self.children: list[dict[str, float]] = [{"final_return_mean": float(v)} if self.ok_R[k] else {}
                                                  for k, v in enumerate(final_R)]
 

@@ -5,7 +5,9 @@ env, agent, schedule, git commit and the Hydra override string; per-episode
 aggregates (``return_mean``, ``return_std``, ``return_ci_low``,
 ``return_ci_high``, ``return_iqm``), summary metrics, and artifacts
 (``curves.csv``, ``learning_curve.png``, ``config.yaml``).
-Child k: ``episode_return``, ``episode_length``, ``epsilon`` at step = episode.
+Child k: ``episode_return``, ``episode_length``, ``epsilon`` and ``episode_env_steps`` (the run's
+transitions when the episode ended) at step = episode; the parent also logs its curve on an
+env-step grid (``return_mean_by_step`` ..., step = env steps per run).
 
 Metrics go through ``log_batch`` in chunks, flushed every ``runner.log_every``
 episodes, so a crash keeps what was logged before it; a failed experiment's
@@ -152,7 +154,7 @@ class NullTracker:
     def fail(self, exc: BaseException) -> None: ...
 
 
-EPISODE_METRICS = ("episode_return", "episode_length", "epsilon")
+EPISODE_METRICS = ("episode_return", "episode_length", "epsilon", "episode_env_steps")
 
 
 class MlflowTracker:
@@ -295,6 +297,7 @@ class MlflowTracker:
             "episode_return": res.returns_RE,
             "episode_length": res.lengths_RE,
             "epsilon": res.epsilon_RE,
+            "episode_env_steps": res.env_steps_RE,  # the run's transitions when the episode ended
         }
         for k in np.unique(runs):
             eps = episodes[runs == k]
@@ -336,6 +339,7 @@ class MlflowTracker:
         self,
         *,
         curve: Any,
+        curve_by_step: Any,
         summary: Mapping[str, float],
         child_summaries: Sequence[Mapping[str, float]],
         artifacts: Iterable[Path],
@@ -350,6 +354,13 @@ class MlflowTracker:
         metrics = [
             Metric(col, float(row[col]), now, int(row["episode"]))
             for row in curve[["episode", *columns]].to_dict("records")
+            for col in columns
+        ]
+        # the same statistics on a common env-step grid (step = env steps per run), comparable
+        # across experiments whatever their budget or episode lengths
+        metrics += [
+            Metric(f"{col}_by_step", float(row[col]), now, int(row["env_step"]))
+            for row in curve_by_step[["env_step", *columns]].to_dict("records")
             for col in columns
         ]
         metrics += [Metric(k, float(v), now, 0) for k, v in summary.items()]

@@ -63,9 +63,10 @@ def test_summary_final_window():
 def test_curves_frame_long_format():
     returns = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]])
     df = aggregate.curves_frame(fake_result(returns))
-    assert list(df.columns) == ["run", "seed", "episode", "return", "length", "epsilon"]
+    assert list(df.columns) == ["run", "seed", "episode", "return", "length", "epsilon", "env_steps"]
     assert len(df) == 6
     assert df.query("run == 1 and episode == 2")["return"].item() == 6.0
+    assert df.query("run == 1")["env_steps"].tolist() == [4, 9, 15]  # the running sum of the lengths
 
 
 def test_plot_writes_png(tmp_path):

@@ -121,6 +121,7 @@ class Arrays:
         self.returns_RE = np.arange(runs * episodes, dtype=float).reshape(runs, episodes)
         self.lengths_RE = self.returns_RE.astype(np.int64) + 1
         self.epsilon_RE = 1.0 / (1.0 + self.returns_RE)
+        self.env_steps_RE = np.cumsum(self.lengths_RE, axis=1)
         self.episodes_R = np.zeros(runs, dtype=np.int64)
 
 
