@@ -322,6 +322,8 @@ class ConstantScheduleConfig(ScheduleConfig):
 @dataclass
 class RunnerConfig:
     runs: int = field(20, ge=1)  # R independent runs, trained together as one batch
+    # E sub-envs per run (R x E in one vector env); a run's E transitions of a step reach its agent in env order
+    envs_per_run: int = field(1, ge=1)
     # the budget per run, exactly one of the two: E episodes (a run stops at exactly E) or N env
     # steps (transitions; the episode running at the N-th is cut off and not logged)
     episodes: Optional[int] = field(1000, ge=1)

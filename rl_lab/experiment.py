@@ -37,7 +37,7 @@ from rl_lab.resume import Resume, RunLock, find_resume
 from rl_lab.runner import Runner, RunResult, evaluate, stop_on_signals
 from rl_lab.saving import save_agents
 from rl_lab.schedules import make_schedule
-from rl_lab.seeding import eval_seeds, run_seeds, run_streams
+from rl_lab.seeding import eval_seeds, run_seeds, run_streams, sub_env_seeds
 from rl_lab.summary import Summary
 from rl_lab.tracking import flatten, git_commit, make_tracker
 
@@ -100,8 +100,9 @@ def build(cfg: RLLabConfig, *, runs: int | None = None) -> Built:
     registry.agents.load(cfg.agent.name)
     schedule = make_schedule(cfg.schedule)
     seeds = run_seeds(cfg.runner.seed, runs)
-    env_seeds, agent_rngs = run_streams(seeds)
-    env = make_env(cfg.env, runs)
+    _, agent_rngs = run_streams(seeds)
+    env_seeds = sub_env_seeds(seeds, cfg.runner.envs_per_run)
+    env = make_env(cfg.env, len(env_seeds))
     try:
         agent = make_agent(cfg, env, agent_rngs)
     except Exception:

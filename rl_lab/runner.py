@@ -153,8 +153,8 @@ class Runner:
     ``acting`` is :class:`Training` (the default) or :class:`Evaluation`.
     """
 
-    _LOOP_ARRAYS = ("returns_RE", "lengths_RE", "epsilon_RE", "env_steps_RE", "obs_RO", "episodes_R", "steps_R",
-                    "ep_return_R", "ep_length_R", "live_R", "autoreset_R", "learning_R")
+    _LOOP_ARRAYS = ("returns_RE", "lengths_RE", "epsilon_RE", "env_steps_RE", "obs_NO", "episodes_R", "steps_R",
+                    "ep_return_N", "ep_length_N", "live_R", "autoreset_N", "learning_R")
 
     def __init__(self, *, env, agent: Agent, schedule: Any, episodes: Optional[int], seeds: np.ndarray,
                  env_seeds: list[int], steps: Optional[int] = None, callbacks: Iterable[Callback] = (),
@@ -170,21 +170,25 @@ class Runner:
         self.stop_requested: Optional[int] = None  # a signal number, set by a handler
         self.failed: dict[int, str] = {}
         runs = len(self.seeds)
-        if getattr(env, "num_envs", runs) != runs:
-            raise ValueError(f"env has {env.num_envs} sub-envs for {runs} runs")
+        n_envs = getattr(env, "num_envs", runs)
+        if n_envs % runs or len(env_seeds) != n_envs:
+            raise ValueError(f"env has {n_envs} sub-envs and {len(env_seeds)} env seeds for {runs} runs: "
+                             "give each run the same number of sub-envs, each its own seed")
+        # sub-env n belongs to run n // E: a run's E envs are neighbours (run-major)
+        self.envs_per_run = n_envs // runs
         # a step budget's episode count is unknown: the arrays grow (each episode is >= 1 step)
         capacity = episodes if episodes is not None else min(steps, 1024)
         self.returns_RE = np.full((runs, capacity), np.nan)
         self.lengths_RE = np.zeros((runs, capacity), dtype=np.int64)
         self.epsilon_RE = np.full((runs, capacity), np.nan)
         self.env_steps_RE = np.zeros((runs, capacity), dtype=np.int64)
-        self.obs_RO: Optional[np.ndarray] = None  # None until reset
+        self.obs_NO: Optional[np.ndarray] = None  # None until reset
         self.episodes_R = np.zeros(runs, dtype=np.int64)  # finished episodes per run
-        self.steps_R = np.zeros(runs, dtype=np.int64)  # transitions per run (the schedule's n)
-        self.ep_return_R = np.zeros(runs)
-        self.ep_length_R = np.zeros(runs, dtype=np.int64)
+        self.steps_R = np.zeros(runs, dtype=np.int64)  # transitions per run, all its envs (the schedule's n)
+        self.ep_return_N = np.zeros(n_envs)
+        self.ep_length_N = np.zeros(n_envs, dtype=np.int64)
         self.live_R = np.ones(runs, dtype=bool)  # run still has budget left
-        self.autoreset_R = np.zeros(runs, dtype=bool)  # the next step only resets that sub-env
+        self.autoreset_N = np.zeros(n_envs, dtype=bool)  # the next step only resets that sub-env
         self.learning_R = np.ones(runs, dtype=bool)  # false: the run plays on without learning (early stop)
         self.vector_steps = 0
         self.elapsed_s = 0.0  # training time before a resume
@@ -192,8 +196,8 @@ class Runner:
 
     # ------------------------------------------------------------ the loop
     def run(self) -> RunResult:
-        if self.obs_RO is None:
-            self.obs_RO, _ = self.env.reset(seed=self.env_seeds)
+        if self.obs_NO is None:
+            self.obs_NO, _ = self.env.reset(seed=self.env_seeds)
         self._start = time.perf_counter()
         self.callbacks.on_start(self)
         try:
@@ -206,25 +210,46 @@ class Runner:
             self.env.close()
         return self.result()
 
+    def _by_run(self, x_N: np.ndarray) -> np.ndarray:
+        """(N, ...) sub-env rows as (R, E, ...)."""
+        return x_N.reshape(len(self.seeds), self.envs_per_run, *x_N.shape[1:])
+
     def _step(self) -> None:
-        obs_RO = self.obs_RO
-        action_R, epsilon_R = self.acting(obs_RO, self)
-        next_obs_RO, reward_R, term_R, trunc_R, _ = self.env.step(action_R)
+        """One vector-env step. With E envs per run, env e of every run is one group of R
+        rows: the agent acts on, and then learns from, group 0, 1, ..., E-1 in turn, so a run's
+        E transitions of a step reach it one after another, as from one env (with E = 1 this
+        is one call each). Budgets are counted in that order, so they are exact."""
+        obs_REO = self._by_run(self.obs_NO)
+        acted = [self.acting(obs_REO[:, e], self) for e in range(self.envs_per_run)]
+        action_RE = np.stack([a for a, _ in acted], axis=1)
+        next_obs_NO, reward_N, term_N, trunc_N, _ = self.env.step(action_RE.reshape(-1))
         self.vector_steps += 1
-        mask_R = self.live_R & ~self.autoreset_R
+        was_reset_RE = self._by_run(self.autoreset_N)
+        self.autoreset_N = term_N | trunc_N
+        self.obs_NO = next_obs_NO
+        step = (obs_REO, action_RE, self._by_run(reward_N), self._by_run(next_obs_NO), self._by_run(term_N),
+                self._by_run(trunc_N))
+        ended: list[tuple[np.ndarray, np.ndarray]] = []
+        for e, (_, epsilon_R) in enumerate(acted):
+            ended += self._group(e, *(x[:, e] for x in step), ~was_reset_RE[:, e], epsilon_R)
+        if ended:
+            self.callbacks.on_episodes(self, *(np.concatenate(parts) for parts in zip(*ended)))
+        self.callbacks.on_step(self)
+
+    def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R, epsilon_R):
+        """Env e of every run: learn, count, end episodes; returns the (runs, episodes) that ended."""
+        mask_R = self.live_R & fresh_R  # an autoreset step or a run past its budget is no transition
         if self.acting.learns:
             self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R))
-        self.ep_return_R += np.where(mask_R, reward_R, 0.0)
-        self.ep_length_R += mask_R
+        n = np.arange(len(self.seeds)) * self.envs_per_run + e  # this group's sub-envs
+        self.ep_return_N[n] += np.where(mask_R, reward_R, 0.0)
+        self.ep_length_N[n] += mask_R
         self.steps_R += mask_R
         done_R = (term_R | trunc_R) & mask_R
-        self.autoreset_R = term_R | trunc_R
-        self.obs_RO = next_obs_RO
-        self.callbacks.on_step(self)
-        if done_R.any():
-            self._end_episodes(done_R, epsilon_R)
+        ended = [self._end_episodes(done_R, epsilon_R, n)] if done_R.any() else []
         if self.steps is not None:  # a run's N-th transition ends its budget (after its episode's end, if it was one)
             self.live_R &= self.steps_R < self.steps
+        return ended
 
     def _grow(self) -> None:
         """Doubles the per-episode arrays (step budgets only; at most ``steps`` episodes)."""
@@ -235,23 +260,25 @@ class Runner:
         self.epsilon_RE = np.pad(self.epsilon_RE, pad, constant_values=np.nan)
         self.env_steps_RE = np.pad(self.env_steps_RE, pad)
 
-    def _end_episodes(self, done_R: np.ndarray, epsilon_R: np.ndarray) -> None:
+    def _end_episodes(self, done_R: np.ndarray, epsilon_R: np.ndarray, n_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Records the episodes that just ended in the sub-envs ``n_R`` (one per run)."""
         k = np.flatnonzero(done_R)
         e = self.episodes_R[k]
         if e.max() >= self.returns_RE.shape[1]:
             self._grow()
-        self.returns_RE[k, e] = self.ep_return_R[k]
-        self.lengths_RE[k, e] = self.ep_length_R[k]
+        n = n_R[k]
+        self.returns_RE[k, e] = self.ep_return_N[n]
+        self.lengths_RE[k, e] = self.ep_length_N[n]
         self.epsilon_RE[k, e] = epsilon_R[k]
         self.env_steps_RE[k, e] = self.steps_R[k]
         self.episodes_R[k] += 1
-        self.ep_return_R[k] = 0.0
-        self.ep_length_R[k] = 0
+        self.ep_return_N[n] = 0.0
+        self.ep_length_N[n] = 0
         if self.episodes is not None:
             self.live_R &= self.episodes_R < self.episodes
         if self.acting.learns:
             self.agent.end_episodes(done_R)
-        self.callbacks.on_episodes(self, k, e)
+        return k, e
 
     def _learn(self, batch: Transitions) -> None:
         try:

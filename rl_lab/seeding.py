@@ -13,6 +13,7 @@ branch                        used for
 ``spawn(3)[2]``               the greedy evaluation after training
 ``spawn_key=(3, check)``      the env of periodic check ``check``
 ``spawn_key=(4, check)``      exploration during check ``check`` (eval_epsilon)
+``spawn_key=(5, e)``          the run's training env e > 0 (runner.envs_per_run)
 ============================  =============================================
 """
 
@@ -34,6 +35,19 @@ def run_streams(seeds: np.ndarray) -> tuple[list[int], list[np.random.Generator]
         env_seeds.append(int(env_ss.generate_state(1)[0]))
         agent_rngs.append(np.random.Generator(np.random.PCG64(agent_ss)))
     return env_seeds, agent_rngs
+
+
+def sub_env_seeds(seeds: np.ndarray, envs_per_run: int) -> list[int]:
+    """Training env seeds of every run's ``envs_per_run`` sub-envs, run-major (run k's envs
+    are ``k E .. k E + E - 1``). Env 0 of a run is its env seed of :func:`run_streams`, so one
+    env per run is the plain case; env e > 0 has a branch of its own."""
+    env_seeds, _ = run_streams(seeds)
+    out = []
+    for seed, first in zip(seeds, env_seeds):
+        out.append(first)
+        out += [int(np.random.SeedSequence(int(seed), spawn_key=(5, e)).generate_state(1)[0])
+                for e in range(1, envs_per_run)]
+    return out
 
 
 def eval_seeds(seeds: np.ndarray) -> list[int]:

@@ -147,3 +147,45 @@ def test_tabular_q_learns_cartpole():
 def test_random_agent_does_not_learn():
     _, res = tiny("agent=random", runs=4, episodes=100)
     assert 15 < res.returns_RE.mean() < 35  # random CartPole episodes last about 22 steps
+
+
+def test_envs_per_run_batch_invariance_and_exact_budgets():
+    """E envs per run: run k's numbers do not depend on R or its neighbours, and each run
+    logs exactly its episodes (from all its envs, in the order they ended)."""
+    batch, res3 = tiny("runner.seed=0", "runner.envs_per_run=3", runs=3, episodes=40)
+    alone, res1 = tiny("runner.seed=2", "runner.envs_per_run=3", runs=1, episodes=40)
+    np.testing.assert_array_equal(res3.returns_RE[2], res1.returns_RE[0])
+    np.testing.assert_array_equal(batch.agent.q_RSA[2], alone.agent.q_RSA[0])
+    assert batch.env.num_envs == 9 and res3.returns_RE.shape == (3, 40)
+    np.testing.assert_array_equal(res3.returns_RE, res3.lengths_RE)
+    # a run's transitions when each episode ended: its envs interleave, so at least the finished lengths
+    assert (np.diff(res3.env_steps_RE, axis=1) >= 0).all()
+    assert (res3.env_steps_RE >= np.cumsum(res3.lengths_RE, axis=1)).all()
+    assert (res3.env_steps_RE[:, 3:] > np.cumsum(res3.lengths_RE, axis=1)[:, 3:]).any()
+    # three envs per run: about three episodes end per vector step of a run, so far fewer steps
+    _, res_one = tiny("runner.seed=0", runs=3, episodes=40)
+    assert res3.vector_steps < 0.6 * res_one.vector_steps
+
+
+def test_envs_per_run_with_a_step_budget_is_exact():
+    from rl_lab.experiment import build
+    from rl_lab.runner import Runner
+
+    cfg = make_cfg("runner.runs=2", "runner.envs_per_run=4", "runner.steps=1001", "runner.episodes=null")
+    built = build(cfg)
+    runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=None, steps=1001,
+                    seeds=built.seeds, env_seeds=built.env_seeds)
+    res = runner.run()
+    np.testing.assert_array_equal(runner.steps_R, [1001, 1001])  # not a multiple of E: still exact
+    assert res.env_steps == 2002
+
+
+def test_sub_env_seeds_extend_the_runs_env_seed():
+    from rl_lab.seeding import run_streams, sub_env_seeds
+
+    seeds = np.arange(3)
+    env_seeds, _ = run_streams(seeds)
+    four = sub_env_seeds(seeds, 4)
+    assert sub_env_seeds(seeds, 1) == env_seeds and four[::4] == env_seeds
+    assert len(set(four)) == 12
+    assert sub_env_seeds(np.array([2]), 4) == four[8:]  # run 2's envs do not depend on the other runs
