@@ -15,7 +15,12 @@
    buffer, FLOPs counted from the layer sizes) against the machine's measured
    fp32 matmul peak at the same thread count.
 
-    python benchmarks/bench_dqn.py [--steps 20000] [--threads 1,2]
+    python benchmarks/bench_dqn.py [--steps 20000] [--threads 1,2] [--backprop auto,autograd]
+
+``--backprop`` times ``agent.backprop=auto`` (the preset's ReLU MLP on the
+hand-written batched forward/backward, rl_lab/agents/stacked.py ReluMLPStack)
+and ``agent.backprop=autograd`` (the generic torch.func path every other
+network takes) in the same call.
 """
 
 from __future__ import annotations
@@ -35,7 +40,8 @@ class _Budget(Exception):
     pass
 
 
-def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops: bool = True) -> dict:
+def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops: bool = True,
+         backprop: str = "auto") -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -50,7 +56,8 @@ def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops
     register_configs()
     with initialize_config_module("rl_lab.conf", version_base="1.3"):
         extra = [f"runner.runs={runs}", f"runner.seed={seed}"] if runs else []
-        cfg = to_object(compose("config", overrides=["experiment=cartpole_dqn_article", *extra]))
+        cfg = to_object(compose("config", overrides=["experiment=cartpole_dqn_article", f"agent.backprop={backprop}",
+                                                     *extra]))
     built = build(cfg)
     agent = built.agent
     learn = agent.learn
@@ -74,6 +81,7 @@ def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops
     update = update_flops(agent, peak) if flops else {}
     agent.close()
     return {"threads": threads, "workers": agent.workers, "runs": cfg.runner.runs, "steps": total, "seconds": wall,
+            "path": "hand-written ReLU MLP" if agent.net.hand else "generic (torch.func vmap + grad)",
             "steps_per_s": total / wall, "episodes": episodes, **update}
 
 
@@ -108,10 +116,10 @@ def update_flops(agent, peak: float, calls: int = 200) -> dict:
     for b in rows:
         learn(agent, b)
     per_call = (time.perf_counter() - start) / calls
-    # multiply-adds per sample of one forward: sum over layers of in x out
-    sizes = [O, *agent.cfg.hidden, agent.n_actions]
-    macs = sum(i * o for i, o in zip(sizes[:-1], sizes[1:]))
-    macs_no_first = macs - sizes[0] * sizes[1]
+    # multiply-adds per sample of one forward: sum over the Linear layers of in x out
+    layers = [m for m in agent.net.module.modules() if isinstance(m, torch.nn.Linear)]
+    macs = sum(m.in_features * m.out_features for m in layers)
+    macs_no_first = macs - layers[0].in_features * layers[0].out_features
     B = agent.cfg.batch_size
     # online forward + target forward (+ online forward on s' for Double) + backward (dW everywhere, dX past layer 1)
     fwd = 2 * B * macs * (3 if agent.cfg.double else 2)
@@ -153,36 +161,47 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--steps", type=int, default=20_000, help="env steps per run")
     ap.add_argument("--threads", default="1,2", help="torch thread counts for rl-lab")
+    ap.add_argument("--backprop", default="auto,autograd",
+                    help="agent.backprop values to time: auto (the hand-written ReLU MLP path the preset gets), "
+                         "autograd (the generic torch.func path any network gets)")
     ap.add_argument("--part", choices=("all", "ours"), default="all", help=argparse.SUPPRESS)
     ap.add_argument("--runs", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.part == "ours":
-        print(json.dumps(ours(args.steps, int(args.threads), args.runs, args.seed, flops=args.runs is None)))
+        print(json.dumps(ours(args.steps, int(args.threads), args.runs, args.seed, flops=args.runs is None,
+                              backprop=args.backprop)))
         return
     print(f"reference: the article's loop, 2 processes x 1 thread at once, {args.steps} env steps each ...", flush=True)
     ref = reference(args.steps)
     for o in ref["procs"]:
         print(f"  process: {o['steps']} steps in {o['seconds']:.1f} s = {o['steps_per_s']:.0f} steps/s")
     print(f"  combined: {ref['steps_per_s']:.0f} env steps/s")
-    for threads in [int(t) for t in args.threads.split(",")]:
-        proc = subprocess.run([sys.executable, __file__, "--part", "ours", "--steps", str(args.steps),
-                               "--threads", str(threads)], capture_output=True, text=True)
-        if proc.returncode != 0:
-            sys.exit(proc.stderr[-3000:])
-        r = json.loads(proc.stdout.strip().splitlines()[-1])
-        procs = "1 process" if r["workers"] == 1 else f"{r['workers']} processes sharing the update (agent.workers)"
-        print(f"rl-lab experiment=cartpole_dqn_article, {r['runs']} runs, {threads} core(s), {procs}: "
-              f"{r['steps']} env steps in {r['seconds']:.1f} s = {r['steps_per_s']:.0f} env steps/s "
-              f"-> {r['steps_per_s'] / ref['steps_per_s']:.1f}x the reference (target >= 5x, aim 10x)")
-        print(f"  update step (learn, all runs): {r['update_ms']:.2f} ms for {r['update_mflop']:.0f} MFLOP = "
-              f"{r['update_gflops']:.0f} GFLOP/s; fp32 matmul peak measured on {threads} core(s): "
-              f"{r['matmul_peak_gflops']:.0f} GFLOP/s ({100 * r['update_gflops'] / r['matmul_peak_gflops']:.0f}%)")
-        if "tail_live" in r:
-            print(f"  tail, {r['tail_live']} of {r['runs']} runs still playing: learn() {r['tail_ms_compact']:.2f} ms "
-                  f"computing the live runs only, {r['tail_ms_full']:.2f} ms computing the whole stack "
-                  f"({r['tail_ms_full'] / r['tail_ms_compact']:.1f}x)")
+    for backprop in args.backprop.split(","):
+        for threads in [int(t) for t in args.threads.split(",")]:
+            ours_line(args.steps, threads, backprop, ref)
     split(args.steps, ref)
+
+
+def ours_line(steps: int, threads: int, backprop: str, ref: dict) -> None:
+    """One fresh process of :func:`ours`, printed against the reference."""
+    proc = subprocess.run([sys.executable, __file__, "--part", "ours", "--steps", str(steps),
+                           "--threads", str(threads), "--backprop", backprop], capture_output=True, text=True)
+    if proc.returncode != 0:
+        sys.exit(proc.stderr[-3000:])
+    r = json.loads(proc.stdout.strip().splitlines()[-1])
+    procs = "1 process" if r["workers"] == 1 else f"{r['workers']} processes sharing the update (agent.workers)"
+    print(f"rl-lab experiment=cartpole_dqn_article agent.backprop={backprop} ({r['path']}), {r['runs']} runs, "
+          f"{threads} core(s), {procs}: "
+          f"{r['steps']} env steps in {r['seconds']:.1f} s = {r['steps_per_s']:.0f} env steps/s "
+          f"-> {r['steps_per_s'] / ref['steps_per_s']:.1f}x the reference (target >= 5x, aim 10x)")
+    print(f"  update step (learn, all runs): {r['update_ms']:.2f} ms for {r['update_mflop']:.0f} MFLOP = "
+          f"{r['update_gflops']:.0f} GFLOP/s; fp32 matmul peak measured on {threads} core(s): "
+          f"{r['matmul_peak_gflops']:.0f} GFLOP/s ({100 * r['update_gflops'] / r['matmul_peak_gflops']:.0f}%)")
+    if "tail_live" in r:
+        print(f"  tail, {r['tail_live']} of {r['runs']} runs still playing: learn() {r['tail_ms_compact']:.2f} ms "
+              f"computing the live runs only, {r['tail_ms_full']:.2f} ms computing the whole stack "
+              f"({r['tail_ms_full'] / r['tail_ms_compact']:.1f}x)")
 
 
 def split(steps: int, ref: dict) -> None:
@@ -190,7 +209,8 @@ def split(steps: int, ref: dict) -> None:
     ``rl-lab -m experiment=cartpole_dqn_article runner.runs=10 runner.seed=0,10
     hydra/launcher=joblib``. Run k's streams come from seed + k, so the two jobs hold
     exactly runs 0-19 of the single experiment (batch invariance is tested)."""
-    cmd = [sys.executable, __file__, "--part", "ours", "--steps", str(steps), "--threads", "1", "--runs", "10"]
+    cmd = [sys.executable, __file__, "--part", "ours", "--steps", str(steps), "--threads", "1", "--runs", "10",
+           "--backprop", "auto"]
     ps = [subprocess.Popen([*cmd, "--seed", str(seed)], stdout=subprocess.PIPE, text=True) for seed in (0, 10)]
     outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in ps]
     rate = sum(o["steps_per_s"] for o in outs)

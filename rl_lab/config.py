@@ -271,8 +271,16 @@ class DQNConfig(AgentConfig):
     the overview, "Reinforcement Learning: An Evolution from Games to Real-World Impact", sec. 16)."""
 
     name: str = "dqn"
-    hidden: list[int] = field(factory=lambda: [128, 128], ge=1)  # hidden layer widths (ReLU); the article: 2 x 128
-    dueling: bool = False  # dueling head Q = V + A - mean_a A (Wang et al. 2016)
+    # the Q-network, a Hydra `_target_` mapping: any importable torch.nn.Module class (or function returning one),
+    # built per run with n_inputs (observation size) and n_outputs (actions) filled in; the article: 2 x 128 ReLU
+    network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
+        "_target_": "rl_lab.agents.networks.MLP", "hidden": [128, 128], "activation": "relu"})
+    hidden: Optional[list[int]] = field(None, ge=1)  # shorthand for agent.network.hidden; null: agent.network's own
+    dueling: bool = False  # dueling head Q = V + A - mean_a A (Wang et al. 2016) on agent.network's MLP trunk
+    # auto: a plain ReLU MLP runs a hand-written batched forward/backward, any other network torch.func (vmap +
+    # autograd); autograd: torch.func always
+    backprop: str = field("auto", choices=("auto", "autograd"))
+    max_grad_norm: Optional[float] = field(None, gt=0.0)  # clip each run's gradient norm to this (null: no clipping)
     double: bool = False  # Double DQN target: online argmax_a' evaluated by the target net (van Hasselt et al.)
     loss: str = field("mse", choices=("mse", "huber"))  # TD loss per sample; the article: MSE
     huber_delta: float = field(1.0, gt=0.0)  # loss=huber: quadratic within |delta|, linear beyond
@@ -292,6 +300,58 @@ class DQNConfig(AgentConfig):
     # processes sharing the gradient step, each with its share of the runs (rl_lab/agents/workers.py);
     # null: the job's threads (a lone CLI job: all cores) with >= 4 runs each, on CPU; 1: this process only
     workers: Optional[int] = field(None, ge=1)
+
+    def network_spec(self) -> dict[str, Any]:
+        """``network`` with the ``hidden`` shorthand applied (what the agent instantiates)."""
+        spec = dict(self.network)
+        if self.hidden is not None:
+            spec["hidden"] = list(self.hidden)
+        return spec
+
+    def check(self) -> list[tuple[str, str]]:
+        target = self.network.get("_target_")
+        if not isinstance(target, str) or not target:
+            return [("network", "needs a _target_, an importable torch.nn.Module class "
+                                "(e.g. agent.network._target_=rl_lab.agents.networks.MLP)")]
+        if self.hidden is not None and "hidden" not in self.network:
+            return [("hidden", f"is a shorthand for agent.network.hidden, but agent.network ({target}) has no "
+                               "hidden; set that network's own arguments under agent.network")]
+        return []
+
+
+@dataclass
+class PPOConfig(AgentConfig):
+    """PPO (Schulman et al. 2017); defaults are Stable-Baselines3's PPO, except ``decay_steps``."""
+
+    name: str = "ppo"
+    # actor and critic, each a Hydra `_target_` module built with n_inputs and n_outputs filled in
+    # (the critic's n_outputs is 1); SB3's default policy: 2 x 64 tanh
+    network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
+        "_target_": "rl_lab.agents.networks.MLP", "hidden": [64, 64], "activation": "tanh"})
+    ortho_init: bool = True  # orthogonal init, gains sqrt(2) / 0.01 (actor out) / 1 (critic out), as SB3
+    n_steps: int = field(2048, ge=1)  # vector steps per rollout (each of a run's envs_per_run envs: n_steps cells)
+    batch_size: int = field(64, ge=1)  # minibatch, in rollout cells per run
+    n_epochs: int = field(10, ge=1)  # passes over each rollout
+    gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
+    gae_lambda: float = field(0.95, ge=0.0, le=1.0)  # GAE's lambda (1: Monte-Carlo, 0: one-step TD)
+    lr: float = field(3e-4, gt=0.0)  # Adam step size at the start
+    lr_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the step size after decay_steps, as a fraction of lr
+    clip_range: float = field(0.2, gt=0.0)  # c of the clipped surrogate at the start
+    clip_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the clip range after decay_steps, as a fraction
+    # linear decays over this many transitions per run (null: constant); conf/agent/ppo.yaml sets runner.steps
+    decay_steps: Optional[int] = field(None, ge=1)
+    clip_range_vf: Optional[float] = field(None, gt=0.0)  # clip the value around the rollout's (null: no clip)
+    normalize_advantage: bool = True  # per minibatch
+    ent_coef: float = field(0.0, ge=0.0)  # entropy bonus weight
+    vf_coef: float = field(0.5, ge=0.0)  # value loss weight
+    max_grad_norm: Optional[float] = field(0.5, gt=0.0)  # per-run gradient-norm clip (null: none)
+    adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default; SB3 uses 1e-5)
+    device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of the networks
+
+    def check(self) -> list[tuple[str, str]]:
+        if not isinstance(self.network.get("_target_"), str):
+            return [("network", "needs a _target_ (e.g. agent.network._target_=rl_lab.agents.networks.MLP)")]
+        return []
 
 
 # ---------------------------------------------------------------- schedules
@@ -441,6 +501,7 @@ SCHEMAS: dict[str, dict[str, type]] = {
         "heuristic": HeuristicConfig,
         "lqr": LQRConfig,
         "dqn": DQNConfig,
+        "ppo": PPOConfig,
     },
     "schedule": {"linear": LinearScheduleConfig, "constant": ConstantScheduleConfig},
     "runner": {"default": RunnerConfig},

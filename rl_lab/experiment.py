@@ -76,13 +76,17 @@ def make_env(env_cfg: Any, num_envs: int, render_mode: str | None = None):
 
 
 def make_agent(cfg: RLLabConfig, env, rngs: list) -> Any:
-    return registry.agents.load(cfg.agent.name)(
+    cls = registry.agents.load(cfg.agent.name)
+    # an agent that keeps per-env state (a policy agent's rollout) is told how many envs a run has
+    extra = {"envs_per_run": cfg.runner.envs_per_run} if getattr(cls, "wants_envs_per_run", False) else {}
+    return cls(
         config=cfg.agent,
         observation_space=env.single_observation_space,
         action_space=env.single_action_space,
         num_runs=len(rngs),
         rngs=rngs,
         env_config=cfg.env,
+        **extra,
     )
 
 

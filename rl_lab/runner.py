@@ -108,8 +108,13 @@ class Training:
     def __init__(self, agent: Agent, schedule: Any):
         self.agent, self.schedule = agent, schedule
         self.by_episode = getattr(schedule, "unit", "steps") == "episodes"
+        # a policy agent explores through its policy: no schedule, no epsilon recorded (NaN)
+        self.uses_epsilon = getattr(agent, "uses_epsilon", True)
+        self.no_epsilon_R = np.full(getattr(agent, "num_runs", 1), np.nan)
 
     def __call__(self, obs_RO: np.ndarray, runner: "Runner") -> tuple[np.ndarray, np.ndarray]:
+        if not self.uses_epsilon:
+            return self.agent.act(obs_RO, self.no_epsilon_R), self.no_epsilon_R
         epsilon_R = self.schedule(runner.episodes_R if self.by_episode else runner.steps_R)
         return self.agent.act(obs_RO, epsilon_R), epsilon_R
 

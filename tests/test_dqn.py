@@ -413,3 +413,96 @@ def test_dpoac_preset_reports_best_and_final_agents_success_rates(tmp_path):
     assert 0.0 <= s["best_agent_eval_success_rate"] <= 1.0
     assert sorted(p.name for p in (tmp_path / "agents").iterdir()) == ["run-0.pt", "run-1.pt"]
     assert sorted(p.name for p in (tmp_path / "agents_final").iterdir()) == ["run-0.pt", "run-1.pt"]
+
+
+# ------------------------------------------------------------------ networks (agent.network)
+class UserQ(torch.nn.Module):
+    """A user's own network, importable by its path: no change to rl-lab needed."""
+
+    def __init__(self, n_inputs: int, n_outputs: int, width: int = 8):
+        super().__init__()
+        self.body = torch.nn.Sequential(torch.nn.Linear(n_inputs, width), torch.nn.LayerNorm(width), torch.nn.ELU())
+        self.out = torch.nn.Linear(width, n_outputs)
+
+    def forward(self, x):
+        return self.out(self.body(x))
+
+
+TANH = ["agent.network._target_=rl_lab.agents.networks.MLP", "agent.network.hidden=[16,16]",
+        "agent.network.activation=tanh"]
+
+
+def test_a_tanh_network_from_config_trains_reproducibly_on_the_generic_path():
+    cfg = make_cfg("agent=dqn", *TANH, "runner.runs=2", "runner.episodes=4", "agent.batch_size=8", "schedule=constant")
+    runs = [build(cfg) for _ in range(2)]
+    results = [train(b, 4) for b in runs]
+    agent = runs[0].agent
+    assert not agent.net.hand and isinstance(agent.module(0).act, torch.nn.Tanh)
+    assert agent.updates_R.min() > 5 and np.isfinite(agent.last_loss_R).all()
+    np.testing.assert_array_equal(results[0].returns_RE, results[1].returns_RE)
+    assert torch.equal(runs[0].agent.online, runs[1].agent.online)
+
+
+def test_a_users_own_module_trains_and_resumes_bit_for_bit():
+    net = {"_target_": f"{__name__}.UserQ", "width": 8}
+    a, b = make_agent(runs=2, network=net, hidden=None), make_agent(runs=2, network=net, hidden=None)
+    assert isinstance(a.module(1), UserQ) and not a.net.hand
+    rng = np.random.default_rng(0)
+    for _ in range(8):
+        a.learn(transitions(rng, 2))
+    b.load_checkpoint_state(a.checkpoint_state())
+    for agent in (a, b):
+        rng = np.random.default_rng(1)
+        for _ in range(6):
+            agent.learn(transitions(rng, 2))
+    assert a.updates_R.tolist() == [11, 11]
+    for name in ("online", "target", "adam_m", "adam_v", "adam_t"):
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+@pytest.mark.parametrize("dueling", [False, True])
+def test_the_automatic_hand_path_equals_the_generic_path_on_a_fixed_batch(dueling):
+    """The preset's ReLU MLP runs the hand-written backward; agent.backprop=autograd runs the
+    same network through torch.func. One update on the same batch: losses, gradients and
+    parameters agree to float32 rounding (rtol 1e-6; without dueling they are bit-equal
+    on this CPU)."""
+    hand, generic = make_agent(runs=3, dueling=dueling, double=True), make_agent(runs=3, dueling=dueling, double=True,
+                                                                             backprop="autograd")
+    assert hand.net.hand and not generic.net.hand and torch.equal(hand.online, generic.online)
+    mb = minibatch(3, 8)
+    losses = [agent.update_minibatch(**mb, active_R=np.ones(3, bool)) for agent in (hand, generic)]
+    np.testing.assert_allclose(losses[0], losses[1], rtol=1e-6)
+    torch.testing.assert_close(hand.grad, generic.grad, rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(hand.online, generic.online, rtol=1e-6, atol=1e-7)
+    assert not torch.equal(hand.online, make_agent(runs=3, dueling=dueling).online)
+
+
+def test_gradient_clipping_is_per_run():
+    mb = minibatch(2, 8)
+    mb["r"][0] *= 100  # run 0's gradient is large, run 1's is left under the limit
+    plain, clipped = make_agent(runs=2), make_agent(runs=2, max_grad_norm=5.0)
+    for agent in (plain, clipped):
+        agent.update_minibatch(**mb, active_R=np.ones(2, bool))
+    norms = plain.grad.norm(dim=1)
+    assert norms[0] > 5.0 > norms[1]
+    torch.testing.assert_close(clipped.grad[0], plain.grad[0] * 5.0 / (norms[0] + 1e-6), rtol=1e-5, atol=0)
+    assert torch.equal(clipped.grad[1], plain.grad[1])
+
+
+def test_network_keys_and_their_errors():
+    cfg = make_cfg("agent=dqn", "agent.hidden=[32]")  # the shorthand for agent.network.hidden
+    assert cfg.agent.network_spec()["hidden"] == [32]
+    assert make_cfg("experiment=cartpole_dqn").agent.network_spec() == {
+        "_target_": "rl_lab.agents.networks.MLP", "hidden": [128, 128], "activation": "relu"}
+    user = [f"agent.network._target_={__name__}.UserQ", "~agent.network.hidden", "~agent.network.activation"]
+    with pytest.raises(ConfigError, match="agent.hidden: is a shorthand for agent.network.hidden"):
+        make_cfg("agent=dqn", *user, "agent.hidden=[8]")
+    with pytest.raises(ConfigError, match=r"agent.network: no_such_pkg.Net\(n_inputs=4, n_outputs=2"):
+        build(make_cfg("agent=dqn", "agent.network._target_=no_such_pkg.Net"))
+    with pytest.raises(ConfigError, match="agent.network: .*UserQ.*unexpected keyword argument 'hidden'"):
+        build(make_cfg("agent=dqn", f"agent.network._target_={__name__}.UserQ"))  # the MLP's keys left in
+    with pytest.raises(ConfigError, match="agent.dueling=true puts the dueling head on rl_lab.agents.networks.MLP"):
+        build(make_cfg("agent=dqn", *user, "agent.dueling=true"))
+    with pytest.raises(ConfigError, match="agent.backprop"):
+        make_cfg("agent=dqn", "agent.backprop=hand")
+    assert isinstance(build(make_cfg("agent=dqn", *user, "+agent.network.width=4")).agent.module(0), UserQ)

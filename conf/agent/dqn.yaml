@@ -3,6 +3,8 @@
 # one gradient step (Adam) per env step once the buffer holds a batch; all runs train as one batched computation.
 # Options (the overview, "Reinforcement Learning: An Evolution from Games to Real-World Impact"): double (Double DQN target), dueling (V + A - mean A), loss=huber,
 # tau < 1 (soft/Polyak target updates), lr_schedule=linear.
+# The network: agent.network, a Hydra _target_ mapping built with n_inputs/n_outputs filled in (default: rl_lab.agents.networks.MLP,
+#   2 x 128 ReLU), e.g. agent.network.hidden=[64,64] agent.network.activation=tanh, or any importable torch.nn.Module.
 # Every setting, its default and its range: DQNConfig in rl_lab/config.py (written only there).
 defaults:
   - /schema/agent/dqn@_here_

@@ -14,7 +14,8 @@ defaults:
   - override /schedule: linear
 
 agent:
-  hidden: [128, 128]
+  network:
+    hidden: [128, 128]
   gamma: 0.99
   lr: 2.3e-3
   lr_schedule: linear

@@ -13,7 +13,8 @@ defaults:
   - override /schedule: linear
 
 agent:
-  hidden: [128, 128]
+  network:
+    hidden: [128, 128]
   double: true
   gamma: 0.99
   lr: 5.0e-4

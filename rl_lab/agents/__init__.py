@@ -8,3 +8,4 @@ agents.register("random", "rl_lab.agents.baselines:RandomAgent", description="un
 agents.register("heuristic", "rl_lab.agents.baselines:HeuristicAgent", description="push towards the lean (the overview's basic policy)")
 agents.register("lqr", "rl_lab.agents.lqr:LQRAgent", description="DPOAC LQR controller (reference)")
 agents.register("dqn", "rl_lab.agents.dqn:DQN", description="DQN, all runs batched in torch (Double, dueling, Huber, soft target options)")
+agents.register("ppo", "rl_lab.agents.ppo:PPO", description="PPO (clipped surrogate, GAE), any torch modules as actor and critic")

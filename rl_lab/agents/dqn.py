@@ -21,16 +21,21 @@ target network theta^- synced after every 20th episode. Its update is fed
 
 plus a Huber loss, soft (Polyak) target updates and a linear step-size decay.
 
-**Batching.** The network is an ordinary module (:class:`QNetwork`); the agent
-keeps R copies of its parameters in one flat ``(R, P)`` tensor (named views
-per parameter) and evaluates all R networks with ``torch.baddbmm`` over the
-run axis, so a step costs a handful of kernels whatever R is. The stacked loss
-is the *sum* of the per-run mean losses, so run k's gradient is exactly its
-own loss's gradient (no 1/R, no cross terms). Adam is applied by hand on the
-flat tensors with a per-run step count and per-run coefficients: its state is
-elementwise, so this is R independent Adams, and a run that does not update at
-a step (masked, or its buffer not yet holding a batch) keeps its parameters,
-moments and step count bit for bit.
+**Batching.** The network is an ordinary module for one run, chosen in config
+(``agent.network``, a Hydra ``_target_``; the default is the article's 2 x 128
+ReLU :class:`~rl_lab.agents.networks.MLP`). The agent keeps R copies of its
+parameters in one flat ``(R, P)`` tensor on the batched layer of
+:mod:`rl_lab.agents.stacked`, so a step costs a handful of kernels whatever R
+is. A plain ReLU MLP runs the layer's hand-written batched forward and
+backward (``ReluMLPStack``, one ``baddbmm`` per layer); any other network runs
+``torch.func`` (vmap over the runs + grad) with the same numbers up to float
+rounding (``agent.backprop=autograd`` forces that path). The stacked loss is
+the *sum* of the per-run mean losses, so run k's gradient is exactly its own
+loss's gradient (no 1/R, no cross terms). Adam is ``StackedAdam``: R
+independent Adams with per-run step counts and step sizes, so a run that does
+not update at a step (masked, or its buffer not yet holding a batch) keeps its
+parameters, moments and step count bit for bit. ``agent.max_grad_norm`` clips
+each run's gradient norm on its own.
 
 **Processes.** :class:`Learner` is the gradient step for a range of runs (the
 ``step`` that :class:`rl_lab.agents.workers.RunRangeStep` asks for). With
@@ -42,8 +47,10 @@ the other runs step as usual, so no run's trajectory depends on another's
 divergence.
 
 **Randomness.** Each run's generator is split (``Generator.spawn``) into an
-init stream (weights drawn in numpy as torch's default ``nn.Linear`` init,
-U(-1/sqrt(fan_in), 1/sqrt(fan_in))), an exploration stream and a replay
+init stream (``StackedModule.init_flat``: ``nn.Linear``/``nn.ConvNd`` weights drawn
+in numpy as torch's default init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)), other
+modules by their ``reset_parameters()`` under a seeded ``torch.random.fork_rng``),
+an exploration stream and a replay
 sampling stream, each read in per-run blocks (:class:`UniformStreams`), so run
 k's numbers never depend on the other runs, nor on the device.
 
@@ -61,13 +68,15 @@ from typing import Any
 import numpy as np
 import torch
 
+from torch import nn
+
 from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, require_discrete
-from rl_lab.agents.networks import QNetwork
+from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, network_target
+from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, stack_module
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.agents.workers import UpdatePool, update_workers
 from rl_lab.config import ConfigError, DQNConfig
 
-ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults (the article uses the defaults)
 COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
 SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
 
@@ -82,113 +91,26 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
-class StackedNetwork:
-    """R copies of a :class:`QNetwork`'s parameters on a leading run axis.
+def q_module(cfg: DQNConfig, n_obs: int, n_actions: int) -> nn.Module:
+    """Run 0's Q-network as a plain module: ``agent.network`` built with ``n_inputs=n_obs``,
+    ``n_outputs=n_actions`` (:func:`rl_lab.agents.networks.build_network`). With
+    ``agent.dueling`` the network must be rl-lab's MLP; its trunk then gets the dueling
+    heads (:class:`QNetwork`). A user's own module that wants a dueling head has it in its
+    own forward (its output is Q)."""
+    spec = cfg.network_spec()
+    if not cfg.dueling:
+        return build_network(spec, n_inputs=n_obs, n_outputs=n_actions)
+    target = network_target(spec)
+    if target not in (f"{MLP.__module__}.MLP", f"{QNetwork.__module__}.QNetwork"):
+        raise NetworkError(f"agent.dueling=true puts the dueling head on rl_lab.agents.networks.MLP; "
+                           f"agent.network._target_={target}: give that module its own dueling head (forward returns Q)")
+    args = {k: v for k, v in spec.items() if not k.startswith("_")}
+    return build_network({**args, "_target_": f"{__name__}.dueling_mlp"}, n_inputs=n_obs, n_outputs=n_actions)
 
-    ``flat`` is ``(R, P)``; :meth:`views` gives each named parameter as an
-    ``(R, ...)`` view of it, and :meth:`forward` is the module's forward for
-    all runs at once (one ``baddbmm`` per layer). Weights are stored transposed,
-    ``(R, in, out)``: ``x @ W^T`` is then a plain batched matmul on contiguous
-    memory (faster than one through a transposed view) and the weight
-    gradients come out contiguous. :meth:`module_views` gives them back
-    in the module's own ``(out, in)`` layout.
-    """
 
-    def __init__(self, module: QNetwork, num_runs: int, device: torch.device, dtype=torch.float32):
-        self.module = module
-        self.names, self.shapes, self.stored, self.offsets = [], [], [], [0]
-        for name, p in module.named_parameters():
-            self.names.append(name)
-            self.shapes.append(tuple(p.shape))
-            self.stored.append(tuple(p.shape[::-1]) if p.ndim == 2 else tuple(p.shape))
-            self.offsets.append(self.offsets[-1] + p.numel())
-        self.size = self.offsets[-1]
-        self.num_runs = num_runs
-        self.n_trunk = len(module.trunk)
-        self.dueling = module.dueling
-        self.device, self.dtype = device, dtype
-
-    def zeros(self) -> torch.Tensor:
-        return torch.zeros(self.num_runs, self.size, device=self.device, dtype=self.dtype)
-
-    def views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Stored layout: weights ``(R, in, out)``, biases ``(R, out)``."""
-        R = flat.shape[0]
-        return {
-            n: flat[:, a:b].view(R, *s)
-            for n, s, a, b in zip(self.names, self.stored, self.offsets[:-1], self.offsets[1:])
-        }
-
-    def module_views(self, flat: torch.Tensor) -> dict[str, torch.Tensor]:
-        """The module's layout (``nn.Linear``: weight ``(out, in)``), run axis first."""
-        return {n: v.transpose(1, 2) if v.ndim == 3 else v for n, v in self.views(flat).items()}
-
-    def init_flat(self, rngs: list[np.random.Generator]) -> torch.Tensor:
-        """Torch's default Linear init, U(-1/sqrt(fan_in), 1/sqrt(fan_in)) for weight and
-        bias, drawn from each run's own generator (device-independent numbers)."""
-        out = np.empty((len(rngs), self.size), dtype=np.float64)
-        fan_in = {n.rsplit(".", 1)[0]: s[1] for n, s in zip(self.names, self.shapes) if len(s) == 2}
-        for k, rng in enumerate(rngs):
-            for n, a, b in zip(self.names, self.offsets[:-1], self.offsets[1:]):
-                bound = 1.0 / np.sqrt(fan_in[n.rsplit(".", 1)[0]])
-                out[k, a:b] = rng.uniform(-bound, bound, size=b - a)
-        return torch.as_tensor(out, dtype=self.dtype, device=self.device)
-
-    @staticmethod
-    def _linear(x_RBI: torch.Tensor, wt_RIO: torch.Tensor, b_RO: torch.Tensor) -> torch.Tensor:
-        # x W^T + b for every run: (R, B, I) @ (R, I, O) + (R, 1, O)
-        return torch.baddbmm(b_RO.unsqueeze(1), x_RBI, wt_RIO)
-
-    def forward(self, p: dict[str, torch.Tensor], x_RBI: torch.Tensor) -> torch.Tensor:
-        """Q values ``(R, B, A)`` from stored-layout params; mirrors :meth:`QNetwork.forward`."""
-        h = x_RBI
-        for i in range(self.n_trunk):
-            h = torch.relu(self._linear(h, p[f"trunk.{i}.weight"], p[f"trunk.{i}.bias"]))
-        if self.dueling:
-            v = self._linear(h, p["value.weight"], p["value.bias"])
-            adv = self._linear(h, p["advantage.weight"], p["advantage.bias"])
-            return v + adv - adv.mean(dim=-1, keepdim=True)
-        return self._linear(h, p["head.weight"], p["head.bias"])
-
-    def forward_cached(self, p: dict[str, torch.Tensor], x_RBI: torch.Tensor):
-        """:meth:`forward` keeping the trunk activations for :meth:`backward`."""
-        hs = [x_RBI]
-        for i in range(self.n_trunk):
-            hs.append(torch.relu(self._linear(hs[-1], p[f"trunk.{i}.weight"], p[f"trunk.{i}.bias"])))
-        h = hs[-1]
-        if self.dueling:
-            v = self._linear(h, p["value.weight"], p["value.bias"])
-            adv = self._linear(h, p["advantage.weight"], p["advantage.bias"])
-            return v + adv - adv.mean(dim=-1, keepdim=True), hs
-        return self._linear(h, p["head.weight"], p["head.bias"]), hs
-
-    def backward(self, p: dict[str, torch.Tensor], hs: list[torch.Tensor], dq_RBA: torch.Tensor,
-                 g: dict[str, torch.Tensor]) -> None:
-        """Backpropagation by hand through :meth:`forward_cached`, each run on its own:
-        writes dL/dparam into the stored-layout views ``g`` (for z = h W + b:
-        dW = h^T dz, db = sum_batch dz, dh = dz W^T; ReLU passes dz where h > 0).
-        Written out rather than through autograd: the same batched matmuls, none
-        of the graph bookkeeping, and the gradients land in the flat buffer directly."""
-        h = hs[-1]
-        if self.dueling:
-            # Q = V + A - mean_a A: dV = sum_a dQ, dA = dQ - mean_a dQ
-            dv = dq_RBA.sum(dim=-1, keepdim=True)
-            dadv = dq_RBA - dq_RBA.mean(dim=-1, keepdim=True)
-            heads = (("value", dv), ("advantage", dadv))
-        else:
-            heads = (("head", dq_RBA),)
-        dh = None
-        for name, d in heads:
-            torch.bmm(h.transpose(1, 2), d, out=g[f"{name}.weight"])
-            torch.sum(d, dim=1, out=g[f"{name}.bias"])
-            part = torch.bmm(d, p[f"{name}.weight"].transpose(1, 2))
-            dh = part if dh is None else dh.add_(part)
-        for i in reversed(range(self.n_trunk)):
-            dz = torch.ops.aten.threshold_backward(dh, hs[i + 1], 0.0)  # dh where h > 0, else 0 (ReLU')
-            torch.bmm(hs[i].transpose(1, 2), dz, out=g[f"trunk.{i}.weight"])
-            torch.sum(dz, dim=1, out=g[f"trunk.{i}.bias"])
-            if i > 0:
-                dh = torch.bmm(dz, p[f"trunk.{i}.weight"].transpose(1, 2))
+def dueling_mlp(*, n_inputs: int, n_outputs: int, **mlp_args: Any) -> QNetwork:
+    """The dueling :class:`QNetwork` on the trunk ``MLP(n_inputs, n_outputs, **mlp_args)`` would have."""
+    return QNetwork(n_inputs, n_outputs, dueling=True, **mlp_args)
 
 
 class Learner:
@@ -201,15 +123,23 @@ class Learner:
 
     TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t", "replay")
 
-    def __init__(self, cfg: DQNConfig, net: StackedNetwork, tensors: dict[str, torch.Tensor]):
+    def __init__(self, cfg: DQNConfig, net: StackedModule, tensors: dict[str, torch.Tensor]):
         self.cfg, self.net = cfg, net
         for name in self.TENSORS:
             setattr(self, name, tensors[name])
         self.width = self.replay.shape[1]
         self.n_obs = (self.width - 3) // 2
-        # per-run (P,) views for torch's fused Adam kernel, which keeps one step count per tensor
-        self._adam_lists = [list(t.unbind(0)) for t in (self.online, self.grad, self.adam_m, self.adam_v, self.adam_t)]
-        self.fused = hasattr(torch, "_fused_adam_")
+        self.optimizer = StackedAdam(params=self.online, grads=self.grad, exp_avg=self.adam_m, exp_avg_sq=self.adam_v,
+                                     steps=self.adam_t, offsets=net.offsets, eps=cfg.adam_eps)
+
+    @property
+    def fused(self) -> bool:
+        """Whether Adam runs torch's fused kernel (False: torch's single-tensor operations)."""
+        return self.optimizer.fused
+
+    @fused.setter
+    def fused(self, value: bool) -> None:
+        self.optimizer.fused = value
 
     def targets(self, r, s2, term, online: torch.Tensor | None = None, target: torch.Tensor | None = None) -> torch.Tensor:
         """y = r + gamma (1 - terminated) max_a' Q(s', a'; theta^-)  (Double: the online argmax)."""
@@ -223,14 +153,23 @@ class Learner:
             q_next = q_next_RBA.max(dim=-1).values
         return r + self.cfg.gamma * (1.0 - term) * q_next
 
+    def td_loss(self, q_RBA: torch.Tensor, a: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample losses ``(R, B)`` of Q(s, a) against y, and their slope in Q(s, a)."""
+        td = q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
+        if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
+            delta = self.cfg.huber_delta
+            abs_td = td.abs()
+            return torch.where(abs_td < delta, 0.5 * td.square(), delta * (abs_td - 0.5 * delta)), td.clamp(-delta, delta)
+        return td.square(), 2.0 * td  # the article's MSE, (y - Q(s, a))^2
+
     def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None) -> torch.Tensor:
         """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of
         those runs with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the
-        stacked loss is the sum of the per-run means: no 1/R, no cross terms).
+        stacked loss is the sum of the per-run means: no 1/R, no cross terms), each run's
+        clipped to ``agent.max_grad_norm`` if set.
 
         ``runs``: None for all R; a ``slice`` of rows (views, written in place); or
         indices, whose parameters are gathered and gradient rows scattered back."""
-        B = s.shape[1]
         with torch.no_grad():
             gathered = isinstance(runs, torch.Tensor)
             if runs is None:
@@ -241,60 +180,33 @@ class Learner:
             else:
                 online, target, grad = self.online[runs], self.target[runs], self.grad[runs]
             y = self.targets(r, s2, term, online, target)
-            p = self.net.views(online)
-            q_RBA, hs = self.net.forward_cached(p, s)
-            td = q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
-            if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
-                delta = self.cfg.huber_delta
-                abs_td = td.abs()
-                per_sample = torch.where(abs_td < delta, 0.5 * td.square(), delta * (abs_td - 0.5 * delta))
-                dtd = td.clamp(-delta, delta)
-            else:  # the article's MSE, (y - Q(s, a))^2
-                per_sample = td.square()
-                dtd = 2.0 * td
-            dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / B).unsqueeze(-1))
-            self.net.backward(p, hs, dq, self.net.views(grad))
+            if self.net.hand:
+                loss_R = self._hand_losses(online, grad, s, a, y)
+            else:
+                def loss_fn(net, s_B, a_B, y_B):  # one run's mean TD loss; the stack vmaps it over runs
+                    return self.td_loss(net(s_B), a_B, y_B)[0].mean()
+
+                loss_R, _ = self.net.value_and_grad(online, loss_fn, s, a, y, grad_RP=grad)
+            if self.cfg.max_grad_norm is not None:
+                clip_grad_norm_(self.net, grad, self.cfg.max_grad_norm)
             if gathered:
                 self.grad.index_copy_(0, runs, grad)
-            return per_sample.mean(dim=1)
+            return loss_R
+
+    def _hand_losses(self, online, grad, s, a, y) -> torch.Tensor:
+        # d loss / d Q(s, a) by hand, then ReluMLPStack.backward (no autograd graph)
+        p = self.net.views(online)
+        q_RBA, hs = self.net.forward_cached(p, s)
+        per_sample, dtd = self.td_loss(q_RBA, a, y)
+        dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / s.shape[1]).unsqueeze(-1))
+        self.net.backward(p, hs, dq, self.net.views(grad))
+        return per_sample.mean(dim=1)
 
     def adam(self, lo: int, hi: int, step_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray) -> None:
-        """One Adam step (Kingma and Ba 2015, https://arxiv.org/abs/1412.6980, as
-        ``torch.optim.Adam`` implements it) for the runs of
-        ``[lo, hi)`` where ``step_R``, at step sizes ``lr_R`` and step counts ``t_R``
-        (already advanced: ``adam_t`` holds them too); the others keep their
-        parameters and moments bit for bit.
-
-        Adam's state is elementwise, so R runs on one flat tensor are R
-        independent optimizers as long as each run has its own step count t
-        (bias corrections) and the runs not stepping are left out. Torch's fused
-        kernel takes one step count per tensor, so it gets each run's (P,) row;
-        with a linear step-size schedule the runs' step sizes differ and each
-        group of equal step size is one call.
-        """
-        b1, b2 = ADAM_BETAS
-        idx = lo + np.flatnonzero(step_R[lo:hi])
-        if idx.size == 0:
-            return
-        if self.fused:
-            groups = [idx] if self.cfg.lr_schedule == "constant" else [idx[lr_R[idx] == v] for v in np.unique(lr_R[idx])]
-            for g in groups:
-                p, grad, m, v, t = ([lst[k] for k in g] for lst in self._adam_lists)
-                torch._fused_adam_(p, grad, m, v, [], t, amsgrad=False, lr=float(lr_R[g[0]]), beta1=b1, beta2=b2,
-                                   weight_decay=0.0, eps=self.cfg.adam_eps, maximize=False)
-            return
-        # fallback without the fused kernel: the same update with per-run coefficients
-        # (coefficient 0 leaves a run that does not step as it is)
-        on, t = step_R[lo:hi], np.maximum(t_R[lo:hi], 1)
-        coef = np.stack([np.where(on, 1.0 - b1, 0.0), np.where(on, 1.0 - b2, 0.0),
-                         1.0 / np.sqrt(1.0 - b2**t), np.where(on, lr_R[lo:hi] / (1.0 - b1**t), 0.0)],
-                        axis=1).astype(np.float32)
-        w1, w2, inv_sqrt_bc2, step = torch.as_tensor(coef, device=self.online.device).split(1, dim=1)
-        m, v, grad = self.adam_m[lo:hi], self.adam_v[lo:hi], self.grad[lo:hi]
-        m.lerp_(grad, w1)
-        v.lerp_(grad * grad, w2)
-        denom = (v.sqrt() * inv_sqrt_bc2).add_(self.cfg.adam_eps)
-        self.online[lo:hi].addcdiv_(m * step, denom, value=-1.0)
+        """One Adam step (:class:`rl_lab.agents.stacked.StackedAdam`) for the runs of
+        ``[lo, hi)`` where ``step_R``, at step sizes ``lr_R``, reaching step counts
+        ``t_R``; the others keep their parameters, moments and step counts bit for bit."""
+        self.optimizer.step(step_R, lr_R, t_R, lo=lo, hi=hi)
 
     def step(self, lo: int, hi: int, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
              t_R: np.ndarray, loss_R: np.ndarray) -> None:
@@ -343,12 +255,16 @@ class DQN(ValueBasedAgent):
         if R * C * (2 * O + 3) > 500_000_000:
             raise ConfigError(f"agent.buffer_size={C} over {R} runs needs {R * C * (2 * O + 3) * 4 / 1e9:.1f} GB "
                               "of replay; lower agent.buffer_size")
-        self.net = StackedNetwork(QNetwork(O, self.n_actions, config.hidden, config.dueling), R, self.device)
-        self.online = self.net.init_flat([ch[0] for ch in children])
+        module = q_module(config, O, self.n_actions)
+        try:
+            self.net = stack_module(module, num_runs=R, device=self.device, backprop=config.backprop)
+            self.online = self.net.init_flat([ch[0] for ch in children])
+        except ValueError as exc:  # a module the stack cannot hold or initialise per run
+            raise NetworkError(f"agent.network: {exc}") from exc
         self.target = self.online.clone()  # theta^- starts as theta
         self.adam_m = self.net.zeros()
         self.adam_v = self.net.zeros()
-        self.adam_t = torch.zeros(R, device=self.device)  # Adam's step count t per run (a tensor for the fused kernel)
+        self.adam_t = torch.zeros(R, device=self.device)  # Adam's step count t per run (written by StackedAdam)
         self.grad = self.net.zeros()  # d(sum of per-run losses)/d(online), filled each update
         self._sample = UniformStreams([ch[2] for ch in children], per_step=config.batch_size, block=SAMPLE_BLOCK)
         # replay rows: [s (O), a, r, s' (O), terminated]
@@ -415,10 +331,10 @@ class DQN(ValueBasedAgent):
         return np.full(t_R.shape, c.lr)
 
     def _count_step(self, active_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """This update's step sizes and Adam step counts; advances the active runs' counts."""
+        """This update's step sizes and Adam step counts; advances the active runs' counts
+        (the Adam step writes them into ``adam_t`` for the runs that step)."""
         lr_R = self._lr(self.updates_R)
         self.updates_R = self.updates_R + active_R
-        self.adam_t.add_(torch.as_tensor(active_R, dtype=self.adam_t.dtype, device=self.device))
         return lr_R, self.updates_R
 
     def _settle(self, active_R: np.ndarray, loss_R: np.ndarray) -> np.ndarray:
@@ -427,8 +343,7 @@ class DQN(ValueBasedAgent):
         bad = active_R & ~np.isfinite(loss_R)
         self.last_loss_R = np.where(active_R & ~bad, loss_R, self.last_loss_R)
         if bad.any():
-            self.updates_R = self.updates_R - bad
-            self.adam_t.sub_(torch.as_tensor(bad, dtype=self.adam_t.dtype, device=self.device))
+            self.updates_R = self.updates_R - bad  # adam_t: never advanced for them
             raise DivergenceError(runs=np.flatnonzero(bad), quantity="dqn loss")
         return loss_R
 
@@ -523,17 +438,16 @@ class DQN(ValueBasedAgent):
 
     def state_dict(self) -> dict[str, Any]:
         """CPU torch tensors with the run axis first, in the module's layout: the online
-        weights under :class:`QNetwork`'s own parameter names (``trunk.0.weight``: ``(R,
-        128, 4)``), the target's as ``target.<name>``, Adam's moments as
-        ``adam_m.<name>``/``adam_v.<name>``; numpy per-run counters (``updates_R`` is
-        Adam's t); and the exploration and replay-sampling stream positions (full batch
-        only). Run k's rows are a QNetwork state_dict plus extras, so a saved run loads
-        with ``QNetwork(...).load_state_dict(torch.load(path, weights_only=True),
-        strict=False)``. The replay buffer is not included."""
+        weights under the network's own parameter names (the default MLP's
+        ``trunk.0.weight``: ``(R, 128, 4)``), the target's as ``target.<name>``, Adam's
+        moments as ``adam_m.<name>``/``adam_v.<name>``; numpy per-run counters
+        (``updates_R`` is Adam's t); and the exploration and replay-sampling stream
+        positions (full batch only). Run k's rows are the network's state_dict plus
+        extras, so a saved run loads with ``net.load_state_dict(torch.load(path,
+        weights_only=True), strict=False)``. The replay buffer is not included."""
         out: dict[str, Any] = {}
         for prefix, flat in zip(self.PREFIXES, (self.online, self.target, self.adam_m, self.adam_v)):
-            for name, v in self.net.module_views(flat).items():
-                out[prefix + name] = v.detach().to("cpu", copy=True).contiguous()
+            out |= self.net.batch_state_dict(flat, prefix)
         out |= {"updates_R": self.updates_R.copy(), "env_steps_R": self.env_steps_R.copy(),
                 "episodes_R": self.episodes_R.copy(), **super().state_dict(), "sample": self._sample.state_dict()}
         return out
@@ -542,28 +456,14 @@ class DQN(ValueBasedAgent):
         """Loads a full-batch state (R rows; torch tensors or numpy arrays). The online
         weights are required; missing ``target.*`` is taken from them, and missing Adam
         state, counters or streams are left as they are (so weights alone load)."""
-        def flat_of(prefix: str) -> torch.Tensor | None:
-            keys = [prefix + n for n in self.net.names]
-            if not all(k in state for k in keys):
-                return None
-            parts = []
-            for k, n, shape in zip(keys, self.net.names, self.net.shapes):
-                t = torch.as_tensor(state[k], dtype=torch.float32)
-                if tuple(t.shape) != (self.num_runs, *shape):
-                    raise ValueError(f"{k} has shape {tuple(t.shape)}, expected {(self.num_runs, *shape)} "
-                                     f"({self.num_runs} runs of parameter {n!r})")
-                # stored layout: 2-d weights transposed (see StackedNetwork)
-                parts.append((t.transpose(1, 2) if t.ndim == 3 else t).reshape(self.num_runs, -1))
-            return torch.cat(parts, dim=1).to(self.device)
-
-        online = flat_of("")
+        online = self.net.flat_from_state(state)
         if online is None:
             raise ValueError(f"not a dqn state: needs the entries {', '.join(self.net.names)}")
         self.online.copy_(online)
-        target = flat_of("target.")
+        target = self.net.flat_from_state(state, "target.")
         self.target.copy_(online if target is None else target)
         for prefix, buf in (("adam_m.", self.adam_m), ("adam_v.", self.adam_v)):
-            loaded = flat_of(prefix)
+            loaded = self.net.flat_from_state(state, prefix)
             if loaded is not None:
                 buf.copy_(loaded)
         for key in ("updates_R", "env_steps_R", "episodes_R"):
@@ -588,14 +488,11 @@ class DQN(ValueBasedAgent):
         self.last_loss_R[...] = np.asarray(state["last_loss_R"])
 
     # ------------------------------------------------------------ per run
-    def module(self, k: int, target: bool = False) -> QNetwork:
-        """Run k's network as a plain :class:`QNetwork` (CPU), e.g. to deploy or export."""
-        net = QNetwork(self.n_obs, self.n_actions, self.cfg.hidden, self.cfg.dueling)
-        net.load_state_dict(self.torch_state_dict(k, target=target))
-        return net
+    def module(self, k: int, target: bool = False) -> nn.Module:
+        """Run k's network as a plain module (a CPU copy of ``agent.network``'s), e.g. to deploy or export."""
+        return self.net.run_module(self.target if target else self.online, k)
 
     def torch_state_dict(self, k: int, target: bool = False) -> dict[str, torch.Tensor]:
-        """Run k's weights as a :class:`QNetwork` state_dict (``torch.save`` it; it loads
-        back with ``torch.load(path, weights_only=True)``)."""
-        views = self.net.module_views((self.target if target else self.online)[k : k + 1])
-        return {n: v[0].detach().cpu().contiguous().clone() for n, v in views.items()}
+        """Run k's weights as the network's own state_dict (``torch.save`` it; it loads
+        back with ``torch.load(path, weights_only=True)`` into ``agent.network``'s module)."""
+        return self.net.run_state_dict(self.target if target else self.online, k)

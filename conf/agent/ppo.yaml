@@ -1,0 +1,10 @@
+# PPO (Schulman et al. 2017), clipped surrogate with GAE, as Stable-Baselines3 and CleanRL:
+#   rl-lab agent=ppo runner.envs_per_run=8 runner.steps=100000 runner.episodes=null
+# The epsilon schedule does not apply: PPO explores through its policy (no epsilon is recorded).
+# Every setting, its default and its range: PPOConfig in rl_lab/config.py (written only there).
+defaults:
+  - /schema/agent/ppo@_here_
+  - _self_
+
+# the linear decays of the step size and clip range span the run's step budget (null: constant)
+decay_steps: ${runner.steps}
