@@ -20,8 +20,9 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/rl-lab $(ARGS)
 
+# -n auto: one pytest worker per core (pytest-xdist); the tests share no state but their tmp dirs
 test: $(STAMP)
-	$(BIN)/python -m pytest $(ARGS)
+	$(BIN)/python -m pytest -n auto $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_foundation.py
