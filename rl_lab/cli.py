@@ -22,6 +22,7 @@ from rl_lab.agents.base import DivergenceError
 from rl_lab.checkpoint import CheckpointError
 from rl_lab.runner import Interrupted
 from rl_lab.config import ConfigError, register_configs, to_object
+from rl_lab import registry
 from rl_lab.registry import PluginLoadError, RegistryError
 
 log = logging.getLogger("rl_lab")
@@ -69,6 +70,9 @@ def format_summary(report, cfg) -> str:
     ]
     if report.result.failed:
         lines.append(f"  {len(report.result.failed)} run(s) stopped, not averaged: " + "; ".join(report.result.failed.values()))
+    if not getattr(registry.agents.load(cfg.agent.name), "uses_epsilon", True):
+        lines.append(f"  schedule={cfg.schedule.name}: not used ({cfg.agent.name} explores through its policy; "
+                     "curves.csv records no epsilon)")
     if "episodes_to_threshold" in s:
         lines.append(f"  the {final}-episode average of the mean first reached the threshold at episode {s['episodes_to_threshold']:.0f}"
                      + (f" ({s['steps_to_threshold']:.0f} env steps per run)" if "steps_to_threshold" in s else ""))

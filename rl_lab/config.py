@@ -320,27 +320,21 @@ class DQNConfig(AgentConfig):
 
 
 @dataclass
-class PPOConfig(AgentConfig):
-    """PPO (Schulman et al. 2017); defaults are Stable-Baselines3's PPO, except ``decay_steps``."""
+class PolicyConfig(AgentConfig):
+    """What the policy-gradient agents share (rl_lab/agents/policy.py); defaults are Stable-Baselines3's."""
 
-    name: str = "ppo"
     # actor and critic, each a Hydra `_target_` module built with n_inputs and n_outputs filled in
     # (the critic's n_outputs is 1); SB3's default policy: 2 x 64 tanh
     network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
         "_target_": "rl_lab.agents.networks.MLP", "hidden": [64, 64], "activation": "tanh"})
     ortho_init: bool = True  # orthogonal init, gains sqrt(2) / 0.01 (actor out) / 1 (critic out), as SB3
     n_steps: int = field(2048, ge=1)  # vector steps per rollout (each of a run's envs_per_run envs: n_steps cells)
-    batch_size: int = field(64, ge=1)  # minibatch, in rollout cells per run
-    n_epochs: int = field(10, ge=1)  # passes over each rollout
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
-    gae_lambda: float = field(0.95, ge=0.0, le=1.0)  # GAE's lambda (1: Monte-Carlo, 0: one-step TD)
-    lr: float = field(3e-4, gt=0.0)  # Adam step size at the start
+    gae_lambda: float = field(0.95, ge=0.0, le=1.0)  # GAE's lambda (1: n-step returns to the rollout's end)
+    lr: float = field(3e-4, gt=0.0)  # step size at the start
     lr_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the step size after decay_steps, as a fraction of lr
-    clip_range: float = field(0.2, gt=0.0)  # c of the clipped surrogate at the start
-    clip_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the clip range after decay_steps, as a fraction
-    # linear decays over this many transitions per run (null: constant); conf/agent/ppo.yaml sets runner.steps
+    # linear decays over this many transitions per run (null: constant); conf/agent/*.yaml sets runner.steps
     decay_steps: Optional[int] = field(None, ge=1)
-    clip_range_vf: Optional[float] = field(None, gt=0.0)  # clip the value around the rollout's (null: no clip)
     normalize_advantage: bool = True  # per minibatch
     ent_coef: float = field(0.0, ge=0.0)  # entropy bonus weight
     vf_coef: float = field(0.5, ge=0.0)  # value loss weight
@@ -352,6 +346,32 @@ class PPOConfig(AgentConfig):
         if not isinstance(self.network.get("_target_"), str):
             return [("network", "needs a _target_ (e.g. agent.network._target_=rl_lab.agents.networks.MLP)")]
         return []
+
+
+@dataclass
+class PPOConfig(PolicyConfig):
+    """PPO (Schulman et al. 2017); defaults are Stable-Baselines3's PPO."""
+
+    name: str = "ppo"
+    batch_size: int = field(64, ge=1)  # minibatch, in rollout cells per run
+    n_epochs: int = field(10, ge=1)  # passes over each rollout
+    clip_range: float = field(0.2, gt=0.0)  # c of the clipped surrogate at the start
+    clip_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the clip range after decay_steps, as a fraction
+    clip_range_vf: Optional[float] = field(None, gt=0.0)  # clip the value around the rollout's (null: no clip)
+
+
+@dataclass
+class A2CConfig(PolicyConfig):
+    """A2C (Mnih et al. 2016), synchronous; defaults are Stable-Baselines3's A2C."""
+
+    name: str = "a2c"
+    n_steps: int = field(5, ge=1)  # vector steps per rollout: one gradient step each
+    gae_lambda: float = field(1.0, ge=0.0, le=1.0)  # 1: n-step returns to the rollout's end (SB3's default)
+    lr: float = field(7e-4, gt=0.0)  # step size at the start
+    normalize_advantage: bool = False  # SB3's default for A2C
+    optimizer: str = field("rmsprop", choices=("rmsprop", "adam"))  # SB3's A2C: RMSprop(alpha=0.99, eps=1e-5)
+    rms_alpha: float = field(0.99, gt=0.0, lt=1.0)  # RMSprop's smoothing constant
+    rms_eps: float = field(1e-5, gt=0.0)  # RMSprop's epsilon
 
 
 # ---------------------------------------------------------------- schedules
@@ -502,6 +522,7 @@ SCHEMAS: dict[str, dict[str, type]] = {
         "lqr": LQRConfig,
         "dqn": DQNConfig,
         "ppo": PPOConfig,
+        "a2c": A2CConfig,
     },
     "schedule": {"linear": LinearScheduleConfig, "constant": ConstantScheduleConfig},
     "runner": {"default": RunnerConfig},

@@ -129,3 +129,14 @@ def test_a_run_saved_loads_into_a_plain_actor_critic(tmp_path):
     logits, _ = module(x)
     stacked, _ = built.agent.net.apply(built.agent.params, x.expand(2, 5, 4))
     np.testing.assert_allclose(logits.detach().numpy(), stacked[1].numpy(), rtol=1e-5, atol=1e-7)
+
+
+def test_the_cli_says_the_schedule_is_not_used(tmp_path):
+    from tests.conftest import rl_lab_cli
+
+    proc = rl_lab_cli("agent=ppo", "runner.runs=2", "runner.steps=64", "runner.episodes=null", "agent.n_steps=8",
+                      "agent.batch_size=8", "runner.eval_episodes=2", "tracking.enabled=false", "runner.progress=none",
+                      f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "schedule=linear: not used (ppo explores through its policy" in proc.stdout
+    assert "2 runs x 64 env steps" in proc.stdout

@@ -189,12 +189,14 @@ class PolicyAgent(Agent):
         remaining = np.clip(1.0 - self.env_steps_R / self.config.decay_steps, 0.0, 1.0)
         return initial * (final_fraction + (1.0 - final_fraction) * remaining)
 
-    def gradient_step(self, loss_fn, args_R: tuple[torch.Tensor, ...], step_R: np.ndarray, lr_R: np.ndarray) -> torch.Tensor:
-        """Every run's loss, its own gradient, clipping, and its own Adam step where ``step_R``."""
+    def gradient_step(self, loss_fn, args_R: tuple[torch.Tensor, ...], step_R: np.ndarray, lr_R: np.ndarray,
+                      optimizer: Any = None) -> torch.Tensor:
+        """Every run's loss, its own gradient, clipping, and its own optimizer step (Adam, or
+        ``optimizer``) where ``step_R``; a run whose loss is not finite takes no step."""
         loss_R, _ = self.net.value_and_grad(self.params, loss_fn, *args_R, grad_RP=self.grads)
         if self.config.max_grad_norm is not None:
             clip_grad_norm_(self.net, self.grads, self.config.max_grad_norm)
-        self.adam.step(step_R & np.isfinite(loss_R.detach().cpu().numpy()), lr_R)
+        (optimizer or self.adam).step(step_R & np.isfinite(loss_R.detach().cpu().numpy()), lr_R)
         return loss_R
 
     def shuffled(self) -> np.ndarray:

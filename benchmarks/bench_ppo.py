@@ -1,0 +1,106 @@
+"""PPO on CartPole-v1: rl-lab's 20 batched runs against Stable-Baselines3's PPO, printed.
+
+The reference, measured in the same invocation: Stable-Baselines3's PPO with
+the RL Zoo's CartPole-v1 settings (8 envs, n_steps 32, batch 256, gamma 0.98,
+GAE lambda 0.8, 20 epochs, step size 1e-3 and clip 0.2 decayed linearly to
+0, no entropy bonus, 100k env steps), run as two single-seed processes at
+once (one per core, one torch thread each), each followed by 100 greedy
+episodes. rl-lab: ``rl-lab experiment=cartpole_ppo`` (the same settings, 20
+runs), the whole command timed. Printed: env steps/s of each, the ratio, and
+the fraction of greedy starts that reach 500 steps.
+
+    pip install -c constraints.txt -e ".[bench]"   # Stable-Baselines3
+    python benchmarks/bench_ppo.py [--steps 100000] [--skip-rl-lab]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
+
+SB3_RUN = r"""
+import json, sys, time
+import numpy as np, torch, gymnasium as gym
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_util import make_vec_env
+torch.set_num_threads(1)
+seed, steps = int(sys.argv[1]), int(sys.argv[2])
+start = time.perf_counter()
+env = make_vec_env("CartPole-v1", n_envs=8, seed=seed)
+model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0,
+            learning_rate=lambda f: f * 1e-3, clip_range=lambda f: f * 0.2, seed=seed, device="cpu", verbose=0)
+model.learn(total_timesteps=steps)
+train_s = time.perf_counter() - start
+eval_env, full = gym.make("CartPole-v1"), 0
+for episode in range(100):
+    obs, _ = eval_env.reset(seed=10_000 + 100 * seed + episode)
+    for t in range(500):
+        action, _ = model.predict(obs, deterministic=True)
+        obs, _, term, trunc, _ = eval_env.step(action)
+        if term or trunc:
+            break
+    full += t == 499 and not term
+print(json.dumps({"seconds": time.perf_counter() - start, "train_s": train_s, "steps": model.num_timesteps,
+                  "success": full / 100}))
+"""
+
+
+def sb3_reference(steps: int) -> dict:
+    """Two single-seed Stable-Baselines3 processes at once; their combined env steps/s."""
+    start = time.perf_counter()
+    procs = [subprocess.Popen([sys.executable, "-c", SB3_RUN, str(seed), str(steps)], stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for seed in (0, 1)]
+    outs = []
+    for p in procs:
+        out, err = p.communicate()
+        if p.returncode != 0:
+            sys.exit(f"Stable-Baselines3 reference failed (pip install -e '.[bench]'):\n{err[-2000:]}")
+        outs.append(json.loads(out.strip().splitlines()[-1]))
+    wall = time.perf_counter() - start
+    return {"wall_s": wall, "steps": sum(o["steps"] for o in outs), "per_process": outs,
+            "steps_per_s": sum(o["steps"] for o in outs) / wall, "success": sum(o["success"] for o in outs) / 2}
+
+
+def rl_lab_run(steps: int) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        start = time.perf_counter()
+        proc = subprocess.run([RL_LAB, "experiment=cartpole_ppo", f"runner.steps={steps}", "runner.progress=none",
+                               f"hydra.run.dir={out}", f"tracking.uri=sqlite:///{tmp}/m.db",
+                               f"tracking.artifact_location={tmp}/art"], capture_output=True, text=True, cwd=tmp)
+        wall = time.perf_counter() - start
+        if proc.returncode != 0:
+            sys.exit(f"rl-lab failed:\n{proc.stderr[-3000:]}")
+        lines = [line.strip() for line in proc.stdout.splitlines() if "final return" in line or "greedy" in line]
+    return {"wall_s": wall, "steps": 20 * steps, "steps_per_s": 20 * steps / wall, "summary": lines}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=100_000, help="env steps per run / per SB3 process")
+    ap.add_argument("--skip-rl-lab", action="store_true")
+    args = ap.parse_args()
+    ref = sb3_reference(args.steps)
+    print(f"Stable-Baselines3 PPO, 2 single-seed processes at once: {ref['steps']} env steps in {ref['wall_s']:.1f} s "
+          f"= {ref['steps_per_s']:.0f} env steps/s combined; greedy: {ref['success']:.0%} of 100 starts reach 500")
+    for o in ref["per_process"]:
+        print(f"  process: {o['steps']} steps, training {o['train_s']:.1f} s ({o['steps'] / o['train_s']:.0f}/s), "
+              f"greedy {o['success']:.0%}")
+    if args.skip_rl_lab:
+        return
+    ours = rl_lab_run(args.steps)
+    print(f"rl-lab experiment=cartpole_ppo, 20 runs: {ours['steps']} env steps in {ours['wall_s']:.1f} s (whole "
+          f"command) = {ours['steps_per_s']:.0f} env steps/s -> {ours['steps_per_s'] / ref['steps_per_s']:.1f}x the reference")
+    for line in ours["summary"]:
+        print(f"  {line}")
+
+
+if __name__ == "__main__":
+    main()

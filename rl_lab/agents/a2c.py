@@ -1,0 +1,106 @@
+"""A2C, the synchronous advantage actor-critic (Mnih et al. 2016, "Asynchronous Methods for
+Deep Reinforcement Learning", https://arxiv.org/abs/1602.01783), for all runs at once, with
+Stable-Baselines3's A2C as the reference for its defaults.
+
+The overview ("Reinforcement Learning: An Evolution from Games to Real-World
+Impact") writes the actor-critic step as ``delta_t = r + gamma V(s') - V(s)``,
+an actor step ``alpha_a delta grad log pi(a|s)`` and a critic step
+``alpha_c delta grad V(s)``. Here, as in SB3, the two steps are one gradient
+step on
+
+    L = -mean A log pi(a|s) + vf_coef mean (V(s) - G)^2 - ent_coef mean H(pi)
+
+per rollout of ``n_steps`` vector steps, where ``G`` is the n-step return to
+the rollout's end (``gae_lambda = 1``, the default) or GAE's target
+(``gae_lambda < 1``), and ``A = G - V(s)`` (the TD error when ``n_steps = 1``).
+The actor's step size is ``lr`` and the critic's ``vf_coef`` times it: one
+loss, one optimizer, as SB3. The optimizer is RMSprop (SB3's A2C:
+``alpha=0.99, eps=1e-5``, as ``torch.optim.RMSprop`` computes it, per run) or
+Adam (``agent.optimizer=adam``).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+
+from rl_lab.agents.policy import PolicyAgent
+from rl_lab.agents.returns import gae
+
+
+def a2c_loss(net, obs, action, adv, ret, w, *, normalize: bool, vf_coef: float, ent_coef: float) -> torch.Tensor:
+    """One run's A2C loss on its rollout (``w``: 1 for a transition, 0 for padding)."""
+    logits, value = net(obs)
+    logp_all = torch.log_softmax(logits, dim=-1)
+    logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    n = w.sum().clamp(min=1.0)
+    if normalize:
+        mean = (adv * w).sum() / n
+        adv = (adv - mean) / (torch.sqrt(((adv - mean) ** 2 * w).sum() / (n - 1.0).clamp(min=1.0)) + 1e-8)
+    policy_loss = -(adv.detach() * logp * w).sum() / n
+    value_loss = (((ret - value) ** 2) * w).sum() / n
+    entropy = (-(logp_all.exp() * logp_all).sum(-1) * w).sum() / n
+    return policy_loss + vf_coef * value_loss - ent_coef * entropy
+
+
+class RunRMSprop:
+    """R independent ``torch.optim.RMSprop`` (no momentum, not centered) on the rows of the
+    flat ``(R, P)`` parameters: ``v <- alpha v + (1 - alpha) g^2``, ``p <- p - lr g / (sqrt(v) + eps)``.
+    Elementwise, so one tensor holds every run; a run that does not step keeps ``p`` and ``v``."""
+
+    def __init__(self, *, params: torch.Tensor, grads: torch.Tensor, alpha: float, eps: float):
+        self.params, self.grads, self.alpha, self.eps = params, grads, alpha, eps
+        self.square_avg = torch.zeros_like(params)
+
+    def step(self, step_R: np.ndarray, lr_R: np.ndarray) -> None:
+        idx = np.flatnonzero(step_R)
+        if idx.size == 0:
+            return
+        sel = torch.as_tensor(idx, device=self.params.device)
+        g, v = self.grads.index_select(0, sel), self.square_avg.index_select(0, sel)
+        v.mul_(self.alpha).addcmul_(g, g, value=1 - self.alpha)
+        lr = torch.as_tensor(lr_R[idx], dtype=self.params.dtype, device=self.params.device).unsqueeze(1)
+        p = self.params.index_select(0, sel).addcdiv_(g * lr, v.sqrt().add_(self.eps), value=-1.0)
+        self.square_avg.index_copy_(0, sel, v)
+        self.params.index_copy_(0, sel, p)
+
+
+class A2C(PolicyAgent):
+    """Advantage actor-critic over a categorical policy; see the module docstring."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(**kwargs)
+        cfg = self.config
+        self.rmsprop = (RunRMSprop(params=self.params, grads=self.grads, alpha=cfg.rms_alpha, eps=cfg.rms_eps)
+                        if cfg.optimizer == "rmsprop" else None)
+
+    def update(self) -> None:
+        cfg = self.config
+        ro = self.rollout_tensors()
+        R, M = ro["reward"].shape
+        grid = lambda x: x.reshape(R, cfg.n_steps, self.envs_per_run)  # noqa: E731
+        adv, ret = gae(grid(ro["reward"].float()), grid(ro["value"]), grid(ro["next_value"]), grid(ro["terminated"]),
+                       grid(ro["ended"]), gamma=cfg.gamma, lam=cfg.gae_lambda)
+        w = ro["valid"].float()
+
+        def loss(net, *args):
+            return a2c_loss(net, *args, normalize=cfg.normalize_advantage, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
+
+        args = (ro["obs"], ro["action"], adv.reshape(R, M), ret.reshape(R, M), w)
+        step_R, lr_R = (w.sum(dim=1) > 0).cpu().numpy(), self.step_size(cfg.lr, cfg.lr_end_fraction)
+        self.gradient_step(loss, args, step_R, lr_R, optimizer=self.rmsprop)
+
+    def state_dict(self) -> dict[str, Any]:
+        out = super().state_dict()
+        if self.rmsprop is not None:
+            out |= self.net.batch_state_dict(self.rmsprop.square_avg, "rms_v.")
+        return out
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if self.rmsprop is not None:
+            loaded = self.net.flat_from_state(state, "rms_v.")
+            if loaded is not None:
+                self.rmsprop.square_avg.copy_(loaded)
