@@ -32,6 +32,17 @@ def make_cfg(*overrides: str) -> RLLabConfig:
 
 
 @pytest.fixture
+def one_torch_thread():
+    """Bit-for-bit comparisons hold at equal thread settings; tiny ops run fastest on one thread."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
 def sqlite_uri(tmp_path: Path) -> str:
     return f"sqlite:///{tmp_path / 'mlflow.db'}"
 

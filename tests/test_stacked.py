@@ -18,13 +18,7 @@ from rl_lab.config import ConfigError
 R = 3
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Bit-for-bit comparisons hold at equal thread settings; tiny ops run fastest on one."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
 
 class SmallConv(nn.Module):
