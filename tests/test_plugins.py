@@ -132,8 +132,9 @@ def test_guide_commands_match_its_snippets():
 def test_guide_plugin_agent_and_env_run_into_mlflow(guide_site, tmp_path):
     uri = f"sqlite:///{tmp_path / 'm.db'}"
     proc = run("rl-lab", "agent=sign_q", "env=corridor", "runner.runs=2", "runner.episodes=5",
-               "runner.eval_episodes=2", "runner.progress=none", f"tracking.uri={uri}", sites=[guide_site],
-               cwd=tmp_path)
+               "runner.eval_episodes=2", "runner.progress=none", f"tracking.uri={uri}",
+               "runner.callbacks=[{_target_: rl_lab_signq.callbacks.LogLongEpisodes, every: 2}]",  # the guide's
+               sites=[guide_site], cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "rl-lab: sign_q on corridor, 2 runs x 5 episodes" in proc.stdout
     client = MlflowClient(uri)
@@ -149,6 +150,9 @@ def test_guide_plugin_agent_and_env_run_into_mlflow(guide_site, tmp_path):
     assert -100 <= parent.data.metrics["final_return_mean"] < 0
     saved = {a.path for a in client.list_artifacts(parent.info.run_id, "agents")}
     assert saved == {"agents/run-0.npz", "agents/run-1.npz"}
+    # the guide's callback logged at episodes 2 and 4 of the slowest run, a count of runs each time
+    logged = client.get_metric_history(parent.info.run_id, "runs_at_full_length")
+    assert sorted(m.step for m in logged) == [2, 4] and all(m.value in (0.0, 1.0, 2.0) for m in logged)
 
 
 def test_guide_plugin_is_listed_with_its_package_and_config(guide_site, tmp_path):
