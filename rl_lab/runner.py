@@ -181,6 +181,8 @@ class Runner:
                              "give each run the same number of sub-envs, each its own seed")
         # sub-env n belongs to run n // E: a run's E envs are neighbours (run-major)
         self.envs_per_run = n_envs // runs
+        # the sub-envs of env group e (env e of every run), one index array per group
+        self._group_N = [np.arange(runs) * self.envs_per_run + e for e in range(self.envs_per_run)]
         # a step budget's episode count is unknown: the arrays grow (each episode is >= 1 step)
         capacity = episodes if episodes is not None else min(steps, 1024)
         self.returns_RE = np.full((runs, capacity), np.nan)
@@ -246,7 +248,7 @@ class Runner:
         mask_R = self.live_R & fresh_R  # an autoreset step or a run past its budget is no transition
         if self.acting.learns:
             self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R))
-        n = np.arange(len(self.seeds)) * self.envs_per_run + e  # this group's sub-envs
+        n = self._group_N[e]
         self.ep_return_N[n] += np.where(mask_R, reward_R, 0.0)
         self.ep_length_N[n] += mask_R
         self.steps_R += mask_R

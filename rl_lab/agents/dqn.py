@@ -72,23 +72,13 @@ from torch import nn
 
 from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, require_discrete
 from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, network_target
-from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, stack_module
+from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stack_module
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.agents.workers import UpdatePool, update_workers
 from rl_lab.config import ConfigError, DQNConfig
 
 COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
 SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(
-            "agent.device=cuda but torch finds no CUDA device "
-            f"(torch {torch.__version__}, built {'with' if torch.version.cuda else 'without'} CUDA); "
-            "use agent.device=cpu"
-        )
-    return torch.device(name)
 
 
 def q_module(cfg: DQNConfig, n_obs: int, n_actions: int) -> nn.Module:

@@ -42,8 +42,7 @@ from torch import nn
 
 from rl_lab.agents.base import Agent, Transitions, UniformStreams, require_discrete
 from rl_lab.agents.networks import build_network
-from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_
-from rl_lab.config import ConfigError
+from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device
 
 
 class ActorCritic(nn.Module):
@@ -80,9 +79,7 @@ class PolicyAgent(Agent):
         self.n_actions = require_discrete(self.action_space, cfg.name)
         self.n_obs = int(np.prod(self.observation_space.shape))
         self.envs_per_run = envs_per_run
-        self.device = torch.device(cfg.device)
-        if cfg.device == "cuda" and not torch.cuda.is_available():
-            raise ConfigError("agent.device=cuda but torch finds no CUDA device; use agent.device=cpu")
+        self.device = resolve_device(cfg.device)
         template = ActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions),
                                build_network(cfg.network, n_inputs=self.n_obs, n_outputs=1))
         self.net = StackedModule(module=template, num_runs=self.num_runs, device=self.device)

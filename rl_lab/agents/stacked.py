@@ -44,10 +44,22 @@ import torch
 from torch import nn
 
 from rl_lab.agents.networks import MLP, QNetwork
+from rl_lab.config import ConfigError
 
 ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults
 # a multiple of every CPU vector width for float32 (AVX2 8, AVX-512 16, up to 2048-bit SVE 64); see adam_segments
 ADAM_ALIGN = 64
+
+
+def resolve_device(name: str) -> torch.device:
+    """``agent.device`` as a torch device; cuda where torch finds none is a config error."""
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            "agent.device=cuda but torch finds no CUDA device "
+            f"(torch {torch.__version__}, built {'with' if torch.version.cuda else 'without'} CUDA); "
+            "use agent.device=cpu"
+        )
+    return torch.device(name)
 
 
 def _numpy_init(owner: nn.Module, leaf: str) -> bool:

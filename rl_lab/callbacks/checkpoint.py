@@ -27,12 +27,10 @@ class CheckpointCallback(Callback):
         self.directory, self.every, self.interval_s, self.metadata = Path(directory), every, interval_s, metadata
         self.next_at: Optional[int] = None
         self.last_time = 0.0
-        self.last_path: Optional[str] = None
 
     def save(self, runner) -> str:
         """Write a checkpoint now; returns its path."""
-        self.last_path = str(ckpt.save(self.directory, {**self.metadata(), "runner": runner.checkpoint_state()}))
-        return self.last_path
+        return str(ckpt.save(self.directory, {**self.metadata(), "runner": runner.checkpoint_state()}))
 
     def on_start(self, runner) -> None:
         slowest = int(runner.episodes_R.min())
