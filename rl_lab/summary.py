@@ -27,9 +27,8 @@ class Summary:
         self.completed = result.completed()
         # per episode (those every run finished) and on the common env-step grid
         self.curve = aggregate.aggregate_curve(aggregate.common_episodes(self.completed), **self.stats)
-        grid_G = aggregate.step_grid(self.completed, runner.curve_points)
-        self.curve_by_step = aggregate.aggregate_curve(aggregate.values_at_steps(self.completed, grid_G), **self.stats,
-                                                       x=grid_G, x_name="env_step")
+        self.curve_by_step = aggregate.aggregate_steps_curve(self.completed, points=runner.curve_points, **self.stats)
+        grid_G = self.curve_by_step["env_step"].to_numpy()
         self.metrics = aggregate.summarize(self.completed, final_episodes=runner.final_episodes,
                                            threshold=threshold, grid_G=grid_G, **self.stats)
         self.metrics["runs_failed"] = float(len(result.failed))
