@@ -59,6 +59,19 @@ row packs (s, a, r, s', terminated), so a step writes one row per run and a
 minibatch is one ``index_select``. Sampling is uniform with replacement over
 the filled slots (the article's ``random.sample`` draws without replacement;
 at 32 of up to 10,000 the difference is a duplicate in ~5% of batches).
+
+**Prioritized replay** (``agent.prioritized``; Schaul et al. 2016, https://arxiv.org/abs/1511.05952,
+proportional): each run's priorities are a row of one batched sum tree
+(:class:`rl_lab.agents.replay.PrioritizedReplay`, numpy float64, vectorised over
+runs and minibatch, a loop over the tree's levels only). A minibatch is Schaul's
+stratified draw, from a fourth child stream per run (the other three are as without
+it); each sample's loss is weighted by w_i = (N P(i))^-beta / max_batch w, beta
+annealed from ``agent.per_beta`` to 1 over ``agent.per_beta_steps`` env steps of
+the run; the step's TD errors (computed with the loss, before the Adam step) set
+the samples' new priorities (|delta| + eps)^alpha, and a stored transition gets the
+run's largest priority so far. The weights and TD errors pass through two ``(R, B)``
+tensors of the learner, so ``agent.workers`` computes the same numbers. Without it
+DQN's numbers are the same as before it existed, bit for bit.
 """
 
 from __future__ import annotations
@@ -72,6 +85,7 @@ from torch import nn
 
 from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, require_discrete
 from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, network_target
+from rl_lab.agents.replay import PrioritizedReplay, annealed_beta
 from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stack_module
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.agents.workers import UpdatePool, update_workers
@@ -112,11 +126,15 @@ class Learner:
     for its share of the runs."""
 
     TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t", "replay")
+    # agent.prioritized: the minibatch's importance weights (written by the agent before a step) and
+    # TD errors (written by the step), (R, B) each; shared memory with agent.workers like the rest
+    PER_TENSORS = ("per_w", "per_td")
 
     def __init__(self, cfg: DQNConfig, net: StackedModule, tensors: dict[str, torch.Tensor]):
         self.cfg, self.net = cfg, net
         for name in self.TENSORS:
             setattr(self, name, tensors[name])
+        self.per_w, self.per_td = (tensors.get(name) for name in self.PER_TENSORS)  # None without agent.prioritized
         self.width = self.replay.shape[1]
         self.n_obs = (self.width - 3) // 2
         self.optimizer = StackedAdam(params=self.online, grads=self.grad, exp_avg=self.adam_m, exp_avg_sq=self.adam_v,
@@ -143,32 +161,39 @@ class Learner:
             q_next = q_next_RBA.max(dim=-1).values
         return r + self.cfg.gamma * (1.0 - term) * q_next
 
+    @staticmethod
+    def td_error(q_RBA: torch.Tensor, a: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Q(s, a) - y per sample, ``(R, B)``."""
+        return q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
+
     def td_loss(self, q_RBA: torch.Tensor, a: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample losses ``(R, B)`` of Q(s, a) against y, and their slope in Q(s, a)."""
-        td = q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
+        return self.loss_of_td(self.td_error(q_RBA, a, y))
+
+    def loss_of_td(self, td: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-sample losses of the TD errors ``td``, and their slope in Q(s, a)."""
         if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
             delta = self.cfg.huber_delta
             abs_td = td.abs()
             return torch.where(abs_td < delta, 0.5 * td.square(), delta * (abs_td - 0.5 * delta)), td.clamp(-delta, delta)
         return td.square(), 2.0 * td  # the article's MSE, (y - Q(s, a))^2
 
-    def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None) -> torch.Tensor:
+    def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None,
+               weights: torch.Tensor | None = None) -> torch.Tensor:
         """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of
         those runs with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the
         stacked loss is the sum of the per-run means: no 1/R, no cross terms), each run's
         clipped to ``agent.max_grad_norm`` if set.
 
         ``runs``: None for all R; a ``slice`` of rows (views, written in place); or
-        indices, whose parameters are gathered and gradient rows scattered back."""
+        indices, whose parameters are gathered and gradient rows scattered back.
+        ``weights`` ``(n, B)`` (prioritized replay's importance weights): each run's loss is
+        the mean of weight x per-sample loss, and the TD errors go to those runs' rows of
+        ``per_td``."""
+        if weights is not None:
+            return self._weighted_losses(s, a, r, s2, term, runs, weights)
         with torch.no_grad():
-            gathered = isinstance(runs, torch.Tensor)
-            if runs is None:
-                online, target, grad = self.online, self.target, self.grad
-            elif gathered:
-                online, target = self.online.index_select(0, runs), self.target.index_select(0, runs)
-                grad = torch.empty_like(online)
-            else:
-                online, target, grad = self.online[runs], self.target[runs], self.grad[runs]
+            gathered, online, target, grad = self._rows(runs)
             y = self.targets(r, s2, term, online, target)
             if self.net.hand:
                 loss_R = self._hand_losses(online, grad, s, a, y)
@@ -181,6 +206,45 @@ class Learner:
                 clip_grad_norm_(self.net, grad, self.cfg.max_grad_norm)
             if gathered:
                 self.grad.index_copy_(0, runs, grad)
+            return loss_R
+
+    def _rows(self, runs: slice | torch.Tensor | None):
+        """Whether ``runs`` are gathered indices, and those runs' online, target and gradient
+        rows (views for None or a slice; copies, the gradient uninitialised, for indices)."""
+        gathered = isinstance(runs, torch.Tensor)
+        if runs is None:
+            return gathered, self.online, self.target, self.grad
+        if gathered:
+            online = self.online.index_select(0, runs)
+            return gathered, online, self.target.index_select(0, runs), torch.empty_like(online)
+        return gathered, self.online[runs], self.target[runs], self.grad[runs]
+
+    def _weighted_losses(self, s, a, r, s2, term, runs, weights) -> torch.Tensor:
+        """:meth:`losses` with importance weights (a separate path, so the unweighted one stays as it was)."""
+        with torch.no_grad():
+            gathered, online, target, grad = self._rows(runs)
+            y = self.targets(r, s2, term, online, target)
+            if self.net.hand:
+                p = self.net.views(online)
+                q_RBA, hs = self.net.forward_cached(p, s)
+                td = self.td_error(q_RBA, a, y)
+                per_sample, dtd = self.loss_of_td(td)
+                dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (weights * dtd / s.shape[1]).unsqueeze(-1))
+                self.net.backward(p, hs, dq, self.net.views(grad))
+                loss_R = (weights * per_sample).mean(dim=1)
+            else:
+                def loss_fn(net, s_B, a_B, y_B, w_B):  # one run's weighted mean TD loss
+                    return (w_B * self.td_loss(net(s_B), a_B, y_B)[0]).mean()
+
+                loss_R, _ = self.net.value_and_grad(online, loss_fn, s, a, y, weights, grad_RP=grad)
+                td = self.td_error(self.net.forward(self.net.views(online), s), a, y)
+            if self.cfg.max_grad_norm is not None:
+                clip_grad_norm_(self.net, grad, self.cfg.max_grad_norm)
+            if gathered:
+                self.grad.index_copy_(0, runs, grad)
+                self.per_td.index_copy_(0, runs, td)
+            else:
+                self.per_td[slice(None) if runs is None else runs] = td
             return loss_R
 
     def _hand_losses(self, online, grad, s, a, y) -> torch.Tensor:
@@ -220,8 +284,11 @@ class Learner:
             idx, runs = np.arange(lo, hi), slice(lo, hi)
         rows = torch.as_tensor(rows_RB[idx].reshape(-1), device=self.online.device)
         mb = self.replay.index_select(0, rows).view(-1, B, self.width)
+        weights = None
+        if self.per_w is not None:
+            weights = self.per_w.index_select(0, runs) if isinstance(runs, torch.Tensor) else self.per_w[runs]
         loss = self.losses(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
-                           mb[..., 2 * O + 2], runs=runs).cpu().numpy()
+                           mb[..., 2 * O + 2], runs=runs, weights=weights).cpu().numpy()
         loss_R[idx] = np.where(active_R[idx], loss, np.nan)
         self.adam(lo, hi, active_R & np.isfinite(loss_R), lr_R, t_R)
 
@@ -230,10 +297,11 @@ class DQN(ValueBasedAgent):
     """DQN (article defaults), R runs trained together; see the module docstring."""
 
     def __init__(self, *, config: DQNConfig, observation_space, action_space, num_runs, rngs, env_config=None):
-        # three independent child streams per run: weights, exploration, replay sampling
-        # (spawning draws nothing from the generators, so the order against super() is free)
+        # three independent child streams per run: weights, exploration, replay sampling, and with
+        # agent.prioritized a fourth, its stratified draws (the first three are the same either way;
+        # spawning draws nothing from the generators, so the order against super() is free)
         rngs = list(rngs)
-        children = [rng.spawn(3) for rng in rngs]
+        children = [rng.spawn(4 if config.prioritized else 3) for rng in rngs]
         super().__init__(config=config, observation_space=observation_space, action_space=action_space,
                          num_runs=num_runs, rngs=rngs, env_config=env_config,
                          explore_rngs=[ch[1] for ch in children])
@@ -261,6 +329,11 @@ class DQN(ValueBasedAgent):
         self.width = 2 * O + 3
         self.replay = torch.zeros(R * C, self.width, device=self.device)
         tensors = {name: getattr(self, name) for name in Learner.TENSORS}
+        self.per, self._per_sample = None, None
+        if config.prioritized:  # the priorities (rl_lab/agents/replay.py), their stream, the step's weights and TD errors
+            self.per = PrioritizedReplay(R, C, alpha=config.per_alpha, eps=config.per_eps)
+            self._per_sample = UniformStreams([ch[3] for ch in children], per_step=config.batch_size, block=SAMPLE_BLOCK)
+            tensors |= {name: torch.zeros(R, config.batch_size, device=self.device) for name in Learner.PER_TENSORS}
         self.workers = update_workers(config.workers, R, self.device, tensors)
         if self.workers > 1:
             for t in tensors.values():  # before any view of them is taken
@@ -302,6 +375,8 @@ class DQN(ValueBasedAgent):
         packed[:, 2 * O + 2] = batch.terminated_R[rows]
         slot = torch.as_tensor(self._row0_R[rows] + self.pos_R[rows], device=self.device)
         self.replay.index_copy_(0, slot, torch.as_tensor(packed, device=self.device))
+        if self.per is not None:  # a new transition gets the run's largest priority so far
+            self.per.add(rows, self.pos_R[rows])
         self.pos_R[rows] = (self.pos_R[rows] + 1) % self.cfg.buffer_size
         self.size_R[rows] = np.minimum(self.size_R[rows] + 1, self.cfg.buffer_size)
 
@@ -350,6 +425,8 @@ class DQN(ValueBasedAgent):
     def learn(self, batch: Transitions) -> None:
         # drawn every call, whatever the masks: run k's stream position depends on its own steps only
         u_RB = self._sample.next()
+        if self.per is not None:  # prioritized: the stratified draws come from their own stream
+            u_RB = self._per_sample.next()
         mask_R = np.asarray(batch.mask_R, dtype=bool)
         rows = np.flatnonzero(mask_R)
         if rows.size == 0:
@@ -374,9 +451,18 @@ class DQN(ValueBasedAgent):
         if self.cfg.target_update == "steps":
             self._sync_target(mask_R & (self.env_steps_R % self.cfg.target_every == 0))
 
+    def per_beta(self, env_steps_R: np.ndarray) -> np.ndarray:
+        """Prioritized replay's beta after ``env_steps_R`` transitions of each run:
+        ``agent.per_beta`` annealed linearly to 1 over ``agent.per_beta_steps``."""
+        return annealed_beta(self.cfg.per_beta, self.cfg.per_beta_steps, env_steps_R)
+
     def _update(self, u_RB: np.ndarray, active_R: np.ndarray) -> None:
-        # uniform indices over each run's filled slots, from that run's own stream
-        idx_RB = np.minimum((u_RB * self.size_R[:, None]).astype(np.int64), np.maximum(self.size_R - 1, 0)[:, None])
+        if self.per is None:
+            # uniform indices over each run's filled slots, from that run's own stream
+            idx_RB = np.minimum((u_RB * self.size_R[:, None]).astype(np.int64), np.maximum(self.size_R - 1, 0)[:, None])
+        else:  # proportional to the priorities, each sample's loss weighted (rl_lab/agents/replay.py)
+            idx_RB, w_RB = self.per.sample(u_RB, self.size_R, self.per_beta(self.env_steps_R))
+            self.learner.per_w.copy_(torch.as_tensor(w_RB.astype(np.float32), device=self.device))
         rows_RB = idx_RB + self._row0_R[:, None]
         lr_R, t_R = self._count_step(active_R)
         if self.workers > 1:
@@ -387,6 +473,10 @@ class DQN(ValueBasedAgent):
             self._pool.step(rows_RB, active_R, lr_R, t_R, self._loss_R)
         else:
             self.learner.step(0, self.num_runs, rows_RB, active_R, lr_R, t_R, self._loss_R)
+        if self.per is not None:  # the runs that stepped: their samples' priorities from the new |TD errors|
+            runs = np.flatnonzero(active_R & np.isfinite(self._loss_R))
+            td = self.learner.per_td.cpu().numpy()
+            self.per.update(runs, idx_RB[runs], np.abs(td[runs]))
         self._settle(active_R, self._loss_R)
 
     def update_minibatch(self, s, a, r, s2, term, active_R: np.ndarray, runs: np.ndarray | None = None) -> np.ndarray:
@@ -465,10 +555,14 @@ class DQN(ValueBasedAgent):
             self._sample.load_state_dict(state["sample"])
 
     def checkpoint_state(self) -> dict[str, Any]:
-        """:meth:`state_dict` plus the replay buffer and its write positions: everything a
-        resumed run needs to continue exactly (rl_lab.checkpoint)."""
-        return {**self.state_dict(), "replay": self.replay.detach().to("cpu", copy=True),
-                "pos_R": self.pos_R.copy(), "size_R": self.size_R.copy(), "last_loss_R": self.last_loss_R.copy()}
+        """:meth:`state_dict` plus the replay buffer and its write positions (and with
+        ``agent.prioritized`` the priorities, max priorities and their stream, under
+        ``per``): everything a resumed run needs to continue exactly (rl_lab.checkpoint)."""
+        state = {**self.state_dict(), "replay": self.replay.detach().to("cpu", copy=True),
+                 "pos_R": self.pos_R.copy(), "size_R": self.size_R.copy(), "last_loss_R": self.last_loss_R.copy()}
+        if self.per is not None:  # the priorities, each run's max priority and the stratified-draw stream
+            state["per"] = {**self.per.state_dict(), "stream": self._per_sample.state_dict()}
+        return state
 
     def load_checkpoint_state(self, state: dict[str, Any]) -> None:
         self.load_state_dict(state)
@@ -476,6 +570,11 @@ class DQN(ValueBasedAgent):
         self.pos_R[...] = np.asarray(state["pos_R"])
         self.size_R[...] = np.asarray(state["size_R"])
         self.last_loss_R[...] = np.asarray(state["last_loss_R"])
+        if self.per is not None:
+            if "per" not in state:
+                raise ValueError("agent.prioritized=true, but the checkpoint holds no priorities (saved without it)")
+            self.per.load_state_dict(state["per"])
+            self._per_sample.load_state_dict(state["per"]["stream"])
 
     # ------------------------------------------------------------ per run
     def module(self, k: int, target: bool = False) -> nn.Module:
