@@ -1,4 +1,4 @@
-"""DPOAC: DQN against the paper's tabular Q, printed, never asserted by the tests.
+"""DPOAC: DQN and PPO against the paper's tabular Q, printed, never asserted by the tests.
 
 The figure: the fraction of fresh starts a greedy agent (epsilon = 0) keeps
 balanced for the whole 500-step episode, per run, averaged over runs. It is
@@ -7,6 +7,8 @@ measured for
 * the DQN preset ``experiment=dpoac_dqn``: its best agents (``agents/``, chosen
   by periodic greedy evaluation during training) and its final agents
   (``agents_final/``);
+* the PPO preset ``experiment=dpoac_ppo``: its final agents (``agents/``, no
+  checkpoint picking);
 * the reference, measured in the same invocation: the DPOAC paper's tabular Q
   set-up, ``experiment=dpoac_qtable_paper`` (55 of 500 steps on
   average after 8000 episodes, no start balanced).
@@ -15,11 +17,11 @@ All agents face the same starts: ``--starts`` episodes per run from env seeds
 drawn here, none of them a training or in-training evaluation seed. The steps
 balanced (mean episode length) are printed beside the rate.
 
-Training both presets takes about half an hour on 2 cores (the DQN most of it);
-``--dqn DIR`` / ``--reference DIR`` evaluate existing output directories of
+Training the three presets takes about 45 minutes on 2 cores; ``--dqn DIR`` /
+``--ppo DIR`` / ``--reference DIR`` evaluate existing output directories of
 those presets instead of training them again.
 
-    python benchmarks/bench_dpoac_dqn.py [--dqn DIR] [--reference DIR] [--starts 100]
+    python benchmarks/bench_dpoac_dqn.py [--dqn DIR] [--ppo DIR] [--reference DIR] [--starts 100]
 """
 
 from __future__ import annotations
@@ -66,6 +68,7 @@ def balanced(directory: Path, agents: str, starts: int) -> tuple[np.ndarray, np.
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dqn", type=Path, help="an output dir of experiment=dpoac_dqn (else trained now)")
+    parser.add_argument("--ppo", type=Path, help="an output dir of experiment=dpoac_ppo (else trained now)")
     parser.add_argument("--reference", type=Path, help="an output dir of experiment=dpoac_qtable_paper (else trained now)")
     parser.add_argument("--starts", type=int, default=100, help="fresh starts per run (default 100)")
     args = parser.parse_args()
@@ -77,24 +80,28 @@ def main() -> int:
     if args.dqn is None:
         args.dqn = tmp / "dqn"
         times["dqn"] = train("dpoac_dqn", args.dqn)
+    if args.ppo is None:
+        args.ppo = tmp / "ppo"
+        times["ppo"] = train("dpoac_ppo", args.ppo)
 
     rows = [("tabular Q, the paper's set-up (reference)", args.reference, "agents"),
             ("DQN best agents (periodic evaluation)", args.dqn, "agents"),
-            ("DQN final agents", args.dqn, "agents_final")]
+            ("DQN final agents", args.dqn, "agents_final"),
+            ("PPO final agents", args.ppo, "agents")]
     print(f"\nDPOAC, greedy, {args.starts} fresh starts per run:")
     print(f"{'agents':<44} {'runs':>4} {'balanced (mean)':>16} {'worst run':>10} {'steps (mean)':>13}")
     rates = {}
     for label, directory, which in rows:
         rate_R, length_R, limit = balanced(directory, which, args.starts)
-        rates[which if directory == args.dqn else "reference"] = rate_R.mean()
+        rates[label] = rate_R.mean()
         print(f"{label:<44} {rate_R.size:>4} {rate_R.mean():>16.1%} {rate_R.min():>10.1%} {length_R.mean():>9.1f}/{limit}")
     for name, seconds in times.items():
         print(f"trained {name} in {seconds / 60:.1f} min")
-    best = rates["agents"]
-    verdict = "meets" if best >= 0.80 else "misses"
-    print(f"best agents balance {best:.1%} of starts ({verdict} the issue's 80%, aim 95%); "
-          f"reference {rates['reference']:.1%}, final agents {rates['agents_final']:.1%}")
-    return 0 if best >= 0.80 else 1
+    best, ppo = rates["DQN best agents (periodic evaluation)"], rates["PPO final agents"]
+    print(f"DQN best agents balance {best:.1%} of starts (target 80%, aim 95%), its final agents "
+          f"{rates['DQN final agents']:.1%}; PPO's final agents {ppo:.1%} (target 95%); "
+          f"reference {rates[rows[0][0]]:.1%}")
+    return 0 if best >= 0.80 and ppo >= 0.95 else 1
 
 
 if __name__ == "__main__":

@@ -1,16 +1,22 @@
-"""PPO on CartPole-v1: rl-lab's 20 batched runs against Stable-Baselines3's PPO, printed.
+"""PPO and A2C on CartPole-v1: rl-lab's 20 batched runs against Stable-Baselines3, printed.
 
-The reference, measured in the same invocation: Stable-Baselines3's PPO with
-the RL Zoo's CartPole-v1 settings (8 envs, n_steps 32, batch 256, gamma 0.98,
-GAE lambda 0.8, 20 epochs, step size 1e-3 and clip 0.2 decayed linearly to
-0, no entropy bonus, 100k env steps), run as two single-seed processes at
-once (one per core, one torch thread each), each followed by 100 greedy
-episodes. rl-lab: ``rl-lab experiment=cartpole_ppo`` (the same settings, 20
-runs), the whole command timed. Printed: env steps/s of each, the ratio, and
-the fraction of greedy starts that reach 500 steps.
+The reference, measured in the same invocation: Stable-Baselines3's PPO (or
+A2C, ``--algo a2c``) with the RL Zoo's CartPole-v1 settings, run as two
+single-seed processes at once (one per core, one torch thread each), each
+followed by 100 greedy episodes.
+
+* PPO: 8 envs, n_steps 32, batch 256, gamma 0.98, GAE lambda 0.8, 20 epochs,
+  step size 1e-3 and clip 0.2 decayed linearly to 0, no entropy bonus, 100k
+  env steps.
+* A2C: 8 envs, no entropy bonus, SB3's A2C defaults otherwise (n_steps 5,
+  RMSprop 7e-4, gamma 0.99), 500k env steps (the Zoo's budget).
+
+rl-lab: ``rl-lab experiment=cartpole_ppo`` (or ``cartpole_a2c``, the same
+settings, 20 runs), the whole command timed. Printed: env steps/s of each,
+the ratio, and the fraction of greedy starts that reach 500 steps.
 
     pip install -c constraints.txt -e ".[bench]"   # Stable-Baselines3
-    python benchmarks/bench_ppo.py [--steps 100000] [--skip-rl-lab]
+    python benchmarks/bench_ppo.py [--algo ppo|a2c] [--steps N] [--skip-rl-lab]
 """
 
 from __future__ import annotations
@@ -28,14 +34,17 @@ RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 SB3_RUN = r"""
 import json, sys, time
 import numpy as np, torch, gymnasium as gym
-from stable_baselines3 import PPO
+from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.env_util import make_vec_env
 torch.set_num_threads(1)
-seed, steps = int(sys.argv[1]), int(sys.argv[2])
+seed, steps, algo = int(sys.argv[1]), int(sys.argv[2]), sys.argv[3]
 start = time.perf_counter()
 env = make_vec_env("CartPole-v1", n_envs=8, seed=seed)
-model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0,
-            learning_rate=lambda f: f * 1e-3, clip_range=lambda f: f * 0.2, seed=seed, device="cpu", verbose=0)
+if algo == "ppo":
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=256, gae_lambda=0.8, gamma=0.98, n_epochs=20, ent_coef=0.0,
+                learning_rate=lambda f: f * 1e-3, clip_range=lambda f: f * 0.2, seed=seed, device="cpu", verbose=0)
+else:
+    model = A2C("MlpPolicy", env, ent_coef=0.0, seed=seed, device="cpu", verbose=0)
 model.learn(total_timesteps=steps)
 train_s = time.perf_counter() - start
 eval_env, full = gym.make("CartPole-v1"), 0
@@ -52,10 +61,13 @@ print(json.dumps({"seconds": time.perf_counter() - start, "train_s": train_s, "s
 """
 
 
-def sb3_reference(steps: int) -> dict:
+DEFAULT_STEPS = {"ppo": 100_000, "a2c": 500_000}  # the RL Zoo's CartPole-v1 budgets
+
+
+def sb3_reference(algo: str, steps: int) -> dict:
     """Two single-seed Stable-Baselines3 processes at once; their combined env steps/s."""
     start = time.perf_counter()
-    procs = [subprocess.Popen([sys.executable, "-c", SB3_RUN, str(seed), str(steps)], stdout=subprocess.PIPE,
+    procs = [subprocess.Popen([sys.executable, "-c", SB3_RUN, str(seed), str(steps), algo], stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for seed in (0, 1)]
     outs = []
     for p in procs:
@@ -68,11 +80,11 @@ def sb3_reference(steps: int) -> dict:
             "steps_per_s": sum(o["steps"] for o in outs) / wall, "success": sum(o["success"] for o in outs) / 2}
 
 
-def rl_lab_run(steps: int) -> dict:
+def rl_lab_run(algo: str, steps: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         start = time.perf_counter()
-        proc = subprocess.run([RL_LAB, "experiment=cartpole_ppo", f"runner.steps={steps}", "runner.progress=none",
+        proc = subprocess.run([RL_LAB, f"experiment=cartpole_{algo}", f"runner.steps={steps}", "runner.progress=none",
                                f"hydra.run.dir={out}", f"tracking.uri=sqlite:///{tmp}/m.db",
                                f"tracking.artifact_location={tmp}/art"], capture_output=True, text=True, cwd=tmp)
         wall = time.perf_counter() - start
@@ -84,19 +96,22 @@ def rl_lab_run(steps: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=100_000, help="env steps per run / per SB3 process")
+    ap.add_argument("--algo", choices=sorted(DEFAULT_STEPS), default="ppo")
+    ap.add_argument("--steps", type=int, help="env steps per run / per SB3 process (default: the Zoo's budget)")
     ap.add_argument("--skip-rl-lab", action="store_true")
     args = ap.parse_args()
-    ref = sb3_reference(args.steps)
-    print(f"Stable-Baselines3 PPO, 2 single-seed processes at once: {ref['steps']} env steps in {ref['wall_s']:.1f} s "
+    steps = args.steps or DEFAULT_STEPS[args.algo]
+    name = args.algo.upper()
+    ref = sb3_reference(args.algo, steps)
+    print(f"Stable-Baselines3 {name}, 2 single-seed processes at once: {ref['steps']} env steps in {ref['wall_s']:.1f} s "
           f"= {ref['steps_per_s']:.0f} env steps/s combined; greedy: {ref['success']:.0%} of 100 starts reach 500")
     for o in ref["per_process"]:
         print(f"  process: {o['steps']} steps, training {o['train_s']:.1f} s ({o['steps'] / o['train_s']:.0f}/s), "
               f"greedy {o['success']:.0%}")
     if args.skip_rl_lab:
         return
-    ours = rl_lab_run(args.steps)
-    print(f"rl-lab experiment=cartpole_ppo, 20 runs: {ours['steps']} env steps in {ours['wall_s']:.1f} s (whole "
+    ours = rl_lab_run(args.algo, steps)
+    print(f"rl-lab experiment=cartpole_{args.algo}, 20 runs: {ours['steps']} env steps in {ours['wall_s']:.1f} s (whole "
           f"command) = {ours['steps_per_s']:.0f} env steps/s -> {ours['steps_per_s'] / ref['steps_per_s']:.1f}x the reference")
     for line in ours["summary"]:
         print(f"  {line}")

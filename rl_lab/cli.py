@@ -116,14 +116,17 @@ def format_summary(report, cfg) -> str:
     return "\n".join(lines)
 
 
-def limit_threads(requested: int | None) -> int:
+def limit_threads(requested: int | None, cap: int | None = None) -> int:
     """Sizes the thread pools of this job's numerical libraries; returns the count.
 
-    Libraries loaded later (torch, when a DQN agent is built) size their pools
-    from the environment; a user's own OMP_NUM_THREADS wins unless
-    ``runner.threads`` is set.
+    ``cap``: the most threads the agent puts to use (its class's ``max_threads``),
+    applied when ``runner.threads`` is not set. Libraries loaded later (torch,
+    when a DQN agent is built) size their pools from the environment; a user's
+    own OMP_NUM_THREADS wins unless ``runner.threads`` is set.
     """
     threads = job_threads(requested)
+    if requested is None and cap is not None:
+        threads = min(threads, cap)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         if requested is not None or var not in os.environ:
             os.environ[var] = str(threads)
@@ -131,6 +134,27 @@ def limit_threads(requested: int | None) -> int:
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(threads)
     return threads
+
+
+def keep_freed_memory() -> bool:
+    """Lets glibc's malloc keep large freed blocks for reuse instead of unmapping them.
+
+    Above its mmap threshold (128 KiB, raised dynamically up to 32 MiB) glibc maps
+    each large block afresh and unmaps it on free, so a tensor of a few MB that a
+    training step allocates and frees again page-faults on every first touch:
+    mallopt(3) M_MMAP_THRESHOLD and M_TRIM_THRESHOLD keep them on the heap.
+    It changes no number. A C library without mallopt (musl, macOS) is left as it is.
+    """
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3  # <malloc.h>
+    return bool(mallopt(M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(M_TRIM_THRESHOLD, 1 << 31))
 
 
 @hydra.main(version_base="1.3", config_path="pkg://rl_lab.conf", config_name="config")
@@ -142,7 +166,9 @@ def main(cfg: DictConfig) -> float:
     try:
         cfg_obj = to_object(cfg)
         output_dir, overrides, tags = _hydra_context()
-        tags["rl_lab.threads"] = str(limit_threads(cfg_obj.runner.threads))
+        cap = getattr(registry.agents.load(cfg_obj.agent.name), "max_threads", None)
+        tags["rl_lab.threads"] = str(limit_threads(cfg_obj.runner.threads, cap))
+        keep_freed_memory()
         report = run_experiment(cfg_obj, output_dir=output_dir, resolved=OmegaConf.to_container(cfg, resolve=True),
                                 overrides=overrides, extra_tags=tags)
     except (ConfigError, RegistryError, PluginLoadError, CheckpointError) as exc:

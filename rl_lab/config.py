@@ -292,6 +292,13 @@ class DQNConfig(AgentConfig):
     adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default)
     buffer_size: int = field(10_000, ge=1)  # replay capacity per run (the article: 10,000)
     batch_size: int = field(32, ge=1)  # minibatch per gradient step; updates start once the buffer holds one
+    # prioritized replay (Schaul et al. 2016, proportional; rl_lab/agents/replay.py): P(i) ~ (|delta_i| + eps)^alpha,
+    # each sample's loss weighted by (N P(i))^-beta / the minibatch's largest
+    prioritized: bool = False  # prioritized replay on; false: uniform sampling (the article's)
+    per_alpha: float = field(0.6, ge=0.0)  # prioritized: priority exponent alpha (0: uniform); Schaul et al.: 0.6
+    per_beta: float = field(0.4, ge=0.0, le=1.0)  # prioritized: importance-weight exponent beta at the start (-> 1)
+    per_beta_steps: int = field(100_000, ge=1)  # prioritized: beta reaches 1 after this many env steps of that run
+    per_eps: float = field(1e-6, gt=0.0)  # prioritized: added to |delta| so that no priority is 0
     # when the target net follows the online net: every `target_every` finished episodes or env steps of that run
     target_update: str = field("episodes", choices=("episodes", "steps"))
     target_every: int = field(20, ge=1)  # the article: every 20 episodes
@@ -328,6 +335,8 @@ class PolicyConfig(AgentConfig):
     network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
         "_target_": "rl_lab.agents.networks.MLP", "hidden": [64, 64], "activation": "tanh"})
     ortho_init: bool = True  # orthogonal init, gains sqrt(2) / 0.01 (actor out) / 1 (critic out), as SB3
+    # one network for both, with n_actions + 1 outputs (the last is the value): a shared trunk (false: two networks)
+    share_trunk: bool = False
     n_steps: int = field(2048, ge=1)  # vector steps per rollout (each of a run's envs_per_run envs: n_steps cells)
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
     gae_lambda: float = field(0.95, ge=0.0, le=1.0)  # GAE's lambda (1: n-step returns to the rollout's end)
@@ -358,6 +367,8 @@ class PPOConfig(PolicyConfig):
     clip_range: float = field(0.2, gt=0.0)  # c of the clipped surrogate at the start
     clip_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the clip range after decay_steps, as a fraction
     clip_range_vf: Optional[float] = field(None, gt=0.0)  # clip the value around the rollout's (null: no clip)
+    # a run's update stops at the first minibatch whose approximate KL passes 1.5 target_kl, as SB3 (null: never)
+    target_kl: Optional[float] = field(None, gt=0.0)
 
 
 @dataclass
@@ -372,6 +383,19 @@ class A2CConfig(PolicyConfig):
     optimizer: str = field("rmsprop", choices=("rmsprop", "adam"))  # SB3's A2C: RMSprop(alpha=0.99, eps=1e-5)
     rms_alpha: float = field(0.99, gt=0.0, lt=1.0)  # RMSprop's smoothing constant
     rms_eps: float = field(1e-5, gt=0.0)  # RMSprop's epsilon
+
+
+@dataclass
+class ReinforceConfig(PolicyConfig):
+    """REINFORCE (Williams 1992), Monte-Carlo policy gradient over whole episodes (rl_lab/agents/reinforce.py)."""
+
+    name: str = "reinforce"
+    n_steps: int = field(256, ge=1)  # vector steps per update; an episode still running is carried to the next
+    lr: float = field(1e-3, gt=0.0)  # Adam's step size at the start
+    baseline: bool = field(True, choices=(True, False))  # subtract a learned baseline b(s) = V(s), fit by MSE to G
+    normalize_returns: bool = field(True, choices=(True, False))  # standardise G (or G - b) per run per update
+    gae_lambda: float = field(1.0, ge=1.0, le=1.0)  # fixed: Monte-Carlo returns (no bootstrap, no GAE)
+    normalize_advantage: bool = field(False, choices=(False,))  # not used: see normalize_returns
 
 
 # ---------------------------------------------------------------- schedules
@@ -434,7 +458,8 @@ class RunnerConfig:
     # history, the others go on); stop_experiment fails the whole experiment
     on_divergence: str = field("stop_run", choices=("stop_run", "stop_experiment"))
     progress: str = field("auto", choices=("auto", "bar", "log", "none"))  # auto: bar on a TTY
-    # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher
+    # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher, and at most
+    # the agent's max_threads (the policy agents: 1)
     threads: Optional[int] = field(None, ge=1)
     # evaluation during training: every N episodes of each run, eval_every_episodes
     # greedy (see eval_epsilon) episodes on fresh seeds, logged per run (0: off)
@@ -523,6 +548,7 @@ SCHEMAS: dict[str, dict[str, type]] = {
         "dqn": DQNConfig,
         "ppo": PPOConfig,
         "a2c": A2CConfig,
+        "reinforce": ReinforceConfig,
     },
     "schedule": {"linear": LinearScheduleConfig, "constant": ConstantScheduleConfig},
     "runner": {"default": RunnerConfig},

@@ -118,6 +118,11 @@ class Training:
         epsilon_R = self.schedule(runner.episodes_R if self.by_episode else runner.steps_R)
         return self.agent.act(obs_RO, epsilon_R), epsilon_R
 
+    def all_envs(self, obs_REO: np.ndarray, runner: "Runner") -> tuple[np.ndarray, np.ndarray] | None:
+        """Every env's action ``(R, E)`` in one call and the (one) epsilon, for an agent that
+        takes them all (``steps_all_envs``) and needs no epsilon; None: act group by group."""
+        return None if self.uses_epsilon else (self.agent.act(obs_REO, self.no_epsilon_R), self.no_epsilon_R)
+
 
 class Evaluation:
     """Acting in evaluation: the agent's greedy action, no learning. With ``epsilon``
@@ -145,6 +150,9 @@ class Evaluation:
         if self.explore is None:
             return action_R, self.epsilon_R
         return explore(action_R, self.epsilon, self.explore.next(), self.n_actions), self.epsilon_R
+
+    def all_envs(self, obs_REO: np.ndarray, runner: "Runner") -> tuple[np.ndarray, np.ndarray] | None:
+        return (self.agent.greedy(obs_REO), self.epsilon_R) if self.explore is None else None
 
 
 # ----------------------------------------------------------------- runner
@@ -183,6 +191,8 @@ class Runner:
         self.envs_per_run = n_envs // runs
         # the sub-envs of env group e (env e of every run), one index array per group
         self._group_N = [np.arange(runs) * self.envs_per_run + e for e in range(self.envs_per_run)]
+        # an agent that takes every env of a run at once gets one act and one learn call per step
+        self._whole_step = bool(getattr(agent, "steps_all_envs", False))
         # a step budget's episode count is unknown: the arrays grow (each episode is >= 1 step)
         capacity = episodes if episodes is not None else min(steps, 1024)
         self.returns_RE = np.full((runs, capacity), np.nan)
@@ -225,10 +235,16 @@ class Runner:
         """One vector-env step. With E envs per run, env e of every run is one group of R
         rows: the agent acts on, and then learns from, group 0, 1, ..., E-1 in turn, so a run's
         E transitions of a step reach it one after another, as from one env (with E = 1 this
-        is one call each). Budgets are counted in that order, so they are exact."""
+        is one call each). Budgets are counted in that order, so they are exact. An agent
+        with ``steps_all_envs`` acts on all E groups in one call and learns from them in one
+        call after the counting, its masks the same as group by group."""
         obs_REO = self._by_run(self.obs_NO)
-        acted = [self.acting(obs_REO[:, e], self) for e in range(self.envs_per_run)]
-        action_RE = np.stack([a for a, _ in acted], axis=1)
+        whole = self.acting.all_envs(obs_REO, self) if self._whole_step else None
+        if whole is not None:
+            action_RE, epsilons = whole[0], [whole[1]] * self.envs_per_run
+        else:
+            acted = [self.acting(obs_REO[:, e], self) for e in range(self.envs_per_run)]
+            action_RE, epsilons = np.stack([a for a, _ in acted], axis=1), [eps for _, eps in acted]
         next_obs_NO, reward_N, term_N, trunc_N, _ = self.env.step(action_RE.reshape(-1))
         self.vector_steps += 1
         was_reset_RE = self._by_run(self.autoreset_N)
@@ -236,17 +252,24 @@ class Runner:
         self.obs_NO = next_obs_NO
         step = (obs_REO, action_RE, self._by_run(reward_N), self._by_run(next_obs_NO), self._by_run(term_N),
                 self._by_run(trunc_N))
+        learn_each = self.acting.learns and not self._whole_step
         ended: list[tuple[np.ndarray, np.ndarray]] = []
-        for e, (_, epsilon_R) in enumerate(acted):
-            ended += self._group(e, *(x[:, e] for x in step), ~was_reset_RE[:, e], epsilon_R)
+        mask_RE = np.zeros(action_RE.shape, dtype=bool)
+        for e, epsilon_R in enumerate(epsilons):
+            mask_RE[:, e], done = self._group(e, *(x[:, e] for x in step), ~was_reset_RE[:, e], epsilon_R, learn_each)
+            ended += done
+        if self.acting.learns and self._whole_step:
+            self._learn(Transitions(*step, mask_RE & self.learning_R[:, None]))
         if ended:
             self.callbacks.on_episodes(self, *(np.concatenate(parts) for parts in zip(*ended)))
         self.callbacks.on_step(self)
 
-    def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R, epsilon_R):
-        """Env e of every run: learn, count, end episodes; returns the (runs, episodes) that ended."""
+    def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R, epsilon_R,
+               learn: bool = True):
+        """Env e of every run: learn (if ``learn``), count, end episodes; returns the mask of
+        its transitions and the (runs, episodes) that ended."""
         mask_R = self.live_R & fresh_R  # an autoreset step or a run past its budget is no transition
-        if self.acting.learns:
+        if learn:
             self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R))
         n = self._group_N[e]
         self.ep_return_N[n] += np.where(mask_R, reward_R, 0.0)
@@ -256,7 +279,7 @@ class Runner:
         ended = [self._end_episodes(done_R, epsilon_R, n)] if done_R.any() else []
         if self.steps is not None:  # a run's N-th transition ends its budget (after its episode's end, if it was one)
             self.live_R &= self.steps_R < self.steps
-        return ended
+        return mask_R, ended
 
     def _grow(self) -> None:
         """Doubles the per-episode arrays (step budgets only; at most ``steps`` episodes)."""

@@ -37,7 +37,7 @@ def test_loss_and_gradients_equal_a_plain_actor_critic_for_every_run():
     def loss(net, *args):
         return a2c_loss(net, *args, normalize=False, vf_coef=0.5, ent_coef=0.01)
 
-    loss_R, grad_RP = agent.net.value_and_grad(agent.params, loss, obs, action, adv, ret, torch.ones(R, B))
+    loss_R, grad_RP, _ = agent.net.batched_value_and_grad(agent.params, loss, obs, action, adv, ret, torch.ones(R, B))
     grads = agent.net.module_views(grad_RP)
     for k in range(R):
         module = agent.net.run_module(agent.params, k)
@@ -87,3 +87,30 @@ def test_a2c_learns_batch_invariant_and_resumes_bit_identically(tmp_path):
     resumed.restore(state)
     np.testing.assert_array_equal(resumed.run().returns_RE, reference.returns_RE)
     np.testing.assert_array_equal(again.agent.params.numpy(), reference_built.agent.params.numpy())
+
+
+def test_a_shared_trunk_is_one_network_with_the_value_as_its_last_output(tmp_path):
+    from rl_lab.agents.policy import SharedActorCritic
+    from rl_lab.saving import save_agents
+
+    built = small("agent.share_trunk=true", runs=2)
+    agent = built.agent
+    assert isinstance(agent.net.module, SharedActorCritic)
+    assert sorted({n.split(".")[0] for n in agent.net.names}) == ["body"]
+    head = agent.net.module_views(agent.params)["body.head.weight"]  # (R, A + 1, hidden)
+    # orthogonal init: the actor's rows at gain 0.01, the critic's row at gain 1 (unit norm)
+    np.testing.assert_allclose(torch.linalg.vector_norm(head[:, -1], dim=-1).numpy(), 1.0, rtol=1e-5)
+    assert torch.linalg.vector_norm(head[:, :-1], dim=-1).max() < 0.011
+    before = agent.params.clone()
+    runner_of(built, 200).run()
+    assert agent.updates >= 20 and not torch.equal(before, agent.params)
+    x = torch.randn(5, 4)
+    path = save_agents(agent, tmp_path, agent_name="a2c", seeds=built.seeds)[1]
+    module = SharedActorCritic(agent.net.module.body.__class__(4, 3, hidden=[64, 64], activation="tanh"))
+    loaded = torch.load(path, weights_only=True)
+    module.load_state_dict({k: v for k, v in loaded.items() if k in module.state_dict()})
+    logits, value = module(x)
+    with torch.no_grad():
+        want_logits, want_value = agent.net.run_forward(agent.param_views, x.expand(2, 5, 4))
+    np.testing.assert_allclose(logits.detach().numpy(), want_logits[1].numpy(), rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(value.detach().numpy(), want_value[1].numpy(), rtol=1e-5, atol=1e-6)

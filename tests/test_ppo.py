@@ -53,7 +53,9 @@ def test_loss_and_gradients_equal_a_plain_single_run_ppo_for_every_run():
     def loss(net, *args):
         return ppo_loss(net, *args, normalize=True, clip_vf=0.3, vf_coef=0.5, ent_coef=0.01)
 
-    loss_R, grad_RP = agent.net.value_and_grad(agent.params, loss, obs, action, logp_old, adv, ret, value_old, w, clip)
+    # the path training takes: all runs in one batched computation, autograd of the summed losses
+    loss_R, grad_RP, _ = agent.net.batched_value_and_grad(agent.params, loss, obs, action, logp_old, adv, ret,
+                                                          value_old, w, clip)
     grads = agent.net.module_views(grad_RP)
     for k in range(R):
         module = agent.net.run_module(agent.params, k)  # a plain ActorCritic holding run k's weights
@@ -103,7 +105,7 @@ def test_resume_mid_rollout_is_bit_identical(tmp_path):
     checkpoints = RecordedCheckpoints(tmp_path, every=5)
     runner_of(first, 200, [checkpoints]).run()
     state = checkpoints.saved[0]
-    assert state["agent"]["updates"] >= 1 and state["agent"]["rollout_pos"] != [0, 0]  # inside a later rollout
+    assert state["agent"]["updates"] >= 1 and state["agent"]["rollout_pos"] != 0  # inside a later rollout
     _, again = small(runs=2, steps=200)
     resumed = runner_of(again, 200)
     resumed.restore(state)
@@ -131,12 +133,38 @@ def test_a_run_saved_loads_into_a_plain_actor_critic(tmp_path):
     np.testing.assert_allclose(logits.detach().numpy(), stacked[1].numpy(), rtol=1e-5, atol=1e-7)
 
 
-def test_the_cli_says_the_schedule_is_not_used(tmp_path):
+def test_the_cli_says_the_schedule_is_not_used_and_runs_one_torch_thread(tmp_path):
     from tests.conftest import rl_lab_cli
+    from tests.test_sweeps import parents_and_children
 
-    proc = rl_lab_cli("agent=ppo", "runner.runs=2", "runner.steps=64", "runner.episodes=null", "agent.n_steps=8",
-                      "agent.batch_size=8", "runner.eval_episodes=2", "tracking.enabled=false", "runner.progress=none",
-                      f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    common = ("agent=ppo", "runner.runs=2", "runner.steps=64", "runner.episodes=null", "agent.n_steps=8",
+              "agent.batch_size=8", "runner.eval_episodes=2", f"tracking.uri={uri}", "runner.progress=none")
+    proc = rl_lab_cli(*common, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "schedule=linear: not used (ppo explores through its policy" in proc.stdout
     assert "2 runs x 64 env steps" in proc.stdout
+    # the policy agents' max_threads caps the default (all cores); runner.threads overrides it
+    proc = rl_lab_cli(*common, "runner.threads=3", f"hydra.run.dir={tmp_path / 'run3'}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    _, parents, _ = parents_and_children(uri)
+    assert sorted(p.data.tags["rl_lab.threads"] for p in parents) == ["1", "3"]
+
+
+def test_target_kl_stops_each_runs_update_on_its_own():
+    """A tiny target_kl ends every run's updates early (SB3's rule) and changes the weights; a
+    huge one never triggers and changes nothing; a run's stops do not depend on its neighbours."""
+    _, base = small(runs=3, steps=200)
+    runner_of(base, 200).run()
+    _, huge = small("agent.target_kl=1000", runs=3, steps=200)
+    runner_of(huge, 200).run()
+    np.testing.assert_array_equal(huge.agent.params.numpy(), base.agent.params.numpy())
+    assert (huge.agent.kl_stops_R == 0).all()
+    _, tiny = small("agent.target_kl=1e-6", runs=3, steps=200)
+    runner_of(tiny, 200).run()
+    assert (tiny.agent.kl_stops_R >= 1).all() and (tiny.agent.kl_stops_R <= tiny.agent.updates).all()
+    assert not np.array_equal(tiny.agent.params.numpy(), base.agent.params.numpy())
+    _, pair = small("agent.target_kl=1e-6", "runner.seed=1", runs=2, steps=200)
+    runner_of(pair, 200).run()  # run 1 of seeds 1-2 is run 2 of seeds 0-2
+    assert pair.agent.kl_stops_R[1] == tiny.agent.kl_stops_R[2]
+    np.testing.assert_array_equal(pair.agent.params[1].numpy(), tiny.agent.params[2].numpy())

@@ -287,3 +287,50 @@ def test_build_network_fills_sizes_and_names_the_key_on_errors():
         with pytest.raises(ConfigError, match=match) as info:
             build_network(spec, n_inputs=3, n_outputs=2)
         assert "\n" not in str(info.value)
+
+
+# ------------------------------------------------------------------ stacked_forward (no vmap)
+class TanhMLPByVmap(MLP):
+    """The tanh MLP with a forward of its own and no stacked_forward of its own: has_stacked_forward
+    must refuse it (it would otherwise run MLP's), so it goes through vmap."""
+
+    def forward(self, x):
+        return super().forward(x)
+
+
+def test_stacked_forward_is_used_for_exactly_the_classes_that_define_it():
+    from rl_lab.agents.policy import ActorCritic
+    from rl_lab.agents.stacked import has_stacked_forward
+
+    assert has_stacked_forward(MLP(4, 2, hidden=[8]))
+    assert not has_stacked_forward(TanhMLPByVmap(4, 2, hidden=[8]))  # its forward is not MLP's
+    assert not has_stacked_forward(QNetwork(4, 2, hidden=[8], dueling=True))  # QNetwork changes forward
+    assert not has_stacked_forward(SmallConv())
+    assert has_stacked_forward(ActorCritic(MLP(4, 2, hidden=[8]), SmallConv()))  # mixes both per child
+
+
+def test_the_batched_path_equals_vmap_per_run_for_losses_and_gradients():
+    """batched_value_and_grad through MLP.stacked_forward (bmm) against the same network run
+    through vmap (a subclass without stacked_forward), and against value_and_grad (vmap of
+    grad), on one loss written once for both shapes."""
+    fast_template = MLP(4, 3, hidden=[16, 8], activation="tanh")
+    slow_template = TanhMLPByVmap(4, 3, hidden=[16, 8], activation="tanh")
+    fast = StackedModule(module=fast_template, num_runs=R)
+    slow = StackedModule(module=slow_template, num_runs=R)
+    flat = fast.init_flat(rngs([0, 1, 2]))
+    g = torch.Generator().manual_seed(3)
+    x, y = torch.randn(R, 12, 4, generator=g), torch.randn(R, 12, 3, generator=g)
+
+    def loss(net, x_, y_):  # reduces over the batch axes only: (R, B, 3) -> (R,), (B, 3) -> ()
+        return (torch.tanh(net(x_)) - y_).square().sum(-1).mean(-1)
+
+    loss_fast, grad_fast, _ = fast.batched_value_and_grad(flat, loss, x, y)
+    loss_slow, grad_slow, _ = slow.batched_value_and_grad(flat, loss, x, y)
+    loss_vmap, grad_vmap = fast.value_and_grad(flat, loss, x, y)
+    for want_loss, want_grad in ((loss_slow, grad_slow), (loss_vmap, grad_vmap)):
+        np.testing.assert_allclose(loss_fast.numpy(), want_loss.numpy(), rtol=1e-6)
+        np.testing.assert_allclose(grad_fast.numpy(), want_grad.numpy(), rtol=1e-5, atol=1e-7)
+    with torch.no_grad():
+        out = fast.run_forward(fast.views(flat), x)
+    for k in range(R):  # and each run is the plain module with its weights
+        np.testing.assert_allclose(out[k].numpy(), fast.run_module(flat, k)(x[k]).detach().numpy(), rtol=1e-5, atol=1e-6)

@@ -10,3 +10,4 @@ agents.register("lqr", "rl_lab.agents.lqr:LQRAgent", description="DPOAC LQR cont
 agents.register("dqn", "rl_lab.agents.dqn:DQN", description="DQN, all runs batched in torch (Double, dueling, Huber, soft target options)")
 agents.register("ppo", "rl_lab.agents.ppo:PPO", description="PPO (clipped surrogate, GAE), any torch modules as actor and critic")
 agents.register("a2c", "rl_lab.agents.a2c:A2C", description="A2C (n-step or GAE advantage actor-critic), any torch modules")
+agents.register("reinforce", "rl_lab.agents.reinforce:REINFORCE", description="REINFORCE (Monte-Carlo policy gradient, optional value baseline)")

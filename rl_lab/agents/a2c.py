@@ -27,21 +27,22 @@ import numpy as np
 import torch
 
 from rl_lab.agents.policy import PolicyAgent
+from rl_lab.agents.ppo import normalized, weighted_mean
 from rl_lab.agents.returns import gae
 
 
 def a2c_loss(net, obs, action, adv, ret, w, *, normalize: bool, vf_coef: float, ent_coef: float) -> torch.Tensor:
-    """One run's A2C loss on its rollout (``w``: 1 for a transition, 0 for padding)."""
+    """The A2C loss on each run's rollout (``w``: 1 for a transition, 0 for padding); the batch
+    is every argument's last axis: ``(R, B)`` arguments give the ``(R,)`` losses, ``(B,)`` one run's."""
     logits, value = net(obs)
     logp_all = torch.log_softmax(logits, dim=-1)
     logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-    n = w.sum().clamp(min=1.0)
+    n = w.sum(-1).clamp(min=1.0)
     if normalize:
-        mean = (adv * w).sum() / n
-        adv = (adv - mean) / (torch.sqrt(((adv - mean) ** 2 * w).sum() / (n - 1.0).clamp(min=1.0)) + 1e-8)
-    policy_loss = -(adv.detach() * logp * w).sum() / n
-    value_loss = (((ret - value) ** 2) * w).sum() / n
-    entropy = (-(logp_all.exp() * logp_all).sum(-1) * w).sum() / n
+        adv = normalized(adv, w, n)
+    policy_loss = weighted_mean(-adv.detach() * logp, w, n)
+    value_loss = weighted_mean((ret - value) ** 2, w, n)
+    entropy = weighted_mean(-(logp_all.exp() * logp_all).sum(-1), w, n)
     return policy_loss + vf_coef * value_loss - ent_coef * entropy
 
 

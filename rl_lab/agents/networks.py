@@ -67,6 +67,15 @@ class MLP(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.head(self.features(x))
 
+    def stacked_forward(self, p: Mapping[str, torch.Tensor], x_RBI: torch.Tensor) -> torch.Tensor:
+        """R runs at once (:func:`rl_lab.agents.stacked.has_stacked_forward`): ``p`` holds
+        each layer's weight as ``(R, in, out)`` and bias ``(R, out)``, so a layer is one
+        ``baddbmm``; the same numbers as :meth:`forward` per run, without ``vmap``."""
+        h = x_RBI
+        for i in range(len(self.trunk)):
+            h = self.act.forward(torch.baddbmm(p[f"trunk.{i}.bias"].unsqueeze(1), h, p[f"trunk.{i}.weight"]))
+        return torch.baddbmm(p["head.bias"].unsqueeze(1), h, p["head.weight"])
+
 
 class QNetwork(MLP):
     """MLP Q(s, .): the CartPole article's DQN is ``QNetwork(4, 2, [128, 128])``, the same

@@ -4,7 +4,8 @@ the runs, acting by sampling its policy, and a rollout buffer of every run's env
 The actor maps an observation to action logits (a categorical policy over a
 ``Discrete`` space), the critic to a value; each is a module built from
 ``agent.network`` (a Hydra ``_target_``, :func:`rl_lab.agents.networks.build_network`)
-with the sizes filled in, and both live in one :class:`ActorCritic` whose R
+with the sizes filled in (with ``agent.share_trunk`` one module with both
+outputs, :class:`SharedActorCritic`), and both live in one :class:`ActorCritic` whose R
 copies are one :class:`~rl_lab.agents.stacked.StackedModule` (one flat
 ``(R, P)`` tensor, one per-run Adam).
 
@@ -15,11 +16,16 @@ seed. ``greedy`` plays the most probable action. The epsilon schedule does not
 apply: these agents explore through their policy (``uses_epsilon = False``;
 the runner records no epsilon for them).
 
-**The rollout.** The runner hands over env e of every run, e = 0..E-1, one
-call each per vector step (:mod:`rl_lab.runner`); the buffer is a
-``(R, T, E)`` grid of those calls, filled for ``n_steps`` vector steps, then
-the subclass's :meth:`PolicyAgent.update` runs on the whole grid and the
-buffer starts again. A cell that is not a transition (an autoreset step, a run
+**All envs at once** (``steps_all_envs``). The runner hands over every env of
+every run in one ``act`` and one ``learn`` call per vector step, ``(R, E, ...)``
+arrays (:mod:`rl_lab.runner`); run k's uniforms are read E per step, in env
+order, so its actions are those of E calls of one. The forward pass and the
+loss run over the run axis without ``vmap`` where the networks allow it
+(:meth:`~rl_lab.agents.stacked.StackedModule.batched_value_and_grad`).
+
+**The rollout.** The buffer is a ``(R, T, E)`` grid of those calls, filled for
+``n_steps`` vector steps, then the subclass's :meth:`PolicyAgent.update` runs on
+the whole grid and the buffer starts again. A cell that is not a transition (an autoreset step, a run
 past its budget or stopped learning) is kept with weight 0 and cuts the return
 recursions (:mod:`rl_lab.agents.returns`).
 
@@ -42,11 +48,12 @@ from torch import nn
 
 from rl_lab.agents.base import Agent, Transitions, UniformStreams, require_discrete
 from rl_lab.agents.networks import build_network
-from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device
+from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stacked_call,
+                                   sub_params)
 
 
 class ActorCritic(nn.Module):
-    """One run's policy and value: ``forward(x) -> (logits (B, A), value (B,))``."""
+    """One run's policy and value, two networks: ``forward(x) -> (logits (B, A), value (B,))``."""
 
     def __init__(self, actor: nn.Module, critic: nn.Module):
         super().__init__()
@@ -54,6 +61,37 @@ class ActorCritic(nn.Module):
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return self.actor(x), self.critic(x).squeeze(-1)
+
+    def stacked_forward(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """R runs at once: each network through its own ``stacked_forward`` or ``vmap``."""
+        return (stacked_call(self.actor, sub_params(p, "actor"), x_R),
+                stacked_call(self.critic, sub_params(p, "critic"), x_R).squeeze(-1))
+
+    def policy(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> torch.Tensor:
+        """The logits alone (acting needs no value)."""
+        return stacked_call(self.actor, sub_params(p, "actor"), x_R)
+
+
+class SharedActorCritic(nn.Module):
+    """One run's policy and value from one network with ``A + 1`` outputs (``agent.share_trunk``):
+    its trunk is shared and its output layer holds the actor's ``A`` logits and the critic's
+    value, which is the same as two linear heads on shared features (Stable-Baselines3's
+    ``share_features_extractor``, Mnih et al. 2016's A3C network)."""
+
+    def __init__(self, body: nn.Module):
+        super().__init__()
+        self.body = body
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.body(x)
+        return out[..., :-1], out[..., -1]
+
+    def stacked_forward(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = stacked_call(self.body, sub_params(p, "body"), x_R)
+        return out[..., :-1], out[..., -1]
+
+    def policy(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> torch.Tensor:
+        return self.stacked_forward(p, x_R)[0]
 
 
 def orthogonal(rng: np.random.Generator, shape: tuple[int, int], gain: float) -> np.ndarray:
@@ -72,6 +110,10 @@ class PolicyAgent(Agent):
 
     uses_epsilon = False  # the runner passes no schedule's epsilon: the policy explores
     wants_envs_per_run = True  # the rollout grid has one column per env of a run
+    steps_all_envs = True  # act, greedy and learn take every env of a run at once: (R, E, ...) arrays
+    # one torch thread unless runner.threads says otherwise: these ops are too small for a second
+    # OpenMP thread to pay, and with the other core busy one step took 35x longer on 2 threads
+    max_threads = 1
 
     def __init__(self, *, envs_per_run: int = 1, **kwargs: Any):
         super().__init__(**kwargs)
@@ -80,17 +122,18 @@ class PolicyAgent(Agent):
         self.n_obs = int(np.prod(self.observation_space.shape))
         self.envs_per_run = envs_per_run
         self.device = resolve_device(cfg.device)
-        template = ActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions),
-                               build_network(cfg.network, n_inputs=self.n_obs, n_outputs=1))
+        template = self._template()
         self.net = StackedModule(module=template, num_runs=self.num_runs, device=self.device)
         # independent child streams per run: weights, actions, minibatch shuffling
         children = [rng.spawn(3) for rng in self.rngs]
         self.params = self._init_params([ch[0] for ch in children])
+        self.param_views = self.net.views(self.params)  # the params change in place only: views stay valid
         self.grads, self.exp_avg, self.exp_avg_sq = (self.net.zeros() for _ in range(3))
         self.adam_steps = torch.zeros(self.num_runs, device=self.device)
         self.adam = StackedAdam(params=self.params, grads=self.grads, exp_avg=self.exp_avg, exp_avg_sq=self.exp_avg_sq,
                                 steps=self.adam_steps, offsets=self.net.offsets, eps=cfg.adam_eps)
-        self._act_u = UniformStreams([ch[1] for ch in children], per_step=1)
+        # one uniform per env per vector step, env-major within a step: E calls of one read each
+        self._act_u = UniformStreams([ch[1] for ch in children], per_step=envs_per_run, block=max(1, 4096 // envs_per_run))
         # one uniform per rollout cell per epoch; their argsort is the epoch's order
         self._shuffle_u = UniformStreams([ch[2] for ch in children], per_step=cfg.n_steps * envs_per_run, block=64)
         self.env_steps_R = np.zeros(self.num_runs, dtype=np.int64)  # transitions learned from (the schedules' n)
@@ -98,21 +141,40 @@ class PolicyAgent(Agent):
         self._new_rollout()
 
     # ------------------------------------------------------------ set-up
+    def _template(self) -> nn.Module:
+        """One run's :class:`ActorCritic` (or :class:`SharedActorCritic` with ``agent.share_trunk``)."""
+        cfg = self.config
+        if getattr(cfg, "share_trunk", False):
+            return SharedActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions + 1))
+        return ActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions),
+                           build_network(cfg.network, n_inputs=self.n_obs, n_outputs=1))
+
     def _init_params(self, rngs: list[np.random.Generator]) -> torch.Tensor:
         flat = self.net.init_flat(rngs)
         if not self.config.ortho_init:
             return flat
         out = flat.detach().cpu().numpy().astype(np.float64)
         linears = {name: m for name, m in self.net.module.named_modules() if isinstance(m, nn.Linear)}
-        last = {part: [n for n in linears if n.startswith(part + ".")][-1] for part in ("actor", "critic")}
-        gains = {n: 0.01 if n == last["actor"] else 1.0 if n == last["critic"] else np.sqrt(2) for n in linears}
+        parts = ("body",) if isinstance(self.net.module, SharedActorCritic) else ("actor", "critic")
+        last = {part: [n for n in linears if n.startswith(part + ".")][-1] for part in parts}
+        # (name, rows, gain) blocks: the trunks sqrt(2), the actor's output 0.01, the critic's 1 (a shared
+        # output layer: its first A rows are the actor's, its last row the critic's)
+        blocks = []
+        for name, layer in linears.items():
+            rows = layer.weight.shape[0]
+            if name == last.get("body"):
+                blocks += [(name, slice(0, rows - 1), 0.01), (name, slice(rows - 1, rows), 1.0)]
+            else:
+                gain = 0.01 if name == last.get("actor") else 1.0 if name == last.get("critic") else np.sqrt(2)
+                blocks.append((name, slice(0, rows), gain))
         cols = {n: (a, b) for n, a, b in zip(self.net.names, self.net.offsets[:-1], self.net.offsets[1:])}
         for k, rng in enumerate(rngs):
             rng = np.random.default_rng(rng.integers(2**63))  # a child of the init stream: init_flat's draws stay
-            for name, layer in linears.items():
+            for name, rows, gain in blocks:
+                w = linears[name].weight
                 a, b = cols[f"{name}.weight"]
-                w = orthogonal(rng, tuple(layer.weight.shape), gains[name])  # (out, in), stored (in, out)
-                out[k, a:b] = w.T.reshape(-1)
+                stored = out[k, a:b].reshape(w.shape[1], w.shape[0])  # (in, out): a view into the row
+                stored[:, rows] = orthogonal(rng, (rows.stop - rows.start, w.shape[1]), gain).T
                 a, b = cols[f"{name}.bias"]
                 out[k, a:b] = 0.0
         return torch.as_tensor(out, dtype=flat.dtype, device=self.device)
@@ -123,42 +185,55 @@ class PolicyAgent(Agent):
                     "action": np.zeros((R, T, E), np.int64), "reward": np.zeros((R, T, E)),
                     "terminated": np.zeros((R, T, E), bool), "ended": np.ones((R, T, E), bool),
                     "valid": np.zeros((R, T, E), bool)}
-        self.t = self.e = 0
+        self.t = 0
 
     # ------------------------------------------------------------ acting
-    def _logits(self, obs_RO: np.ndarray) -> torch.Tensor:
-        x = torch.as_tensor(np.array(obs_RO, dtype=np.float32).reshape(self.num_runs, -1, self.n_obs), device=self.device)
+    def _logits(self, obs: np.ndarray) -> torch.Tensor:
+        """``(R, B, A)`` logits of ``(R, B, ...)`` or ``(R, ...)`` observations (B = 1)."""
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(self.num_runs, -1, self.n_obs), device=self.device)
         with torch.no_grad():
-            logits, _ = self.net.apply(self.params, x)
-        return logits[:, 0]
+            return self.net.device_module.policy(self.param_views, x)
 
-    def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
-        probs_RA = torch.softmax(self._logits(obs_RO).double(), dim=-1).cpu().numpy()
-        u_R = self._act_u.next()[:, 0]
-        return np.minimum((probs_RA.cumsum(axis=1) <= u_R[:, None]).sum(axis=1), self.n_actions - 1)
+    def _shaped(self, action_RB: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """Actions ``(R, E)`` for ``(R, E, ...)`` observations, ``(R,)`` for ``(R, ...)``."""
+        per_env = np.ndim(obs) > 1 + len(self.observation_space.shape)
+        return action_RB if per_env else action_RB[:, 0]
 
-    def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
-        return self._logits(obs_RO).argmax(dim=-1).cpu().numpy()
+    def act(self, obs_REO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
+        """Samples every env's action (``(R, E, ...)`` observations, or ``(R, ...)`` with
+        one env per run) from its policy, by inverse CDF from the run's own stream."""
+        probs_REA = torch.softmax(self._logits(obs_REO).double(), dim=-1).cpu().numpy()
+        u_RE = self._act_u.next()
+        if probs_REA.shape[1] != u_RE.shape[1]:
+            raise ValueError(f"{self.config.name} acts on all {self.envs_per_run} envs of each run at once, "
+                             f"got {probs_REA.shape[1]}")
+        action_RE = np.minimum((probs_REA.cumsum(axis=2) <= u_RE[:, :, None]).sum(axis=2), self.n_actions - 1)
+        return self._shaped(action_RE, obs_REO)
+
+    def greedy(self, obs_REO: np.ndarray) -> np.ndarray:
+        return self._shaped(self._logits(obs_REO).argmax(dim=-1).cpu().numpy(), obs_REO)
 
     # ------------------------------------------------------------ learning
     def learn(self, batch: Transitions) -> None:
-        b, t, e, valid = self.buf, self.t, self.e, np.asarray(batch.mask_R, dtype=bool)
-        b["obs"][:, t, e] = np.asarray(batch.obs_RO).reshape(self.num_runs, -1)
-        b["next_obs"][:, t, e] = np.asarray(batch.next_obs_RO).reshape(self.num_runs, -1)
-        b["action"][:, t, e] = batch.action_R
-        b["reward"][:, t, e] = np.where(valid, batch.reward_R, 0.0)
-        b["terminated"][:, t, e] = batch.terminated_R & valid
-        b["ended"][:, t, e] = batch.terminated_R | batch.truncated_R | ~valid
-        b["valid"][:, t, e] = valid
-        self.env_steps_R += valid
-        self.e += 1
-        if self.e == self.envs_per_run:
-            self.e, self.t = 0, self.t + 1
-            if self.t == self.config.n_steps:
-                if b["valid"].any():
-                    self.update()
-                    self.updates += 1
-                self._new_rollout()
+        """One vector step of every env of every run (``(R, E, ...)`` arrays, or ``(R, ...)``
+        with one env per run) into the rollout's column t; the update when it is full."""
+        b, t, R, E = self.buf, self.t, self.num_runs, self.envs_per_run
+        valid = np.asarray(batch.mask_R, dtype=bool).reshape(R, E)
+        term, trunc = (np.asarray(x, dtype=bool).reshape(R, E) for x in (batch.terminated_R, batch.truncated_R))
+        b["obs"][:, t] = np.asarray(batch.obs_RO).reshape(R, E, -1)
+        b["next_obs"][:, t] = np.asarray(batch.next_obs_RO).reshape(R, E, -1)
+        b["action"][:, t] = np.asarray(batch.action_R).reshape(R, E)
+        b["reward"][:, t] = np.where(valid, np.asarray(batch.reward_R).reshape(R, E), 0.0)
+        b["terminated"][:, t] = term & valid
+        b["ended"][:, t] = term | trunc | ~valid
+        b["valid"][:, t] = valid
+        self.env_steps_R += valid.sum(axis=1)
+        self.t += 1
+        if self.t == self.config.n_steps:
+            if b["valid"].any():
+                self.update()
+                self.updates += 1
+            self._new_rollout()
 
     def update(self) -> None:
         raise NotImplementedError
@@ -170,8 +245,9 @@ class PolicyAgent(Agent):
         R = self.num_runs
         flat = {k: torch.as_tensor(v.reshape(R, -1, *v.shape[3:]), device=self.device) for k, v in self.buf.items()}
         with torch.no_grad():
-            logits, value = self.net.apply(self.params, flat["obs"])
-            _, next_value = self.net.apply(self.params, flat["next_obs"])
+            p = self.param_views
+            logits, value = self.net.run_forward(p, flat["obs"])
+            _, next_value = self.net.run_forward(p, flat["next_obs"])
             logp = torch.log_softmax(logits, dim=-1).gather(-1, flat["action"].unsqueeze(-1)).squeeze(-1)
         valid = flat["valid"]
         flat.update(value=value * valid, next_value=next_value * valid, logp=logp)
@@ -187,14 +263,21 @@ class PolicyAgent(Agent):
         return initial * (final_fraction + (1.0 - final_fraction) * remaining)
 
     def gradient_step(self, loss_fn, args_R: tuple[torch.Tensor, ...], step_R: np.ndarray, lr_R: np.ndarray,
-                      optimizer: Any = None) -> torch.Tensor:
+                      optimizer: Any = None, veto: Any = None) -> dict[str, torch.Tensor]:
         """Every run's loss, its own gradient, clipping, and its own optimizer step (Adam, or
-        ``optimizer``) where ``step_R``; a run whose loss is not finite takes no step."""
-        loss_R, _ = self.net.value_and_grad(self.params, loss_fn, *args_R, grad_RP=self.grads)
+        ``optimizer``) where ``step_R``; a run whose loss is not finite takes no step.
+        ``loss_fn(net, *args_R)`` sees every run at once (``(R, B, ...)`` arguments, ``net``
+        the stacked forward) and returns the ``(R,)`` losses, or a dict of ``(R,)`` terms
+        with them under ``"loss"``, reducing over the batch axis only
+        (:meth:`StackedModule.batched_value_and_grad`). ``veto(terms) -> (R,) bool``: runs
+        that take no step on this batch after all (PPO's target-KL stop). Returns the terms."""
+        loss_R, _, terms = self.net.batched_value_and_grad(self.params, loss_fn, *args_R, grad_RP=self.grads)
+        if veto is not None:
+            step_R = step_R & ~veto(terms)
         if self.config.max_grad_norm is not None:
             clip_grad_norm_(self.net, self.grads, self.config.max_grad_norm)
-        (optimizer or self.adam).step(step_R & np.isfinite(loss_R.detach().cpu().numpy()), lr_R)
-        return loss_R
+        (optimizer or self.adam).step(step_R & np.isfinite(loss_R.cpu().numpy()), lr_R)
+        return terms
 
     def shuffled(self) -> np.ndarray:
         """(R, T E): a permutation of the rollout's cells per run (the argsort of that run's
@@ -232,12 +315,12 @@ class PolicyAgent(Agent):
     def checkpoint_state(self) -> dict[str, Any]:
         """:meth:`state_dict` plus the rollout in progress: a resumed run continues exactly."""
         return {**self.state_dict(), "rollout": {k: v.copy() for k, v in self.buf.items()},
-                "rollout_pos": [self.t, self.e], "updates": self.updates}
+                "rollout_pos": self.t, "updates": self.updates}
 
     def load_checkpoint_state(self, state: dict[str, Any]) -> None:
         self.load_state_dict(state)
         self.buf = {k: np.array(v) for k, v in state["rollout"].items()}
-        self.t, self.e = (int(x) for x in state["rollout_pos"])
+        self.t = int(state["rollout_pos"])
         self.updates = int(state["updates"])
 
     def torch_state_dict(self, k: int) -> dict[str, torch.Tensor]:

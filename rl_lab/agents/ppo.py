@@ -15,12 +15,19 @@ with r = pi(a|s) / pi_old(a|s), A normalised over the minibatch when
 ``normalize_advantage``, and the value loss optionally clipped around the
 rollout's values (``clip_range_vf``). Step size and clip range decay linearly
 to ``lr_end_fraction`` / ``clip_end_fraction`` of their start over
-``decay_steps`` transitions (SB3's ``linear_schedule``). Every run has its own
-gradient, clipping and Adam step (:mod:`rl_lab.agents.stacked`); a minibatch
-cell that is not a transition has weight 0.
+``decay_steps`` transitions (SB3's ``linear_schedule``). With ``target_kl``, a
+run whose approximate KL divergence from the rollout's policy,
+mean((r - 1) - log r), passes 1.5 target_kl on a minibatch takes no step on it
+and ends its update there (SB3's rule; CleanRL checks once per epoch). Every
+run has its own gradient, clipping, Adam step and KL stop
+(:mod:`rl_lab.agents.stacked`); a minibatch cell that is not a transition has
+weight 0. The loss is written once for all runs: its arguments carry the run
+axis, and it reduces over the batch axis only.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,31 +37,62 @@ from rl_lab.agents.returns import gae
 
 
 def weighted_mean(x: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    return (x * w).sum() / n
+    """The mean over the last (batch) axis of the cells with weight ``w``; ``n = sum w``."""
+    return (x * w).sum(-1) / n
 
 
-def ppo_loss(net, obs, action, logp_old, adv, ret, value_old, w, clip, *, normalize: bool, clip_vf: float | None,
-             vf_coef: float, ent_coef: float) -> torch.Tensor:
-    """One run's PPO loss on one minibatch (``w``: 1 for a transition, 0 for padding)."""
+def normalized(adv: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """SB3's ``(A - mean) / (std + 1e-8)`` over the weighted cells of the last axis, std with
+    Bessel's correction."""
+    mean = weighted_mean(adv, w, n).unsqueeze(-1)
+    std = torch.sqrt(((adv - mean) ** 2 * w).sum(-1) / (n - 1.0).clamp(min=1.0)).unsqueeze(-1)
+    return (adv - mean) / (std + 1e-8)
+
+
+def ppo_terms(net, obs, action, logp_old, adv, ret, value_old, w, clip, *, normalize: bool, clip_vf: float | None,
+              vf_coef: float, ent_coef: float) -> dict[str, torch.Tensor]:
+    """The PPO loss on one minibatch per run (``w``: 1 for a transition, 0 for padding), with its
+    parts and the approximate KL divergence of the new policy from the rollout's. Every argument
+    has the batch as its last axis (``obs``: second to last), and ``clip`` one value per run:
+    ``(R, B)`` arguments give ``(R,)`` terms, one per run, ``(B,)`` one run's."""
     logits, value = net(obs)
     logp_all = torch.log_softmax(logits, dim=-1)
     logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
-    n = w.sum().clamp(min=1.0)
-    if normalize:  # SB3: (A - mean) / (std + 1e-8), std with Bessel's correction
-        mean = weighted_mean(adv, w, n)
-        std = torch.sqrt(((adv - mean) ** 2 * w).sum() / (n - 1.0).clamp(min=1.0))
-        adv = (adv - mean) / (std + 1e-8)
-    ratio = torch.exp(logp - logp_old)
-    policy_loss = weighted_mean(torch.maximum(-adv * ratio, -adv * torch.clamp(ratio, 1.0 - clip, 1.0 + clip)), w, n)
+    n = w.sum(-1).clamp(min=1.0)
+    if normalize:
+        adv = normalized(adv, w, n)
+    log_ratio = logp - logp_old
+    ratio = torch.exp(log_ratio)
+    c = clip.unsqueeze(-1)
+    policy_loss = weighted_mean(torch.maximum(-adv * ratio, -adv * torch.clamp(ratio, 1.0 - c, 1.0 + c)), w, n)
     if clip_vf is not None:
         value = value_old + torch.clamp(value - value_old, -clip_vf, clip_vf)
     value_loss = weighted_mean((ret - value) ** 2, w, n)  # SB3's F.mse_loss(returns, values)
     entropy = weighted_mean(-(logp_all.exp() * logp_all).sum(-1), w, n)
-    return policy_loss + vf_coef * value_loss - ent_coef * entropy
+    # Schulman's k3 estimator of KL(old || new), as SB3 and CleanRL: mean((r - 1) - log r)
+    approx_kl = weighted_mean((ratio - 1.0) - log_ratio, w, n).detach()
+    return {"loss": policy_loss + vf_coef * value_loss - ent_coef * entropy, "approx_kl": approx_kl}
+
+
+def ppo_loss(net, *args, **kwargs) -> torch.Tensor:
+    """:func:`ppo_terms`' loss alone."""
+    return ppo_terms(net, *args, **kwargs)["loss"]
 
 
 class PPO(PolicyAgent):
     """Clipped-surrogate PPO over a categorical policy; see the module docstring."""
+
+    def __init__(self, **kwargs: Any):
+        super().__init__(**kwargs)
+        self.kl_stops_R = np.zeros(self.num_runs, dtype=np.int64)  # updates each run ended early on target_kl
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "kl_stops_R": self.kl_stops_R.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if "kl_stops_R" in state:
+            self.kl_stops_R[...] = np.asarray(state["kl_stops_R"])
 
     def update(self) -> None:
         cfg = self.config
@@ -69,19 +107,30 @@ class PPO(PolicyAgent):
         lr_R = self.step_size(cfg.lr, cfg.lr_end_fraction)
         clip_R = torch.as_tensor(self.step_size(cfg.clip_range, cfg.clip_end_fraction), dtype=torch.float32,
                                  device=self.device)
-        # a run steps if it has transitions in the minibatch (a run that stopped learning has none)
         batch = min(cfg.batch_size, M)
+        going_R = np.ones(R, dtype=bool)  # false once a run's KL passed 1.5 target_kl: its update ends there
 
-        def loss(net, *args):
-            return ppo_loss(net, *args, normalize=cfg.normalize_advantage, clip_vf=cfg.clip_range_vf,
-                            vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
+        def terms(net, *args):
+            return ppo_terms(net, *args, normalize=cfg.normalize_advantage, clip_vf=cfg.clip_range_vf,
+                             vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
+
+        def kl_stop(terms: dict[str, torch.Tensor]) -> np.ndarray:
+            # SB3: a minibatch whose KL before its step passes 1.5 target_kl is not stepped on, and
+            # the run's update ends there (its later minibatches and epochs are skipped)
+            stop_R = going_R & (terms["approx_kl"].cpu().numpy() > 1.5 * cfg.target_kl)
+            going_R[stop_R] = False
+            self.kl_stops_R += stop_R
+            return stop_R
 
         for _ in range(cfg.n_epochs):
+            if not going_R.any():
+                break
             order = torch.as_tensor(self.shuffled(), device=self.device)
             for start in range(0, M - batch + 1, batch):
                 idx = order[:, start : start + batch]
                 pick = lambda x: x.gather(1, idx if x.ndim == 2 else idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))  # noqa: E731
                 args = (pick(ro["obs"]), pick(ro["action"]), pick(ro["logp"]), pick(adv), pick(ret), pick(ro["value"]),
                         pick(w), clip_R)
-                step_R = (args[6].sum(dim=1) > 0).cpu().numpy()
-                self.gradient_step(loss, args, step_R, lr_R)
+                # a run steps if it has transitions in the minibatch (a run that stopped learning has none)
+                step_R = going_R & (args[6].sum(dim=1) > 0).cpu().numpy()
+                self.gradient_step(terms, args, step_R, lr_R, veto=kl_stop if cfg.target_kl is not None else None)

@@ -28,6 +28,13 @@ memory. :meth:`StackedModule.views` gives the stored layout,
 :meth:`StackedModule.module_views` the module's own. Adam and clipping are
 elementwise or sums, so the layout changes none of their numbers.
 
+**Without vmap.** A module may compute all R runs itself: a method
+``stacked_forward(p, x_R)`` on its stored-layout parameters (:func:`has_stacked_forward`;
+rl-lab's :class:`~rl_lab.agents.networks.MLP` is a few ``baddbmm`` calls).
+:meth:`StackedModule.batched_value_and_grad` then differentiates one loss over all
+runs with plain autograd, modules without one going through ``vmap`` inside it; the
+policy agents train this way (tested equal to the per-run ``vmap`` path).
+
 :class:`ReluMLPStack` is a hand-written forward and backward for a plain ReLU
 :class:`~rl_lab.agents.networks.MLP`/:class:`~rl_lab.agents.networks.QNetwork`
 (one ``baddbmm`` per layer, no autograd graph); :func:`stack_module` picks it
@@ -99,6 +106,11 @@ class StackedModule:
         self.num_runs = num_runs
         self.device, self.dtype = torch.device(device), dtype
         self._call_module = self.module if self.device.type == "cpu" else copy.deepcopy(self.module).to(self.device)
+
+    @property
+    def device_module(self) -> nn.Module:
+        """The template on :attr:`device`, the one the forward passes call."""
+        return self._call_module
 
     # ------------------------------------------------------------- layout
     def zeros(self) -> torch.Tensor:
@@ -181,6 +193,35 @@ class StackedModule:
 
     def apply(self, flat_RP: torch.Tensor, x_R: torch.Tensor) -> torch.Tensor:
         return self.forward(self.views(flat_RP), x_R)
+
+    def run_forward(self, p: Mapping[str, torch.Tensor], x_R: torch.Tensor, part: str = "") -> Any:
+        """Every run's output of the submodule ``part`` ("" for the whole module) on its
+        own inputs, as a plain batched computation that autograd differentiates: the
+        submodule's own ``stacked_forward`` where it has one (:func:`has_stacked_forward`),
+        else ``vmap`` of ``functional_call``. ``p`` from :meth:`views` (the full module's)."""
+        module = self._call_module.get_submodule(part) if part else self._call_module
+        return stacked_call(module, sub_params(p, part), x_R)
+
+    def batched_value_and_grad(self, flat_RP: torch.Tensor, loss_fn: Callable[..., Any], *args_R: torch.Tensor,
+                               grad_RP: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor, dict]:
+        """Every run's loss and gradient from one computation over all runs: ``loss_fn(net,
+        *args_R)`` gets ``net(x_R)`` (:meth:`run_forward`, every run at once) and the full
+        ``(R, ...)`` arguments, and returns the ``(R,)`` losses, reducing over the batch
+        axes only. Runs share no parameter, so autograd of the *sum* gives each row its
+        own run's gradient, as :meth:`value_and_grad` does without ``vmap``'s per-run
+        graph: the fast path for the policy agents (a module with ``stacked_forward``
+        runs as a few batched matmuls). ``loss_fn`` may also return a dict with the losses
+        under ``"loss"`` and other ``(R,)`` terms, which come back (detached) as the third item."""
+        # one leaf per parameter (a view of the flat row, no copy): autograd of a slice of one flat
+        # leaf would build and sum a full (R, P) gradient per parameter
+        p = {n: v.detach().requires_grad_(True) for n, v in self.views(flat_RP).items()}
+        out = loss_fn(lambda x: self.run_forward(p, x), *args_R)
+        terms = dict(out) if isinstance(out, Mapping) else {"loss": out}
+        grads = torch.autograd.grad(terms["loss"].sum(), list(p.values()), allow_unused=True)
+        grad_RP = torch.empty_like(flat_RP) if grad_RP is None else grad_RP
+        for view, g in zip(self.views(grad_RP).values(), grads):
+            view.copy_(g) if g is not None else view.zero_()
+        return terms["loss"].detach(), grad_RP, {k: v.detach() for k, v in terms.items()}
 
     def value_and_grad(self, flat_RP: torch.Tensor, loss_fn: Callable[..., torch.Tensor], *args_R: torch.Tensor,
                        grad_RP: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -306,6 +347,36 @@ class ReluMLPStack(StackedModule):
             torch.sum(dz, dim=1, out=g[f"trunk.{i}.bias"])
             if i > 0:
                 dh = torch.bmm(dz, p[f"trunk.{i}.weight"].transpose(1, 2))
+
+
+def has_stacked_forward(module: nn.Module) -> bool:
+    """Whether ``module`` computes R runs at once itself: a method
+    ``stacked_forward(p, x_R)`` (``p``: its parameters in the stored layout, run axis
+    first; ``x_R``: ``(R, B, ...)``) defined by the same class as its ``forward``, so a
+    subclass that changes ``forward`` alone falls back to ``vmap`` instead of running
+    its parent's computation. A user's module may define one to skip ``vmap``."""
+    def owner(name: str) -> type | None:
+        return next((c for c in type(module).__mro__ if name in vars(c)), None)
+
+    return owner("stacked_forward") is not None and owner("stacked_forward") is owner("forward")
+
+
+def sub_params(p: Mapping[str, torch.Tensor], part: str) -> dict[str, torch.Tensor]:
+    """The entries of ``p`` under the submodule ``part``, named relative to it."""
+    if not part:
+        return dict(p)
+    prefix = part + "."
+    return {n[len(prefix):]: v for n, v in p.items() if n.startswith(prefix)}
+
+
+def stacked_call(module: nn.Module, p: Mapping[str, torch.Tensor], x_R: torch.Tensor) -> Any:
+    """``module`` with R runs' stored-layout parameters ``p`` on ``x_R`` (run axis first):
+    its ``stacked_forward`` where :func:`has_stacked_forward`, else ``vmap`` of
+    ``functional_call`` on the module layout (the ensembling pattern)."""
+    if has_stacked_forward(module):
+        return module.stacked_forward(p, x_R)
+    call = lambda params, x: torch.func.functional_call(module, params, (x,))  # noqa: E731
+    return torch.vmap(call)(StackedModule.to_module_layout(p), x_R)
 
 
 def hand_path_applies(module: nn.Module) -> bool:

@@ -1,0 +1,10 @@
+# REINFORCE, the Monte-Carlo policy gradient over whole episodes, with a learned value baseline:
+#   rl-lab agent=reinforce runner.envs_per_run=8 runner.steps=300000 runner.episodes=null
+# The epsilon schedule does not apply: REINFORCE explores through its policy (no epsilon is recorded).
+# Every setting, its default and its range: ReinforceConfig in rl_lab/config.py (written only there).
+defaults:
+  - /schema/agent/reinforce@_here_
+  - _self_
+
+# a linear decay of the step size spans the run's step budget when lr_end_fraction < 1 (null: constant)
+decay_steps: ${runner.steps}
