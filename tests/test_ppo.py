@@ -86,7 +86,7 @@ def test_padding_cells_carry_no_weight():
 def test_ppo_learns_batch_invariant_and_reproducible():
     _, batch = small("runner.seed=0")
     res3 = runner_of(batch, 400).run()
-    # run 2 of seeds 0-2 is run 1 of seeds 1-2 (a batch of one run takes other kernels under vmap,
+    # run 2 of seeds 0-2 is run 1 of seeds 1-2 (a batch of one run can take other kernels,
     # which round the last bit differently, so the comparison is between batches of two and more)
     _, other = small("runner.seed=1", runs=2)
     res2 = runner_of(other, 400).run()

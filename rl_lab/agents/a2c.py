@@ -26,23 +26,20 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_lab.agents.policy import PolicyAgent
-from rl_lab.agents.ppo import normalized, weighted_mean
+from rl_lab.agents.policy import PolicyAgent, evaluate_actions, normalized, weighted_mean
 from rl_lab.agents.returns import gae
 
 
 def a2c_loss(net, obs, action, adv, ret, w, *, normalize: bool, vf_coef: float, ent_coef: float) -> torch.Tensor:
     """The A2C loss on each run's rollout (``w``: 1 for a transition, 0 for padding); the batch
     is every argument's last axis: ``(R, B)`` arguments give the ``(R,)`` losses, ``(B,)`` one run's."""
-    logits, value = net(obs)
-    logp_all = torch.log_softmax(logits, dim=-1)
-    logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    logp, entropy_B, value = evaluate_actions(net, obs, action)
     n = w.sum(-1).clamp(min=1.0)
     if normalize:
         adv = normalized(adv, w, n)
     policy_loss = weighted_mean(-adv.detach() * logp, w, n)
     value_loss = weighted_mean((ret - value) ** 2, w, n)
-    entropy = weighted_mean(-(logp_all.exp() * logp_all).sum(-1), w, n)
+    entropy = weighted_mean(entropy_B, w, n)
     return policy_loss + vf_coef * value_loss - ent_coef * entropy
 
 

@@ -52,6 +52,29 @@ from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, 
                                    sub_params)
 
 
+def evaluate_actions(net, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Log-probabilities of ``action``, the policy's entropies and the values at ``obs``
+    (SB3's ``evaluate_actions``), for the categorical policy of ``net(obs) -> (logits, value)``;
+    the run axis, if any, leads and passes through."""
+    logits, value = net(obs)
+    logp_all = torch.log_softmax(logits, dim=-1)
+    logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    return logp, -(logp_all.exp() * logp_all).sum(-1), value
+
+
+def weighted_mean(x: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """The mean over the last (batch) axis of the cells with weight ``w``; ``n = sum w``."""
+    return (x * w).sum(-1) / n
+
+
+def normalized(x: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
+    """SB3's ``(x - mean) / (std + 1e-8)`` over the weighted cells of the last axis, std with
+    Bessel's correction."""
+    mean = weighted_mean(x, w, n).unsqueeze(-1)
+    std = torch.sqrt(((x - mean) ** 2 * w).sum(-1) / (n - 1.0).clamp(min=1.0)).unsqueeze(-1)
+    return (x - mean) / (std + 1e-8)
+
+
 class ActorCritic(nn.Module):
     """One run's policy and value, two networks: ``forward(x) -> (logits (B, A), value (B,))``."""
 

@@ -32,21 +32,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_lab.agents.policy import PolicyAgent
+from rl_lab.agents.policy import PolicyAgent, evaluate_actions, normalized, weighted_mean
 from rl_lab.agents.returns import gae
-
-
-def weighted_mean(x: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """The mean over the last (batch) axis of the cells with weight ``w``; ``n = sum w``."""
-    return (x * w).sum(-1) / n
-
-
-def normalized(adv: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tensor:
-    """SB3's ``(A - mean) / (std + 1e-8)`` over the weighted cells of the last axis, std with
-    Bessel's correction."""
-    mean = weighted_mean(adv, w, n).unsqueeze(-1)
-    std = torch.sqrt(((adv - mean) ** 2 * w).sum(-1) / (n - 1.0).clamp(min=1.0)).unsqueeze(-1)
-    return (adv - mean) / (std + 1e-8)
 
 
 def ppo_terms(net, obs, action, logp_old, adv, ret, value_old, w, clip, *, normalize: bool, clip_vf: float | None,
@@ -55,9 +42,7 @@ def ppo_terms(net, obs, action, logp_old, adv, ret, value_old, w, clip, *, norma
     parts and the approximate KL divergence of the new policy from the rollout's. Every argument
     has the batch as its last axis (``obs``: second to last), and ``clip`` one value per run:
     ``(R, B)`` arguments give ``(R,)`` terms, one per run, ``(B,)`` one run's."""
-    logits, value = net(obs)
-    logp_all = torch.log_softmax(logits, dim=-1)
-    logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    logp, entropy_B, value = evaluate_actions(net, obs, action)
     n = w.sum(-1).clamp(min=1.0)
     if normalize:
         adv = normalized(adv, w, n)
@@ -68,7 +53,7 @@ def ppo_terms(net, obs, action, logp_old, adv, ret, value_old, w, clip, *, norma
     if clip_vf is not None:
         value = value_old + torch.clamp(value - value_old, -clip_vf, clip_vf)
     value_loss = weighted_mean((ret - value) ** 2, w, n)  # SB3's F.mse_loss(returns, values)
-    entropy = weighted_mean(-(logp_all.exp() * logp_all).sum(-1), w, n)
+    entropy = weighted_mean(entropy_B, w, n)
     # Schulman's k3 estimator of KL(old || new), as SB3 and CleanRL: mean((r - 1) - log r)
     approx_kl = weighted_mean((ratio - 1.0) - log_ratio, w, n).detach()
     return {"loss": policy_loss + vf_coef * value_loss - ent_coef * entropy, "approx_kl": approx_kl}

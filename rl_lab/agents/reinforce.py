@@ -78,8 +78,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_lab.agents.policy import PolicyAgent
-from rl_lab.agents.ppo import normalized, weighted_mean
+from rl_lab.agents.policy import PolicyAgent, evaluate_actions, normalized, weighted_mean
 from rl_lab.agents.returns import discounted_returns
 
 # the rollout entries a carried tail keeps (next_obs and terminated are not needed: no bootstrap, and
@@ -113,9 +112,7 @@ def reinforce_loss(net, obs, action, ret, w, *, baseline: bool, normalize: bool,
     """The REINFORCE loss on each run's learnable cells (``w``: 1 for a cell of a finished
     episode, 0 for padding). The batch is every argument's last axis (``obs``: second to
     last): ``(R, B)`` arguments give the ``(R,)`` losses, ``(B,)`` one run's."""
-    logits, value = net(obs)
-    logp_all = torch.log_softmax(logits, dim=-1)
-    logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
+    logp, entropy_B, value = evaluate_actions(net, obs, action)
     n = w.sum(-1).clamp(min=1.0)
     psi = ret - value.detach() if baseline else ret
     if normalize:  # (x - mean) / (std + 1e-8), std with Bessel's correction
@@ -123,7 +120,7 @@ def reinforce_loss(net, obs, action, ret, w, *, baseline: bool, normalize: bool,
     loss = -weighted_mean(psi * logp, w, n)
     if baseline:
         loss = loss + vf_coef * weighted_mean((ret - value) ** 2, w, n)
-    return loss - ent_coef * weighted_mean(-(logp_all.exp() * logp_all).sum(-1), w, n)
+    return loss - ent_coef * weighted_mean(entropy_B, w, n)
 
 
 class REINFORCE(PolicyAgent):

@@ -220,7 +220,10 @@ class StackedModule:
         grads = torch.autograd.grad(terms["loss"].sum(), list(p.values()), allow_unused=True)
         grad_RP = torch.empty_like(flat_RP) if grad_RP is None else grad_RP
         for view, g in zip(self.views(grad_RP).values(), grads):
-            view.copy_(g) if g is not None else view.zero_()
+            if g is None:  # a parameter the loss does not use: zero, as value_and_grad gives it
+                view.zero_()
+            else:
+                view.copy_(g)
         return terms["loss"].detach(), grad_RP, {k: v.detach() for k, v in terms.items()}
 
     def value_and_grad(self, flat_RP: torch.Tensor, loss_fn: Callable[..., torch.Tensor], *args_R: torch.Tensor,
