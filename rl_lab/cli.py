@@ -62,7 +62,7 @@ def format_summary(report, cfg) -> str:
     final = min(rc.final_episodes, rc.episodes or rc.final_episodes)
     lines = [
         "",
-        f"rl-lab: {cfg.agent.name} on {cfg.env.name}, {rc.runs} runs x {budget}",
+        f"rl-lab: {cfg.agent.name} on {cfg.env.label()}, {rc.runs} runs x {budget}",
         f"  final return (mean of each run's last {final} episodes): "
         f"{s['final_return_mean']:.1f}  [{rc.ci:.0%} CI {s['final_return_ci_low']:.1f}, "
         f"{s['final_return_ci_high']:.1f}], IQM {s['final_return_iqm']:.1f}",

@@ -125,6 +125,18 @@ class EnvConfig:
     def check(self) -> list[tuple[str, str]]:
         return _check_bounds("bounds", self.bounds)
 
+    def episode_limit(self) -> Optional[int]:
+        """The episode time limit in steps (None: the env has none)."""
+        return getattr(self, self.time_limit_field) if self.time_limit_field else None
+
+    def solved_return(self) -> Optional[float]:
+        """The return that counts as solved (``runner.threshold``'s default; None: none)."""
+        return self.reward_threshold
+
+    def label(self) -> str:
+        """How runs, plots and tags name this env (``cartpole``; ``Acrobot-v1`` for env=gym)."""
+        return self.name
+
 
 # Gymnasium's registration of CartPole-v1 is the source of its time limit and "solved" return
 _CARTPOLE_V1 = gymnasium.spec("CartPole-v1")
@@ -172,8 +184,8 @@ class DPOACConfig(EnvConfig):
     x_threshold: float = field(2.4, gt=0.0, lt=math.inf)  # |x| beyond this ends the episode, m
     # |theta_i| beyond this ends it (default: a rod below horizontal)
     theta_threshold: float = field(math.pi / 2, gt=0.0, le=math.pi)
-    force_max: float = field(30.0, gt=0.0, lt=math.inf)  # F: the levels span [-F, F], N
-    force_levels: int = field(2, ge=2)  # K evenly spaced force levels (2: push left/right)
+    force_max: float = field(30.0, gt=0.0, lt=math.inf)  # F: every force lies in [-F, F], N
+    force_levels: Optional[int] = field(2, ge=2)  # K evenly spaced forces (2: left/right); null: continuous in [-F, F]
     integrator: str = field("rk4", choices=("rk4", "dop853"))  # dop853: scipy reference
     # RK4 substeps per dt; why 2: rl_lab/envs/dpoac/model.py, figures: benchmarks/bench_dpoac.py --accuracy
     substeps: int = field(2, ge=1)
@@ -192,6 +204,60 @@ class DPOACConfig(EnvConfig):
             problems.append(("init_noise", f"{self.init_noise!r} is out of range: allowed 0.0 <= value < {limit:g} "
                                            f"({bound}), so that starts lie inside the failure bounds"))
         return problems
+
+
+def gymnasium_spec(env_id: str) -> gymnasium.envs.registration.EnvSpec:
+    """The registered spec of ``env_id`` (``"module:Id"`` imports ``module`` first, as
+    ``gymnasium.make`` does), or a one-line :class:`ConfigError` naming ``env.id`` with the
+    closest registered ids."""
+    import difflib
+    import importlib
+
+    name = env_id
+    if ":" in env_id:
+        module, _, name = env_id.partition(":")
+        try:
+            importlib.import_module(module)
+        except ImportError as exc:
+            raise ConfigError(f"env.id={env_id!r}: module {module!r} does not import ({exc})") from None
+    if name in gymnasium.registry:
+        return gymnasium.registry[name]
+    close = difflib.get_close_matches(name, list(gymnasium.registry), n=5, cutoff=0.5)
+    hint = f"closest: {', '.join(close)}" if close else "see gymnasium.pprint_registry()"
+    raise ConfigError(f"env.id={env_id!r} is not a registered Gymnasium id; {hint}")
+
+
+@dataclass
+class GymEnvConfig(EnvConfig):
+    """Any registered Gymnasium id (``env=gym env.id=Acrobot-v1``), R x E sub-envs through
+    ``rl_lab.envs.gym``. Time limit and "solved" return come from the id's spec unless set here."""
+
+    time_limit_field: ClassVar[Optional[str]] = "max_episode_steps"
+
+    name: str = "gym"
+    id: Optional[str] = None  # a registered Gymnasium id (``module:Id`` imports module first), e.g. Acrobot-v1
+    kwargs: dict[str, Any] = field(factory=dict)  # keyword arguments of gymnasium.make: +env.kwargs.g=9.81
+    max_episode_steps: Optional[int] = field(None, ge=1)  # time limit; null: the spec's max_episode_steps
+    reward_threshold: Optional[float] = None  # the "solved" return; null: the spec's reward_threshold
+    # auto: the id's own vector env where it seeds each sub-env (CartPole-v1), else sync; sync:
+    # gymnasium's SyncVectorEnv (one process, checkpointable for classic control); async: AsyncVectorEnv
+    # (one process per sub-env, for slow envs; no checkpoints)
+    vectorization: str = field("auto", choices=("auto", "sync", "async"))
+
+    def check(self) -> list[tuple[str, str]]:
+        if self.id is None:
+            return [("id", "env=gym needs a Gymnasium id, e.g. env=gym env.id=Acrobot-v1")]
+        gymnasium_spec(self.id)  # raises ConfigError naming env.id
+        return super().check()
+
+    def episode_limit(self) -> Optional[int]:
+        return self.max_episode_steps if self.max_episode_steps is not None else gymnasium_spec(self.id).max_episode_steps
+
+    def solved_return(self) -> Optional[float]:
+        return self.reward_threshold if self.reward_threshold is not None else gymnasium_spec(self.id).reward_threshold
+
+    def label(self) -> str:
+        return self.id
 
 
 # ------------------------------------------------------------------- agents
@@ -252,7 +318,7 @@ class HeuristicConfig(AgentConfig):
 
 @dataclass
 class LQRConfig(AgentConfig):
-    """DPOAC's classical-control reference (rl_lab/agents/lqr.py): u = -K s snapped to the force levels."""
+    """DPOAC's classical-control reference (rl_lab/agents/lqr.py): u = -K s, snapped to the force levels (unsnapped with env.force_levels=null)."""
 
     name: str = "lqr"
     # diagonal of the state weight Q (Bogdanov 2004): [x, th1, th2, x', th1', th2']
@@ -335,8 +401,11 @@ class PolicyConfig(AgentConfig):
     network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
         "_target_": "rl_lab.agents.networks.MLP", "hidden": [64, 64], "activation": "tanh"})
     ortho_init: bool = True  # orthogonal init, gains sqrt(2) / 0.01 (actor out) / 1 (critic out), as SB3
-    # one network for both, with n_actions + 1 outputs (the last is the value): a shared trunk (false: two networks)
+    # one network for both, with A + 1 outputs (A logits, or a Box's A means; the last is the value): a shared trunk (false: two networks)
     share_trunk: bool = False
+    # a Box action space: the Gaussian acts in [-1, 1] units mapped onto [low, high] (SB3's advice for Boxes
+    # far from [-1, 1]); false: in the env's units, the log-std starting at 0 (SB3's default)
+    scale_actions: bool = False
     n_steps: int = field(2048, ge=1)  # vector steps per rollout (each of a run's envs_per_run envs: n_steps cells)
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
     gae_lambda: float = field(0.95, ge=0.0, le=1.0)  # GAE's lambda (1: n-step returns to the rollout's end)
@@ -538,7 +607,7 @@ class EvaluateAppConfig(RLLabConfig):
 
 
 SCHEMAS: dict[str, dict[str, type]] = {
-    "env": {"cartpole": CartPoleConfig, "dpoac": DPOACConfig},
+    "env": {"cartpole": CartPoleConfig, "dpoac": DPOACConfig, "gym": GymEnvConfig},
     "agent": {
         "tabular_q": TabularQConfig,
         "linear_q": LinearQConfig,

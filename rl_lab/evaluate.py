@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium
 import hydra
 import numpy as np
 import pandas as pd
@@ -116,6 +117,8 @@ def record_video(agent, env_cfg, *, run: int, seed: int, path: Path, fmt: str) -
     while True:
         obs_RO[run] = obs[0]
         action = agent.greedy(obs_RO)[run]
+        if isinstance(env.single_action_space, gymnasium.spaces.Box):  # stepped clipped, as in training
+            action = np.clip(action, env.single_action_space.low, env.single_action_space.high)
         obs, _, term, trunc, _ = env.step(np.array([action]))
         frames.append(np.asarray(env.render()[0]))
         if term[0] or trunc[0]:
@@ -167,7 +170,7 @@ def run_evaluation(app: EvaluateAppConfig, *, output_dir: Path) -> dict[str, Any
     table.to_csv(table_path, index=False)
     per_run = table.groupby("run")["return"].agg(["mean", "std", "min", "max"])
     pooled = table["return"].agg(["mean", "std", "min", "max"]).to_dict()
-    print(f"rl-lab-evaluate: {cfg.agent.name} on {cfg.env.name}, {runs} run(s) x {ev.episodes} greedy episodes"
+    print(f"rl-lab-evaluate: {cfg.agent.name} on {cfg.env.label()}, {runs} run(s) x {ev.episodes} greedy episodes"
           + (f", at most {ev.max_steps} steps" if ev.max_steps else ""))
     print(per_run.round(2).to_string())
     print(f"all episodes: mean {pooled['mean']:.2f}, std {pooled['std']:.2f}, min {pooled['min']:.0f}, max {pooled['max']:.0f}")
@@ -196,7 +199,7 @@ def _log(app, cfg, source, pooled, artifacts) -> None:
     finish = False
     if run_id is None:
         tracker = MlflowTracker(app.tracking, 1)
-        run = client.create_run(tracker._experiment_id(), run_name=f"evaluate-{cfg.env.name}-{cfg.agent.name}",
+        run = client.create_run(tracker._experiment_id(), run_name=f"evaluate-{cfg.env.label()}-{cfg.agent.name}",
                                 tags={"rl_lab.mode": "evaluate", "rl_lab.env": cfg.env.name, "rl_lab.agent": cfg.agent.name})
         run_id, finish = run.info.run_id, True
     now = 0

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
+import gymnasium
 import numpy as np
 import yaml
 
@@ -65,9 +66,69 @@ def with_time_limit(env_cfg: Any, max_steps: int | None) -> Any:
 
 
 def time_limit(env_cfg: Any) -> Optional[int]:
-    """The env's episode time limit, if it has one."""
+    """The env's episode time limit, if it has one (for env=gym: the spec's unless set)."""
+    if hasattr(env_cfg, "episode_limit"):
+        return env_cfg.episode_limit()
     field_name = getattr(env_cfg, "time_limit_field", None)
     return getattr(env_cfg, field_name) if field_name else None
+
+
+def solved_return(cfg: RLLabConfig) -> Optional[float]:
+    """``runner.threshold``, or the env's "solved" return (for env=gym: its spec's)."""
+    if cfg.runner.threshold is not None:
+        return cfg.runner.threshold
+    env_cfg = cfg.env
+    return env_cfg.solved_return() if hasattr(env_cfg, "solved_return") else getattr(env_cfg, "reward_threshold", None)
+
+
+def env_label(env_cfg: Any) -> str:
+    """``cartpole``, ``dpoac``; the id for env=gym (``Acrobot-v1``)."""
+    return env_cfg.label() if hasattr(env_cfg, "label") else env_cfg.name
+
+
+def space_kind(space: Any) -> str:
+    """``"discrete"``, ``"box"`` or the space's class name in lower case (agents' ``action_spaces``)."""
+    return type(space).__name__.lower()
+
+
+def agents_for(kind: str, env_name: str) -> list[str]:
+    """Registered agents that act in ``kind`` action spaces of env ``env_name`` (agents with
+    ``only_envs``, such as lqr, control only those), for error messages."""
+    out = []
+    for name in registry.agents.names():
+        try:
+            cls = registry.agents.load(name)
+        except Exception:  # noqa: BLE001 - a broken plugin does not hide the others
+            continue
+        only = getattr(cls, "only_envs", None)
+        if kind in getattr(cls, "action_spaces", ("discrete",)) and (only is None or env_name in only):
+            out.append(name)
+    return out
+
+
+def check_action_space(cfg: RLLabConfig, agent_cls: Any, space: Any) -> None:
+    """One line naming both sides when the agent cannot act in the env's action space."""
+    kinds = getattr(agent_cls, "action_spaces", ("discrete",))
+    kind = space_kind(space)
+    if kind in kinds:
+        return
+    fits = agents_for(kind, cfg.env.name)
+    raise ConfigError(
+        f"agent={cfg.agent.name} acts in {' and '.join(k.capitalize() for k in kinds)} action spaces, but "
+        f"env={cfg.env.name} ({env_label(cfg.env)}) has {space}; "
+        + (f"agents for {type(space).__name__} actions: {', '.join(fits)}" if fits else
+           f"no registered agent acts in {type(space).__name__} spaces"))
+
+
+def with_space_bounds(env_cfg: Any, space: Any) -> Any:
+    """The env config with ``bounds`` from a finite Box observation space where it gives none
+    (discretising and feature agents read ``env.bounds``); unchanged otherwise."""
+    if getattr(env_cfg, "bounds", "absent") is not None or not isinstance(space, gymnasium.spaces.Box):
+        return env_cfg
+    low, high = (np.asarray(b, dtype=np.float64).reshape(-1) for b in (space.low, space.high))
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        return env_cfg
+    return dataclasses.replace(env_cfg, bounds=[[float(a), float(b)] for a, b in zip(low, high)])
 
 
 def make_env(env_cfg: Any, num_envs: int, render_mode: str | None = None):
@@ -77,6 +138,7 @@ def make_env(env_cfg: Any, num_envs: int, render_mode: str | None = None):
 
 def make_agent(cfg: RLLabConfig, env, rngs: list) -> Any:
     cls = registry.agents.load(cfg.agent.name)
+    check_action_space(cfg, cls, env.single_action_space)
     # an agent that keeps per-env state (a policy agent's rollout) is told how many envs a run has
     extra = {"envs_per_run": cfg.runner.envs_per_run} if getattr(cls, "wants_envs_per_run", False) else {}
     return cls(
@@ -85,7 +147,7 @@ def make_agent(cfg: RLLabConfig, env, rngs: list) -> Any:
         action_space=env.single_action_space,
         num_runs=len(rngs),
         rngs=rngs,
-        env_config=cfg.env,
+        env_config=with_space_bounds(cfg.env, env.single_observation_space),
         **extra,
     )
 
@@ -159,6 +221,7 @@ def experiment_tags(setup: Setup, overrides: list[str] | None, extra: dict[str, 
     cfg = setup.cfg
     tags = {
         "rl_lab.env": cfg.env.name,
+        "rl_lab.env_id": env_label(cfg.env),
         "rl_lab.agent": cfg.agent.name,
         "rl_lab.schedule": cfg.schedule.name,
         "rl_lab.runs": str(cfg.runner.runs),
@@ -206,7 +269,7 @@ def checkpoint_callback(setup: Setup) -> Optional[CheckpointCallback]:
     if not (hasattr(env, "get_state") and hasattr(env, "set_state")):
         if rc.checkpoint_every or rc.checkpoint_interval_s or rc.resume not in ("auto", "never"):
             log.warning("env %r has no get_state()/set_state(): no checkpoints, so this experiment cannot resume",
-                        setup.cfg.env.name)
+                        env_label(setup.cfg.env))
         return None
     tracker = setup.tracker
     return CheckpointCallback(setup.output_dir, every=rc.checkpoint_every, interval_s=rc.checkpoint_interval_s,
@@ -226,7 +289,7 @@ def open_runs(setup: Setup, runner: Runner, tags: dict[str, str]) -> None:
         log.info("resuming %s from its checkpoint at episode %d of the slowest run",
                  setup.output_dir, int(runner.episodes_R.min()))
     else:
-        run_name = cfg.tracking.run_name or f"{cfg.env.name}-{cfg.agent.name}-{cfg.schedule.name}"
+        run_name = cfg.tracking.run_name or f"{env_label(cfg.env)}-{cfg.agent.name}-{cfg.schedule.name}"
         tracker.start(params=flatten(setup.resolved), tags=tags, run_name=run_name, seeds=setup.built.seeds,
                       result_arrays=runner)
     if tracker.parent_run_id:
@@ -258,8 +321,7 @@ def evaluate_and_select(setup: Setup, trained: Trained) -> Selected:
     """Greedy evaluation of the final agents and, with periodic checks, of each run's best
     one, on the same fresh seeds; picks the agents to save."""
     cfg, built, rc = setup.cfg, setup.built, setup.cfg.runner
-    threshold = rc.threshold if rc.threshold is not None else getattr(cfg.env, "reward_threshold", None)
-    summary = Summary(trained.result, runner=rc, threshold=threshold)
+    summary = Summary(trained.result, runner=rc, threshold=solved_return(cfg))
     limit = time_limit(cfg.env)
 
     def greedy(agent: Any) -> RunResult:
@@ -319,7 +381,7 @@ def value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | None
     return aggregate.plot_value_slice(
         grid, v_RN, output_dir / "value_slice.png",
         xlabel=f"{names[index] if index < len(names) else f'observation[{index}]'} (other components 0)",
-        title=f"{cfg.agent.name} on {cfg.env.name}: value-function slice, {cfg.runner.runs} runs",
+        title=f"{cfg.agent.name} on {env_label(cfg.env)}: value-function slice, {cfg.runner.runs} runs",
     )
 
 
@@ -355,7 +417,7 @@ def report(setup: Setup, trained: Trained, selected: Selected) -> Report:
     budget = f"{rc.episodes} episodes" if rc.episodes is not None else f"{rc.steps} env steps"
     plot_path = aggregate.plot_learning_curve(
         aggregate.common_episodes(summary.completed), summary.curve, out / "learning_curve.png", window=rc.window,
-        confidence=rc.ci, title=f"{cfg.agent.name} on {cfg.env.name}: {rc.runs} runs x {budget}",
+        confidence=rc.ci, title=f"{cfg.agent.name} on {env_label(cfg.env)}: {rc.runs} runs x {budget}",
         result=summary.completed, x=plot_x(rc), points=rc.curve_points, n_resamples=rc.bootstrap_resamples,
         seed=rc.seed,
     )

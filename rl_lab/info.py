@@ -1,6 +1,6 @@
 """``rl-lab-info``: every registered env, agent and schedule, and who provides it.
 
-    rl-lab-info            # the table, without importing any plugin code
+    rl-lab-info            # the tables, without importing any plugin code
     rl-lab-info --check    # also import every entry point: a broken plugin shows its error
 
 Names come from rl-lab itself and from installed packages' entry points
@@ -9,6 +9,12 @@ Names come from rl-lab itself and from installed packages' entry points
 (``conf/<group>/<name>.yaml``, from rl-lab or a plugin's search-path plugin),
 i.e. whether ``rl-lab <group>=<name>`` can be composed. Hydra's own plugins
 (search paths, launchers, sweepers) are listed by ``rl-lab --info plugins``.
+
+A second table says which agents fit which spaces: the action spaces an agent
+acts in (its ``action_spaces``), what it needs of the observation space (its
+``observations``) and the envs it is limited to (``only_envs``), with the
+action space of each built-in env and of Gymnasium's classic-control ids
+(``env=gym env.id=<id>``). A plugin agent's row needs its import: ``--check``.
 """
 
 from __future__ import annotations
@@ -76,6 +82,55 @@ def rows(*, check: bool = False) -> list[dict[str, str]]:
     return out
 
 
+# the classic-control ids rl-lab tests through env=gym (any registered id works)
+GYM_IDS = ("Acrobot-v1", "CartPole-v1", "MountainCar-v0", "MountainCarContinuous-v0", "Pendulum-v1")
+
+
+def space_rows(*, check: bool = False) -> list[dict[str, str]]:
+    """One row per agent: the action spaces it acts in, what it needs of the observations, and
+    which of the envs below it fits; a plugin's agent only with ``check`` (it must be imported)."""
+    from rl_lab.experiment import space_kind
+
+    envs = env_spaces()
+    out = []
+    for entry in registry.agents.entries():
+        if entry.provider != "rl-lab" and not check:
+            out.append({"agent": entry.name, "actions": "? (rl-lab-info --check)", "observations": "?", "fits": "?"})
+            continue
+        try:
+            cls = registry.agents.load(entry.name)
+        except PluginLoadError as exc:
+            out.append({"agent": entry.name, "actions": f"FAILED: {exc}", "observations": "", "fits": ""})
+            continue
+        kinds = getattr(cls, "action_spaces", ("discrete",))
+        only = getattr(cls, "only_envs", None)
+        fits = [name for name, (kind, _) in envs.items() if kind in kinds
+                and (only is None or name.split(" ")[0].removeprefix("env=") in only)]
+        fits = [n.split("env.id=")[-1] if "env.id=" in n else n.removeprefix("env=") for n in fits]
+        out.append({"agent": entry.name, "actions": ", ".join(k.capitalize() for k in kinds),
+                    "observations": getattr(cls, "observations", "any Box")
+                    + (f"; env={', env='.join(only)} only" if only else ""),
+                    "fits": ", ".join(fits)})
+    return out
+
+
+def env_spaces() -> dict[str, tuple[str, str]]:
+    """``{"env=cartpole": ("discrete", "Discrete(2)"), "env=gym env.id=Pendulum-v1": ("box", ...)}``:
+    the built-in envs at their defaults and the classic-control ids."""
+    from rl_lab.config import SCHEMAS
+    from rl_lab.experiment import space_kind
+
+    out = {}
+    cases = [(f"env={name}", schema()) for name, schema in SCHEMAS["env"].items() if name != "gym"]
+    cases.append(("env=dpoac env.force_levels=null", SCHEMAS["env"]["dpoac"](force_levels=None)))
+    cases += [(f"env=gym env.id={i}", SCHEMAS["env"]["gym"](id=i)) for i in GYM_IDS]
+    for label, cfg in cases:
+        env = registry.envs.load(cfg.name)(cfg, 1)
+        out[label] = (space_kind(env.single_action_space), str(env.single_action_space))
+        env.close()
+    return out
+
+
 def format_table(table: list[dict[str, str]]) -> str:
     """Plain aligned columns (the last column is not padded).
 
@@ -103,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rl-lab-info: error: {exc}", file=sys.stderr)
         return 2
     print(format_table(table))
+    print("\nWhich agents fit which spaces (env=gym takes any registered Gymnasium id):")
+    print(format_table([{"env": name, "action space": text} for name, (_, text) in env_spaces().items()]))
+    print()
+    print(format_table(space_rows(check=args.check)))
     print("\nHydra plugins (config search paths, launchers, sweepers): rl-lab --info plugins")
     missing = [r for r in table if r["config"] != "yes"]
     if missing:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Optional, Protocol
 
 import numpy as np
-from gymnasium.spaces import Discrete
+from gymnasium.spaces import Box, Discrete
 
 from rl_lab.agents.base import Agent, DivergenceError, Transitions, UniformStreams
 from rl_lab.agents.value_based import explore
@@ -193,6 +193,9 @@ class Runner:
         self._group_N = [np.arange(runs) * self.envs_per_run + e for e in range(self.envs_per_run)]
         # an agent that takes every env of a run at once gets one act and one learn call per step
         self._whole_step = bool(getattr(agent, "steps_all_envs", False))
+        # a Box's actions are clipped to its bounds when stepping (the agent learns from its own)
+        space = getattr(env, "single_action_space", None)
+        self._box = space if isinstance(space, Box) else None
         # a step budget's episode count is unknown: the arrays grow (each episode is >= 1 step)
         capacity = episodes if episodes is not None else min(steps, 1024)
         self.returns_RE = np.full((runs, capacity), np.nan)
@@ -237,7 +240,10 @@ class Runner:
         E transitions of a step reach it one after another, as from one env (with E = 1 this
         is one call each). Budgets are counted in that order, so they are exact. An agent
         with ``steps_all_envs`` acts on all E groups in one call and learns from them in one
-        call after the counting, its masks the same as group by group."""
+        call after the counting, its masks the same as group by group. Box actions
+        (``(R, E, *shape)``) step the env clipped to the Box's bounds, and ``learn`` gets
+        them as the agent chose them, unclipped (Stable-Baselines3's ``collect_rollouts``:
+        a Gaussian policy's log-probability is that of its own sample)."""
         obs_REO = self._by_run(self.obs_NO)
         whole = self.acting.all_envs(obs_REO, self) if self._whole_step else None
         if whole is not None:
@@ -245,7 +251,7 @@ class Runner:
         else:
             acted = [self.acting(obs_REO[:, e], self) for e in range(self.envs_per_run)]
             action_RE, epsilons = np.stack([a for a, _ in acted], axis=1), [eps for _, eps in acted]
-        next_obs_NO, reward_N, term_N, trunc_N, _ = self.env.step(action_RE.reshape(-1))
+        next_obs_NO, reward_N, term_N, trunc_N, _ = self.env.step(self._env_actions(action_RE))
         self.vector_steps += 1
         was_reset_RE = self._by_run(self.autoreset_N)
         self.autoreset_N = term_N | trunc_N
@@ -254,7 +260,7 @@ class Runner:
                 self._by_run(trunc_N))
         learn_each = self.acting.learns and not self._whole_step
         ended: list[tuple[np.ndarray, np.ndarray]] = []
-        mask_RE = np.zeros(action_RE.shape, dtype=bool)
+        mask_RE = np.zeros(action_RE.shape[:2], dtype=bool)
         for e, epsilon_R in enumerate(epsilons):
             mask_RE[:, e], done = self._group(e, *(x[:, e] for x in step), ~was_reset_RE[:, e], epsilon_R, learn_each)
             ended += done
@@ -263,6 +269,12 @@ class Runner:
         if ended:
             self.callbacks.on_episodes(self, *(np.concatenate(parts) for parts in zip(*ended)))
         self.callbacks.on_step(self)
+
+    def _env_actions(self, action_RE: np.ndarray) -> np.ndarray:
+        """``(R, E, ...)`` actions as the vector env's ``(N, ...)`` batch; a Box's clipped to its bounds."""
+        if self._box is None:
+            return action_RE.reshape(-1)
+        return np.clip(action_RE.reshape(-1, *self._box.shape), self._box.low, self._box.high)
 
     def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R, epsilon_R,
                learn: bool = True):

@@ -44,16 +44,31 @@ def test_cfg_job_introspection_trains_nothing(tmp_path):
         ("runner.runs=-1", "runner.runs=-1 is out of range"),
         ("schedule.end=1.5", "schedule.end=1.5 is out of range: allowed 0.0 <= value <= 1.0"),
         ("agent.bins=[0]", "agent.bins=[0] is out of range"),
-        ("env.name=cartpol", "unknown env 'cartpol'; known envs: cartpole, dpoac. Did you mean 'cartpole'?"),
+        ("env.name=cartpol", "unknown env 'cartpol'; known envs: cartpole, dpoac, gym. Did you mean 'cartpole'?"),
         ("agent=tabular", "Could not find 'agent/tabular'"),
         ("agent.alhpa=0.1", "agent.alhpa"),
+        # env=gym (space-separated overrides)
+        ("env=gym", "env.id: env=gym needs a Gymnasium id, e.g. env=gym env.id=Acrobot-v1"),
+        ("env=gym env.id=Acrobat-v1", "env.id='Acrobat-v1' is not a registered Gymnasium id; closest: Acrobot-v1"),
+        ("env=gym env.id=LunarLander-v3",
+         "env.id='LunarLander-v3' needs a package that is not installed: Box2D is not installed"),
+        ("env=gym env.id=CartPole-v1 env.bins=[4]",
+         "agent.bounds and env.bounds are null, and the observation space of CartPole-v1 is unbounded in "
+         "dimensions 1, 3; set env.bounds"),
+        ("env=gym env.id=Pendulum-v1 agent=dqn",
+         "agent=dqn acts in Discrete action spaces, but env=gym (Pendulum-v1) has Box(-2.0, 2.0, (1,), float32); "
+         "agents for Box actions: a2c, ppo, random, reinforce"),
+        ("env=gym env.id=MountainCar-v0 +env.kwargs.gravity=0.1",
+         "env.kwargs={'gravity': 0.1} do not fit env.id='MountainCar-v0'"),
     ],
 )
 def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, expected):
     uri = f"sqlite:///{tmp_path / 'm.db'}"
-    proc = rl_lab_cli(override, f"tracking.uri={uri}", cwd=tmp_path, timeout=120)
+    proc = rl_lab_cli(*override.split(), f"tracking.uri={uri}", cwd=tmp_path, timeout=120)
     assert proc.returncode != 0
     assert expected in proc.stderr, proc.stderr
+    if override.startswith("env=gym"):
+        assert proc.stderr.strip().count("\n") == 0, proc.stderr  # one line
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "m.db").exists() or all_runs(uri) == []
 

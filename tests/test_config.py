@@ -25,6 +25,8 @@ def test_every_option_composes_and_validates(group, option):
     overrides = [f"{group}={option}"]
     if group == "agent" and option == "lqr":
         overrides.append("env=dpoac")  # the controller is for DPOAC
+    if group == "env" and option == "gym":
+        overrides.append("env.id=Acrobot-v1")  # env=gym needs an id (tested in test_cli's bad-input table)
     cfg = make_cfg(*overrides)
     if group in ("env", "agent", "schedule"):
         assert getattr(cfg, group).name == option  # option name == registry name

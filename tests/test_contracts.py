@@ -10,28 +10,71 @@ from rl_lab.config import ConfigError
 from rl_lab.experiment import build, train
 from tests.conftest import make_cfg
 
-ENVS = registry.envs.names()
+# every registered env by its name, and env=gym on the classic-control ids (tabular agents get 4 bins
+# per dimension: a Gymnasium id gives no default grid)
+GYM_IDS = ["Acrobot-v1", "MountainCar-v0", "MountainCarContinuous-v0", "Pendulum-v1", "CartPole-v1"]
+ENV_CASES = {name: [f"env={name}"] for name in registry.envs.names() if name != "gym"}
+# (short episodes keep the tiny runs tiny: MountainCarContinuous would take 999 steps each)
+ENV_CASES.update({f"gym:{i}": ["env=gym", f"env.id={i}", "env.bins=[4]", "env.max_episode_steps=40"] for i in GYM_IDS})
+# CartPole's velocities are unbounded in its observation space: discretising agents need env.bounds
+ENV_CASES["gym:CartPole-v1"].append("env.bounds=[[-2.4,2.4],[-3.0,3.0],[-0.21,0.21],[-3.5,3.5]]")
+ENVS = list(ENV_CASES)
 AGENTS = registry.agents.names()
-# pairs that are refused by design, with the reason the agent gives
-INCOMPATIBLE = {("lqr", "cartpole"): "controls env=dpoac only"}
-PAIRS = [(a, e) for a in AGENTS for e in ENVS if (a, e) not in INCOMPATIBLE]
 BUILTIN = {e.name for e in registry.envs.entries() if e.provider == "rl-lab"} | {
     a.name for a in registry.agents.entries() if a.provider == "rl-lab"}
+
+
+def action_kind(env: str) -> str:
+    cfg = make_cfg(*ENV_CASES[env])
+    vec = registry.envs.load(cfg.env.name)(cfg.env, 1)
+    kind = type(vec.single_action_space).__name__.lower()
+    vec.close()
+    return kind
+
+
+KIND = {env: action_kind(env) for env in ENVS}
+
+
+def refusal(agent: str, env: str) -> str | None:
+    """Why a built-in pair is refused by design (the error must say it), or None."""
+    kind = KIND[env]
+    if kind not in getattr(registry.agents.load(agent), "action_spaces", ("discrete",)):
+        return f"agent={agent} acts in .* action spaces, but env="
+    if agent == "lqr" and env != "dpoac":
+        return "controls env=dpoac only"
+    if agent == "heuristic" and env.startswith("gym:"):
+        return "names no angle"
+    return None
+
+
+PAIRS = [(a, e) for a in AGENTS for e in ENVS if refusal(a, e) is None]
+INCOMPATIBLE = {(a, e): refusal(a, e) for a in AGENTS for e in ENVS if a in BUILTIN and refusal(a, e) is not None}
+
+
+def cfg_for(agent, env, *overrides):
+    return make_cfg(f"agent={agent}", *ENV_CASES[env], *overrides)
 
 
 def build_or_skip(agent, env, overrides):
     """Built-in pairs must build; a plugin's pair may refuse with a ConfigError (printed as the skip reason)."""
     try:
-        return build(make_cfg(*overrides))
+        return build(cfg_for(agent, env, *overrides))
     except ConfigError as exc:
-        if agent in BUILTIN and env in BUILTIN:
+        if agent in BUILTIN and (env.startswith("gym:") or env in BUILTIN):
             raise
         pytest.skip(f"{agent} on {env} refused by design: {exc}")
 
 
 def make_env(name, n):
-    cfg = make_cfg(f"env={name}")
-    return registry.envs.load(name)(cfg.env, n)
+    cfg = make_cfg(*ENV_CASES[name])
+    return registry.envs.load(cfg.env.name)(cfg.env, n)
+
+
+def random_actions(space, rng, n):
+    """n random actions of the single-env ``space`` (Discrete or Box)."""
+    if hasattr(space, "n"):
+        return rng.integers(space.n, size=n)
+    return rng.uniform(space.low, space.high, size=(n, *space.shape)).astype(space.dtype)
 
 
 def rollout(env, seeds, steps=60, action_seed=0):
@@ -39,7 +82,7 @@ def rollout(env, seeds, steps=60, action_seed=0):
     rng = np.random.default_rng(action_seed)
     out = [obs]
     for _ in range(steps):
-        obs, r, term, trunc, _ = env.step(rng.integers(env.single_action_space.n, size=env.num_envs))
+        obs, r, term, trunc, _ = env.step(random_actions(env.single_action_space, rng, env.num_envs))
         out.append(obs)
     env.close()
     return np.array(out)
@@ -70,13 +113,14 @@ def test_env_same_seed_same_rollout_different_seed_differs(name):
 @pytest.mark.parametrize("name", ENVS)
 def test_env_sub_env_depends_only_on_its_seed(name):
     """Sub-env 1 seeded 9 behaves the same next to any neighbours (actions fixed)."""
-    actions = np.random.default_rng(3).integers(2, size=(150, 1))
+    space = make_env(name, 1).single_action_space
+    actions = random_actions(space, np.random.default_rng(3), 150)
     def trace(seeds):
         env = make_env(name, len(seeds))
         obs, _ = env.reset(seed=seeds)
         out = [obs[-1]]
         for a in actions:
-            obs, *_ = env.step(np.repeat(a, len(seeds)))
+            obs, *_ = env.step(np.repeat(a[None], len(seeds), axis=0))
             out.append(obs[-1])
         env.close()
         return np.array(out)
@@ -85,9 +129,9 @@ def test_env_sub_env_depends_only_on_its_seed(name):
 
 @pytest.mark.parametrize("agent,env", PAIRS)
 def test_agent_tiny_run_is_reproducible(agent, env):
-    overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=3", "schedule.horizon=100"]
+    overrides = ["runner.runs=2", "runner.episodes=3", "schedule.horizon=100"]
     res_a = train(build_or_skip(agent, env, overrides), 3)
-    res_b = train(build(make_cfg(*overrides)), 3)
+    res_b = train(build(cfg_for(agent, env, *overrides)), 3)
     assert res_a.returns_RE.shape == (2, 3) and not np.isnan(res_a.returns_RE).any()
     np.testing.assert_array_equal(res_a.returns_RE, res_b.returns_RE)
 
@@ -106,11 +150,11 @@ def assert_same_state(got, want, path="state"):
 def test_agent_state_dict_round_trips_exactly(agent, env):
     """numpy arrays or torch tensors, whatever the agent keeps: a fresh agent loaded with
     a trained one's state has the same state and acts the same."""
-    overrides = [f"agent={agent}", f"env={env}", "runner.runs=2", "runner.episodes=2"]
+    overrides = ["runner.runs=2", "runner.episodes=2"]
     built = build_or_skip(agent, env, overrides)
     train(built, 2)
     state = built.agent.state_dict()
-    built2 = build(make_cfg(*overrides))
+    built2 = build(cfg_for(agent, env, *overrides))
     built2.agent.load_state_dict(state)
     assert_same_state(built2.agent.state_dict(), state)
     low, high = np.broadcast_arrays(*(np.nan_to_num(b, posinf=1.0, neginf=-1.0).clip(-1, 1) for b in
@@ -124,4 +168,4 @@ def test_agent_state_dict_round_trips_exactly(agent, env):
 def test_incompatible_pair_fails_clearly(pair, reason):
     agent, env = pair
     with pytest.raises(ConfigError, match=reason):
-        build(make_cfg(f"agent={agent}", f"env={env}"))
+        build(cfg_for(agent, env))

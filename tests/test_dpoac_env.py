@@ -17,10 +17,10 @@ from gymnasium.vector import AutoresetMode
 from omegaconf import OmegaConf
 
 from rl_lab.agents import lqr
-from rl_lab.agents.lqr import lqr_action, lqr_gain
+from rl_lab.agents.lqr import lqr_action, lqr_force, lqr_gain
 from rl_lab.config import DPOACConfig
 from rl_lab.envs import dpoac
-from rl_lab.envs.dpoac import DPOACEnv, DPOACParams, DPOACVectorEnv, make_vector, rk4_step
+from rl_lab.envs.dpoac import DPOACEnv, DPOACParams, DPOACVectorEnv, dop853_step, make_vector, rk4_step
 from rl_lab.envs.dpoac import env as dpoac_env
 from rl_lab.envs.dpoac import model as dpoac_model
 from rl_lab.envs.dpoac import rendering as dpoac_rendering
@@ -304,6 +304,171 @@ def test_vector_step_rejects_bad_actions(bad):
     venv.reset(seed=0)
     with pytest.raises(ValueError, match="action"):
         venv.step(bad)
+
+
+# ---------------------------------------------------- continuous force
+BOX = gym.spaces.Box(-30.0, 30.0, shape=(1,), dtype=np.float32)
+
+
+def test_continuous_spaces():
+    import rl_lab  # noqa: F401  (registers rl_lab/DPOAC-v0)
+
+    env = DPOACEnv(force_levels=None)
+    assert env.action_space == BOX and env.unwrapped.forces is None
+    assert DPOACEnv(force_levels=None, force_max=12.0).action_space == gym.spaces.Box(-12.0, 12.0, (1,), np.float32)
+    assert gym.make("rl_lab/DPOAC-v0", force_levels=None).action_space == BOX
+    venv = DPOACVectorEnv(num_envs=3, force_levels=None)
+    assert venv.single_action_space == BOX and venv.forces is None
+    assert venv.action_space == gym.spaces.Box(-30.0, 30.0, shape=(3, 1), dtype=np.float32)
+    assert make_vector(DPOACConfig(force_levels=None), num_envs=2).single_action_space == BOX
+    assert gym.make_vec("rl_lab/DPOAC-v0", num_envs=2, force_levels=None).single_action_space == BOX
+
+
+def test_check_env_passes_continuous():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # e.g. "we recommend a normalized [-1, 1] Box": the force in N is the spec
+        check_env(DPOACEnv(force_levels=None), skip_render_check=True)
+        check_env(DPOACEnv(force_levels=None, integrator="dop853", reward="shaped"), skip_render_check=True)
+        check_env(DPOACEnv(force_levels=None, render_mode="rgb_array"))
+
+
+S = np.array([0.1, 0.05, -0.02, 0.3, 0.1, -0.2])
+
+
+def _step_from(env, state, action):
+    env.reset(seed=0)
+    env.unwrapped.state = state
+    obs = env.step(action)[0]
+    return env.unwrapped.state.copy(), obs
+
+
+@pytest.mark.parametrize("f", [12.5, -7.25, 0.0, 0.1, 30.0])
+def test_continuous_step_is_the_model_under_that_force(f):
+    # rk4: the same arithmetic as the model's rk4_step, so bit for bit; a float64 action is applied unrounded
+    env = DPOACEnv(force_levels=None)
+    for action in (np.array([f], dtype=np.float64), np.float64(f), [f]):
+        state, obs = _step_from(env, S, action)
+        assert np.array_equal(state, rk4_step(S, f, 0.02, env.substeps, PARAMS))
+        assert np.array_equal(obs, state.astype(np.float32))
+    state, _ = _step_from(DPOACEnv(force_levels=None, integrator="dop853"), S, np.array([f]))
+    assert np.array_equal(state, dop853_step(S, f, 0.02, PARAMS))
+    # a float32 action is the float32 number, exactly
+    state, _ = _step_from(env, S, np.array([f], dtype=np.float32))
+    assert np.array_equal(state, rk4_step(S, float(np.float32(f)), 0.02, env.substeps, PARAMS))
+
+
+def test_continuous_force_equals_the_discrete_level():
+    # the same force through either action space: the same next state, bit for bit
+    for levels, k in ((2, 1), (2, 0), (5, 1), (5, 2)):
+        level = DPOACEnv(force_levels=levels).unwrapped.forces[k]
+        discrete, _ = _step_from(DPOACEnv(force_levels=levels), S, k)
+        continuous, _ = _step_from(DPOACEnv(force_levels=None), S, np.array([level], dtype=np.float32))
+        assert np.array_equal(discrete, continuous)
+
+
+def test_continuous_actions_beyond_force_max_are_clipped():
+    env = DPOACEnv(force_levels=None, force_max=12.0)
+    at_max, _ = _step_from(env, S, np.array([12.0], dtype=np.float32))
+    at_min, _ = _step_from(env, S, np.array([-12.0], dtype=np.float32))
+    assert np.array_equal(_step_from(env, S, np.array([1e6], dtype=np.float32))[0], at_max)
+    assert np.array_equal(_step_from(env, S, np.array([12.5]))[0], at_max)
+    assert np.array_equal(_step_from(env, S, np.array([-1e6]))[0], at_min)
+    assert not np.array_equal(at_max, at_min)
+    venv = DPOACVectorEnv(num_envs=3, force_levels=None, force_max=12.0)
+    venv.reset(seed=0)
+    venv.state = np.tile(S, (3, 1))
+    venv.step(np.array([[1e6], [12.0], [-1e6]], dtype=np.float32))
+    assert np.array_equal(venv.state, np.stack([at_max, at_max, at_min]))
+
+
+@pytest.mark.parametrize(
+    "bad", [np.array([np.nan]), np.array([np.inf]), np.array([1.0, 2.0]), np.array([[1.0]]), "push", [None]]
+)
+def test_continuous_step_rejects_bad_actions(bad):
+    env = DPOACEnv(force_levels=None)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="not a valid action"):
+        env.step(bad)
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [np.zeros((2, 2)), np.zeros(3), np.zeros((3, 1)), np.array([[0.0], [np.nan]]), np.array([np.inf, 0.0]),
+     np.array([["a"], ["b"]]), 1.0],
+)  # fmt: skip
+def test_continuous_vector_step_rejects_bad_actions(bad):
+    venv = DPOACVectorEnv(num_envs=2, force_levels=None)
+    venv.reset(seed=0)
+    with pytest.raises(ValueError, match="action"):
+        venv.step(bad)
+
+
+def _force_actions(rng, states, K, eps):
+    # LQR force, replaced with a chance eps by a uniform draw in [-2 F, 2 F] (half of them clipped):
+    # eps 0 balances to truncation, eps 1 falls within a few dozen steps
+    u = lqr_force(states, K, 30.0)
+    rand = rng.random(len(u)) < eps
+    u[rand] = rng.uniform(-60.0, 60.0, size=rand.sum())
+    return u.astype(np.float32)[:, None]
+
+
+@pytest.mark.parametrize("integrator,steps", [("rk4", 400), ("dop853", 60)])
+def test_continuous_vector_env_equals_single_envs_step_for_step(integrator, steps):
+    n = 4
+    kwargs = dict(integrator=integrator, max_steps=30, force_levels=None)
+    seeds = [11, 5, 2024, 7]
+    venv = DPOACVectorEnv(num_envs=n, **kwargs)
+    singles = [DPOACEnv(**kwargs) for _ in range(n)]
+    v_obs, _ = venv.reset(seed=seeds)
+    s_obs = [env.reset(seed=s)[0] for env, s in zip(singles, seeds)]
+    K = lqr_gain(venv.params)
+    rng = np.random.default_rng(0)
+    done = [False] * n
+    n_term = n_trunc = 0
+    for t in range(steps):
+        assert np.array_equal(v_obs, np.array(s_obs))
+        actions = _force_actions(rng, venv.state, K, eps=np.array([0.0, 0.3, 1.0, 1.0]))
+        # both accepted batch shapes: (N, 1) as the Box holds it, and (N,)
+        v_obs, v_rew, v_term, v_trunc, _ = venv.step(actions if t % 2 else actions[:, 0])
+        for i, env in enumerate(singles):
+            if done[i]:
+                s_obs[i], _ = env.reset()  # next-step autoreset: the vector env ignored this action
+                assert v_rew[i] == 0.0 and not v_term[i] and not v_trunc[i]
+                done[i] = False
+                continue
+            s_obs[i], r, term, trunc, _ = env.step(actions[i])
+            assert (v_rew[i], bool(v_term[i]), bool(v_trunc[i])) == (r, term, trunc)
+            done[i] = term or trunc
+            n_term += term
+            n_trunc += trunc and not term
+    assert np.array_equal(v_obs, np.array(s_obs))
+    assert n_term > 0 and n_trunc > 0  # both kinds of episode end were exercised
+
+
+def test_continuous_vector_get_state_set_state_resumes_bit_identically():
+    kwargs = dict(num_envs=4, force_levels=None, max_steps=40)
+    K = lqr_gain(PARAMS)
+    eps = np.array([0.0, 0.2, 1.0, 1.0])
+    venv = DPOACVectorEnv(**kwargs)
+    venv.reset(seed=[3, 1, 4, 1])
+    rng = np.random.default_rng(5)
+    for _ in range(50):  # past failures and truncations, so the sub-env generators have moved on
+        venv.step(_force_actions(rng, venv.state, K, eps))
+    saved = venv.get_state()
+    actions, first = [], []
+    for _ in range(100):
+        actions.append(_force_actions(rng, venv.state, K, eps))
+        first.append(venv.step(actions[-1])[:4])
+    resumed = DPOACVectorEnv(**kwargs)
+    resumed.reset(seed=99)  # other generators and states: set_state must replace all of them
+    resumed.set_state(saved)
+    n_reset = 0
+    for a, (obs, rew, term, trunc) in zip(actions, first):
+        r_obs, r_rew, r_term, r_trunc, _ = resumed.step(a)
+        assert np.array_equal(r_obs, obs) and np.array_equal(r_rew, rew)
+        assert np.array_equal(r_term, term) and np.array_equal(r_trunc, trunc)
+        n_reset += int((term | trunc).sum())
+    assert np.array_equal(resumed.state, venv.state) and n_reset > 0
 
 
 # ------------------------------------------------------------ registration

@@ -17,6 +17,11 @@ The actor's step size is ``lr`` and the critic's ``vf_coef`` times it: one
 loss, one optimizer, as SB3. The optimizer is RMSprop (SB3's A2C:
 ``alpha=0.99, eps=1e-5``, as ``torch.optim.RMSprop`` computes it, per run) or
 Adam (``agent.optimizer=adam``).
+
+The policy is categorical over a ``Discrete`` space and, over a ``Box``, a
+diagonal Gaussian with a learned state-independent log-std, ``log pi`` being
+that of the unclipped sample (the runner clips what it steps the env with;
+:mod:`rl_lab.agents.policy`), as SB3's A2C on Box actions.
 """
 
 from __future__ import annotations
@@ -66,7 +71,8 @@ class RunRMSprop:
 
 
 class A2C(PolicyAgent):
-    """Advantage actor-critic over a categorical policy; see the module docstring."""
+    """Advantage actor-critic over a categorical policy (Discrete actions) or a diagonal Gaussian
+    one (Box); see the module docstring."""
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)

@@ -48,7 +48,7 @@ class Transitions:
     """One step of all R runs (index 0 is the run)."""
 
     obs_RO: np.ndarray  # observation the action was chosen in
-    action_R: np.ndarray  # int64 action taken
+    action_R: np.ndarray  # the action taken: int64 indices, or a Box's float actions as the agent gave them (unclipped)
     reward_R: np.ndarray  # float reward received
     next_obs_RO: np.ndarray  # observation after the step
     terminated_R: np.ndarray  # bool: episode ended in a terminal state (no bootstrap)
@@ -91,14 +91,18 @@ class UniformStreams:
         self._buf = np.empty((len(self.rngs), block, per_step))
 
     def next(self) -> np.ndarray:
-        """(R, per_step) uniforms in [0, 1) for this step."""
+        """(R, per_step) numbers for this step: uniforms in [0, 1) (:class:`NormalStreams`: normals)."""
         if self._pos == self.block:
             for k, rng in enumerate(self.rngs):
-                self._buf[k] = rng.random((self.block, self.per_step))
+                self._buf[k] = self._draw(rng)
             self._pos = 0
         out = self._buf[:, self._pos]
         self._pos += 1
         return out
+
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+        """One run's next block, ``(block, per_step)``."""
+        return rng.random((self.block, self.per_step))
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -114,8 +118,22 @@ class UniformStreams:
             rng.bit_generator.state = s
 
 
+class NormalStreams(UniformStreams):
+    """Per-run standard normal numbers, drawn in blocks as :class:`UniformStreams` draws its
+    uniforms (``next()`` gives ``(R, per_step)`` of them): a Gaussian policy's noise. Run k's
+    numbers depend only on ``rngs[k]``; ``state_dict`` holds the block and the generators, so
+    a resumed stream continues exactly."""
+
+    def _draw(self, rng: np.random.Generator) -> np.ndarray:
+        return rng.standard_normal((self.block, self.per_step))
+
+
 class Agent:
     """Base class documenting the interface; subclasses override the calls."""
+
+    # the Gymnasium action-space kinds the agent can act in ("discrete": ``spaces.Discrete``,
+    # "box": ``spaces.Box``), for error messages and ``rl-lab-info`` before anything is built
+    action_spaces: tuple[str, ...] = ("discrete",)
 
     def __init__(
         self,
@@ -170,15 +188,27 @@ class Agent:
         raise NotImplementedError(f"{type(self).__name__} has no Q values")
 
 
-def per_dimension(key: str, own: Any, env_config: Any, n_dims: int, *, broadcast: bool = False) -> list:
+def per_dimension(key: str, own: Any, env_config: Any, n_dims: int, *, broadcast: bool = False,
+                  space: Any = None) -> list:
     """An agent setting given per observation dimension, or null to take the env's.
 
     ``key`` is the agent's field (``bins``, ``bounds``); the env config's field
-    of the same name is the default. Errors name ``agent.<key>``.
+    of the same name is the default (for ``bounds``, a finite observation
+    space fills it: :func:`rl_lab.experiment.with_space_bounds`). Errors name
+    ``agent.<key>`` and ``env.<key>``, and the unbounded dimensions of ``space``.
     """
     value = own if own is not None else getattr(env_config, key, None)
     if value is None:
-        raise ConfigError(f"agent.{key} is null and the env gives no default {key}; set agent.{key}")
+        label = env_config.label() if hasattr(env_config, "label") else getattr(env_config, "name", "the env")
+        low, high = (np.asarray(getattr(space, b, np.zeros(0)), dtype=np.float64).reshape(-1) for b in ("low", "high"))
+        open_dims = np.flatnonzero(~(np.isfinite(low) & np.isfinite(high))) if low.size else np.zeros(0, int)
+        if key == "bounds" and open_dims.size:
+            raise ConfigError(f"agent.bounds and env.bounds are null, and the observation space of {label} is "
+                              f"unbounded in dimensions {', '.join(map(str, open_dims))}; set env.bounds (one "
+                              f"[low, high] per dimension, e.g. env.bounds=[[-2.4,2.4],...]) or agent.bounds")
+        raise ConfigError(f"agent.{key} and env.{key} are null ({label} gives no default {key}); "
+                          f"set env.{key} or agent.{key} ({'one value, or ' if broadcast else ''}one per observation "
+                          "dimension)")
     value = list(value)
     if broadcast and len(value) == 1:
         value = value * n_dims
@@ -193,5 +223,5 @@ def per_dimension(key: str, own: Any, env_config: Any, n_dims: int, *, broadcast
 def require_discrete(action_space: gymnasium.Space, agent: str) -> int:
     """Number of actions, or a clear error for a non-Discrete action space."""
     if not isinstance(action_space, gymnasium.spaces.Discrete):
-        raise ValueError(f"agent {agent!r} needs a Discrete action space, got {action_space}")
+        raise ValueError(f"agent {agent!r} acts in Discrete action spaces; env's action space is {action_space}")
     return int(action_space.n)

@@ -38,7 +38,7 @@ MAX_FEATURES = 100_000  # beyond this the basis is a config mistake (use agent.m
 MAX_WEIGHTS = 200_000_000  # runs x actions x features, as tabular_q's table cap
 
 
-def make_features(config: LinearQConfig, n_dims: int, env_config: Any):
+def make_features(config: LinearQConfig, n_dims: int, env_config: Any, space: Any = None):
     """The feature map ``config.features`` names, checked against the env."""
     if config.features == "raw":
         return RawFeatures(n_dims)
@@ -51,7 +51,8 @@ def make_features(config: LinearQConfig, n_dims: int, env_config: Any):
             )
         return PaperFeatures(L1=env_config.L1, L2=env_config.L2)
     # fourier
-    bounds = per_dimension("bounds", config.bounds, env_config, n_dims)  # the Fourier basis maps them to [0, 1]
+    # the Fourier basis maps them to [0, 1]
+    bounds = per_dimension("bounds", config.bounds, env_config, n_dims, space=space)
     n_features = fourier_size(n_dims, config.order, config.max_coupling)
     if n_features > MAX_FEATURES:
         raise ConfigError(
@@ -87,6 +88,8 @@ class _LastFeatures:
 class LinearQ(ValueBasedAgent):
     """Weights ``w_RAF`` (runs x actions x features) of Q(s, a) = w_a . phi(s)."""
 
+    observations = "Box; bounded, or env.bounds, for features=fourier"  # rl-lab-info's column
+
     def __init__(self, *, config: LinearQConfig, observation_space, action_space, num_runs, rngs, env_config=None):
         super().__init__(
             config=config,
@@ -98,7 +101,7 @@ class LinearQ(ValueBasedAgent):
         )
         n_actions = require_discrete(action_space, "linear_q")
         n_dims = int(np.prod(observation_space.shape))
-        self.features = make_features(config, n_dims, env_config)
+        self.features = make_features(config, n_dims, env_config, observation_space)
         n_weights = num_runs * n_actions * self.features.n_features
         if n_weights > MAX_WEIGHTS:
             raise ConfigError(

@@ -6,9 +6,11 @@ numerically at the upright equilibrium (central differences of
 solves the continuous-time algebraic Riccati equation with
 :func:`scipy.linalg.solve_continuous_are` for Bogdanov's (2004, "Optimal
 control of a double inverted pendulum on a cart") weights
-``Q = diag(5, 50, 50, 20, 700, 700)``, ``R = 1``, and :func:`lqr_action` snaps
-``u = -K s`` to the nearest available force level. :class:`LQRAgent` is the
-same controller as rl-lab's ``agent=lqr``. How often it balances at each force
+``Q = diag(5, 50, 50, 20, 700, 700)``, ``R = 1``; :func:`lqr_action` snaps
+``u = -K s`` to the nearest available force level and :func:`lqr_force` gives
+it unsnapped, clipped to ``[-force_max, force_max]``, for the continuous env
+(``force_levels=None``). :class:`LQRAgent` is the same controller as rl-lab's
+``agent=lqr``, on either action space. How often it balances at each force
 setting: ``python benchmarks/bench_dpoac.py`` (figures in the README).
 
 >>> from rl_lab.envs.dpoac import DPOACEnv
@@ -24,17 +26,27 @@ setting: ``python benchmarks/bench_dpoac.py`` (figures in the README).
 ...         break
 >>> steps, terminated, truncated
 (500, False, True)
+
+With a continuous force the action is the force itself:
+
+>>> env = DPOACEnv(force_levels=None)
+>>> _ = env.reset(seed=0)
+>>> u = lqr_force(env.state, K, env.settings.force_max)
+>>> obs, *_ = env.step(np.array([u], dtype=np.float32))
+>>> bool(env.state[3] * u > 0)  # the cart moves the way it was pushed
+True
 """
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 
 from rl_lab.agents.base import Agent
 from rl_lab.config import ConfigError, LQRConfig
 from rl_lab.envs.dpoac import DPOACParams, dynamics, force_values
 
-__all__ = ["BOGDANOV_Q", "BOGDANOV_R", "linearize", "lqr_gain", "nearest_level", "lqr_action", "LQRAgent"]
+__all__ = ["BOGDANOV_Q", "BOGDANOV_R", "linearize", "lqr_gain", "nearest_level", "lqr_action", "lqr_force", "LQRAgent"]
 
 #: Bogdanov's (2004) LQR weights on (x, th1, th2, x', th1', th2') and on u: ``agent=lqr``'s defaults.
 BOGDANOV_Q = np.diag(LQRConfig().q_diag)
@@ -93,12 +105,29 @@ def lqr_action(states: np.ndarray, K: np.ndarray, forces: np.ndarray) -> np.ndar
     return nearest_level(u, forces)
 
 
-class LQRAgent(Agent):
-    """u = -K s from the DPOAC model's continuous-time LQR, snapped to the nearest force level.
+def lqr_force(states: np.ndarray, K: np.ndarray, force_max: float) -> np.ndarray:
+    """``u = -K s`` clipped to ``[-force_max, force_max]`` (the continuous env's force), float64, vectorised.
 
-    The gain follows the env config's physical parameters. A controller does
-    not explore: ``act`` ignores epsilon.
+    ``states`` (N, 6) gives (N,) forces, a single (6,) state a 0-d array. The
+    env clips too; clipping here makes the returned action the force applied.
     """
+    s = np.asarray(states, dtype=np.float64)
+    return np.clip(-(s @ np.asarray(K, dtype=np.float64).reshape(6)), -force_max, force_max)
+
+
+class LQRAgent(Agent):
+    """u = -K s from the DPOAC model's continuous-time LQR.
+
+    On ``Discrete`` actions (``force_levels`` levels) ``act`` returns the
+    index (R,) int64 of the level nearest to ``u``; on the continuous env's
+    ``Box`` (``force_levels=None``) the unsnapped ``u`` clipped to
+    ``[-force_max, force_max]``, float32 (R, 1) as the Box holds it. The gain
+    follows the env config's physical parameters. A controller does not
+    explore: ``act`` ignores epsilon.
+    """
+
+    action_spaces = ("discrete", "box")
+    only_envs = ("dpoac",)  # it controls the double pendulum only (its model gives K)
 
     def __init__(self, **kwargs):
         super().__init__(**kwargs)
@@ -106,7 +135,17 @@ class LQRAgent(Agent):
         if getattr(env_cfg, "name", None) != "dpoac":
             raise ConfigError(f"agent 'lqr' controls env=dpoac only, not env={getattr(env_cfg, 'name', None)}")
         self.K = lqr_gain(DPOACParams.of(env_cfg), Q=np.diag(self.config.q_diag), R=self.config.r)
-        self.forces = force_values(env_cfg.force_max, env_cfg.force_levels)
+        self.force_max = float(env_cfg.force_max)
+        self.forces = force_values(env_cfg.force_max, env_cfg.force_levels)  # None: continuous
+        self.continuous = isinstance(self.action_space, gymnasium.spaces.Box)
+        if self.continuous != (self.forces is None):
+            # the env config and the space must describe the same env (they do when the runner builds both)
+            raise ConfigError(
+                f"agent 'lqr': env.force_levels={env_cfg.force_levels} does not match the action space "
+                f"{self.action_space}"
+            )
 
     def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
+        if self.continuous:
+            return lqr_force(obs_RO, self.K, self.force_max).astype(np.float32).reshape(-1, 1)
         return lqr_action(obs_RO, self.K, self.forces).astype(np.int64)

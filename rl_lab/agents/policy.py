@@ -2,24 +2,42 @@
 the runs, acting by sampling its policy, and a rollout buffer of every run's envs.
 
 The actor maps an observation to action logits (a categorical policy over a
-``Discrete`` space), the critic to a value; each is a module built from
+``Discrete`` space) or, over a 1-D ``Box`` of A dimensions, to the mean of a
+diagonal Gaussian whose log standard deviations are one learned parameter per
+dimension, independent of the state (``log_std``, initialised to 0:
+Stable-Baselines3's ``DiagGaussianDistribution`` with its default
+``log_std_init``); the critic maps it to a value. Each is a module built from
 ``agent.network`` (a Hydra ``_target_``, :func:`rl_lab.agents.networks.build_network`)
 with the sizes filled in (with ``agent.share_trunk`` one module with both
 outputs, :class:`SharedActorCritic`), and both live in one :class:`ActorCritic` whose R
 copies are one :class:`~rl_lab.agents.stacked.StackedModule` (one flat
 ``(R, P)`` tensor, one per-run Adam).
 
-**Acting.** Run k samples its action from its own stream: one uniform ``u``
-per call, and the action is the first index whose cumulative probability
-exceeds ``u`` (inverse-CDF sampling), so a run's actions depend only on its
-seed. ``greedy`` plays the most probable action. The epsilon schedule does not
+**Acting.** Run k samples its action from its own stream, so a run's actions
+depend only on its seed. Discrete: one uniform ``u`` per call, and the action
+is the first index whose cumulative probability exceeds ``u`` (inverse-CDF
+sampling); ``greedy`` plays the most probable action. Box: ``a = mu + std z``
+with A standard normals ``z`` per call (:class:`~rl_lab.agents.base.NormalStreams`),
+and ``greedy`` plays the mean. The sample is returned *unclipped*: the runner
+clips it to the Box's bounds when it steps the env, and the rollout keeps the
+unclipped one, so the loss's log-probability is that of the action the policy
+drew (Stable-Baselines3's ``collect_rollouts`` stores ``actions`` and steps
+``clipped_actions``; the log-probability of a clipped value would be that of
+an action the policy mostly did not draw). The epsilon schedule does not
 apply: these agents explore through their policy (``uses_epsilon = False``;
 the runner records no epsilon for them).
 
+**One output for both policies.** A Gaussian module's policy output is
+``[mean, log_std]`` (2A, the log-stds broadcast over the batch) where a
+categorical one's is its logits, so the forward passes, the flat parameters,
+the rollout and the losses are one code path; :func:`log_prob` and
+:func:`entropy` pick the distribution (an action of float dtype is a
+Gaussian's sample, an integer one a categorical's index).
+
 **All envs at once** (``steps_all_envs``). The runner hands over every env of
 every run in one ``act`` and one ``learn`` call per vector step, ``(R, E, ...)``
-arrays (:mod:`rl_lab.runner`); run k's uniforms are read E per step, in env
-order, so its actions are those of E calls of one. The forward pass and the
+arrays (:mod:`rl_lab.runner`); run k's uniforms (a Box: normals, A per env) are
+read E per step, in env order, so its actions are those of E calls of one. The forward pass and the
 loss run over the run axis without ``vmap`` where the networks allow it
 (:meth:`~rl_lab.agents.stacked.StackedModule.batched_value_and_grad`).
 
@@ -35,29 +53,69 @@ decomposition of a normal matrix (Saxe et al. 2014, as
 ``torch.nn.init.orthogonal_``), drawn from the run's own generator, biases 0,
 gain sqrt(2) in the trunks, 0.01 for the actor's output and 1 for the
 critic's; with ``agent.ortho_init=false`` PyTorch's defaults, from the same
-generator (:meth:`StackedModule.init_flat`).
+generator (:meth:`StackedModule.init_flat`). A Gaussian's log-stds start at 0
+either way (:class:`LogStd`, SB3's ``log_std_init``).
 """
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
+import gymnasium
 import numpy as np
 import torch
 from torch import nn
 
-from rl_lab.agents.base import Agent, Transitions, UniformStreams, require_discrete
+from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, require_discrete
 from rl_lab.agents.networks import build_network
 from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stacked_call,
                                    sub_params)
 
 
+LOG_STD_INIT = 0.0  # Stable-Baselines3's log_std_init: every std starts at 1
+LOG_2PI = math.log(2.0 * math.pi)
+
+
+def gaussian_split(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The mean and the log-std halves of a Gaussian policy's output ``[mean, log_std]`` (last axis 2A)."""
+    half = out.shape[-1] // 2
+    return out[..., :half], out[..., half:]
+
+
+def log_prob(out: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """log pi(action) under the policy output ``out``, any leading axes. A float ``action``
+    ``(..., A)`` is a diagonal Gaussian's sample (``out = [mean, log_std]``):
+    sum over A of ``-((a - mu) / std)^2 / 2 - log_std - log(2 pi) / 2``, as
+    ``torch.distributions.Normal(mu, std).log_prob(a).sum(-1)`` (SB3's
+    ``sum_independent_dims``). An integer ``action`` ``(...)`` is a categorical's index
+    (``out``: logits): its log-softmax."""
+    if action.is_floating_point():
+        mean, log_std = gaussian_split(out)
+        return (-0.5 * ((action - mean) / log_std.exp()) ** 2 - log_std - 0.5 * LOG_2PI).sum(-1)
+    return torch.log_softmax(out, dim=-1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
+
+
+def entropy(out: torch.Tensor, *, gaussian: bool) -> torch.Tensor:
+    """The policy's entropy at each of ``out``'s rows: a diagonal Gaussian's, sum over A of
+    ``1/2 + log(2 pi) / 2 + log_std`` (``Normal(mu, std).entropy().sum(-1)``), or a
+    categorical's, ``-sum p log p``."""
+    if gaussian:
+        return (0.5 + 0.5 * LOG_2PI + gaussian_split(out)[1]).sum(-1)
+    logp_all = torch.log_softmax(out, dim=-1)
+    return -(logp_all.exp() * logp_all).sum(-1)
+
+
 def evaluate_actions(net, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Log-probabilities of ``action``, the policy's entropies and the values at ``obs``
-    (SB3's ``evaluate_actions``), for the categorical policy of ``net(obs) -> (logits, value)``;
-    the run axis, if any, leads and passes through."""
-    logits, value = net(obs)
-    logp_all = torch.log_softmax(logits, dim=-1)
+    (SB3's ``evaluate_actions``), for the policy of ``net(obs) -> (out, value)``: a diagonal
+    Gaussian for a float ``action`` (:func:`log_prob`), else categorical; the run axis, if
+    any, leads and passes through."""
+    out, value = net(obs)
+    if action.is_floating_point():
+        return log_prob(out, action), entropy(out, gaussian=True), value
+    # one log-softmax for both terms: the categorical's gradients as they always were
+    logp_all = torch.log_softmax(out, dim=-1)
     logp = logp_all.gather(-1, action.unsqueeze(-1)).squeeze(-1)
     return logp, -(logp_all.exp() * logp_all).sum(-1), value
 
@@ -75,46 +133,97 @@ def normalized(x: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tenso
     return (x - mean) / (std + 1e-8)
 
 
-class ActorCritic(nn.Module):
-    """One run's policy and value, two networks: ``forward(x) -> (logits (B, A), value (B,))``."""
+class LogStd(nn.Module):
+    """A Gaussian policy's log standard deviations: one parameter per action dimension, the
+    same in every state (SB3's ``DiagGaussianDistribution``: ``nn.Parameter(ones(A) * log_std_init)``).
+    A module of its own so that :meth:`StackedModule.init_flat` initialises it per run
+    through :meth:`reset_parameters` (every run's to :data:`LOG_STD_INIT`) and leaves the
+    networks' numpy draws as they are."""
 
-    def __init__(self, actor: nn.Module, critic: nn.Module):
+    def __init__(self, n: int):
+        super().__init__()
+        self.log_std = nn.Parameter(torch.full((n,), LOG_STD_INIT))
+
+    def reset_parameters(self) -> None:
+        with torch.no_grad():
+            self.log_std.fill_(LOG_STD_INIT)
+
+
+def policy_output(x: torch.Tensor, log_std: torch.Tensor | None) -> torch.Tensor:
+    """The policy's output from the actor's: its logits as they are (``log_std`` None), or the
+    Gaussian's ``[mean, log_std]``, the log-stds (``(A,)``, or ``(R, A)`` for ``(R, ...)``
+    means) broadcast over the batch axes."""
+    if log_std is None:
+        return x
+    shape = (*log_std.shape[:-1], *(1,) * (x.ndim - log_std.ndim), log_std.shape[-1])
+    return torch.cat([x, log_std.reshape(shape).expand_as(x)], dim=-1)
+
+
+class ActorCritic(nn.Module):
+    """One run's policy and value, two networks: ``forward(x) -> (logits (B, A), value (B,))``;
+    with ``log_std_dims = A`` (a Box) the actor's A outputs are a Gaussian's mean and
+    ``forward`` gives ``[mean, log_std]`` ``(B, 2A)`` (:class:`LogStd`, entry ``dist.log_std``)."""
+
+    def __init__(self, actor: nn.Module, critic: nn.Module, *, log_std_dims: int = 0):
         super().__init__()
         self.actor, self.critic = actor, critic
+        self.dist = LogStd(log_std_dims) if log_std_dims else None  # a categorical policy has none
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return self.actor(x), self.critic(x).squeeze(-1)
+        return policy_output(self.actor(x), _log_std(self)), self.critic(x).squeeze(-1)
 
     def stacked_forward(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """R runs at once: each network through its own ``stacked_forward`` or ``vmap``."""
-        return (stacked_call(self.actor, sub_params(p, "actor"), x_R),
-                stacked_call(self.critic, sub_params(p, "critic"), x_R).squeeze(-1))
+        return self.policy(p, x_R), stacked_call(self.critic, sub_params(p, "critic"), x_R).squeeze(-1)
 
     def policy(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> torch.Tensor:
-        """The logits alone (acting needs no value)."""
-        return stacked_call(self.actor, sub_params(p, "actor"), x_R)
+        """The policy's output alone (acting needs no value)."""
+        return policy_output(stacked_call(self.actor, sub_params(p, "actor"), x_R), p.get("dist.log_std"))
 
 
 class SharedActorCritic(nn.Module):
     """One run's policy and value from one network with ``A + 1`` outputs (``agent.share_trunk``):
-    its trunk is shared and its output layer holds the actor's ``A`` logits and the critic's
+    its trunk is shared and its output layer holds the actor's ``A`` logits (a Box: the
+    Gaussian's means, with ``log_std_dims = A`` as :class:`ActorCritic`) and the critic's
     value, which is the same as two linear heads on shared features (Stable-Baselines3's
     ``share_features_extractor``, Mnih et al. 2016's A3C network)."""
 
-    def __init__(self, body: nn.Module):
+    def __init__(self, body: nn.Module, *, log_std_dims: int = 0):
         super().__init__()
         self.body = body
+        self.dist = LogStd(log_std_dims) if log_std_dims else None
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.body(x)
-        return out[..., :-1], out[..., -1]
+        return policy_output(out[..., :-1], _log_std(self)), out[..., -1]
 
     def stacked_forward(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = stacked_call(self.body, sub_params(p, "body"), x_R)
-        return out[..., :-1], out[..., -1]
+        return policy_output(out[..., :-1], p.get("dist.log_std")), out[..., -1]
 
     def policy(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> torch.Tensor:
         return self.stacked_forward(p, x_R)[0]
+
+
+def _log_std(module: nn.Module) -> torch.Tensor | None:
+    return None if module.dist is None else module.dist.log_std
+
+
+def action_layout(space: gymnasium.Space, agent: str) -> tuple[int, tuple[int, ...]]:
+    """The actor's outputs and one action's shape: ``(n, ())`` for ``Discrete(n)``, ``(A, (A,))``
+    for a ``Box`` of shape ``(A,)`` with finite bounds (the runner clips to them); a clear
+    error for any other space."""
+    if isinstance(space, gymnasium.spaces.Box):
+        if len(space.shape) != 1:
+            raise ValueError(f"agent {agent!r} acts in Discrete and 1-D Box action spaces; "
+                             f"env's action space is {space}, of shape {space.shape}")
+        if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+            raise ValueError(f"agent {agent!r} clips its Gaussian actions to the Box's bounds; "
+                             f"env's action space {space} has infinite bounds")
+        return int(space.shape[0]), (int(space.shape[0]),)
+    if not isinstance(space, gymnasium.spaces.Discrete):
+        raise ValueError(f"agent {agent!r} acts in Discrete and 1-D Box action spaces; env's action space is {space}")
+    return require_discrete(space, agent), ()
 
 
 def orthogonal(rng: np.random.Generator, shape: tuple[int, int], gain: float) -> np.ndarray:
@@ -131,6 +240,7 @@ class PolicyAgent(Agent):
     """Base of ``reinforce``, ``a2c`` and ``ppo`` (see the module docstring); subclasses
     implement :meth:`update` on the filled rollout."""
 
+    action_spaces = ("discrete", "box")  # a categorical policy, or a diagonal Gaussian over a 1-D Box
     uses_epsilon = False  # the runner passes no schedule's epsilon: the policy explores
     wants_envs_per_run = True  # the rollout grid has one column per env of a run
     steps_all_envs = True  # act, greedy and learn take every env of a run at once: (R, E, ...) arrays
@@ -141,7 +251,15 @@ class PolicyAgent(Agent):
     def __init__(self, *, envs_per_run: int = 1, **kwargs: Any):
         super().__init__(**kwargs)
         cfg = self.config
-        self.n_actions = require_discrete(self.action_space, cfg.name)
+        # the actor's outputs (Discrete: the actions, Box: the dimensions) and one action's shape
+        self.n_actions, self.action_shape = action_layout(self.action_space, cfg.name)
+        self.continuous = bool(self.action_shape)  # a Gaussian policy over a Box
+        self.action_dtype = np.float32 if self.continuous else np.int64
+        # agent.scale_actions: the Gaussian lives in [-1, 1] units, a = center + half u in the env's
+        self._center = self._half = None
+        if self.continuous and getattr(cfg, "scale_actions", False):
+            low, high = (np.asarray(b, dtype=np.float64) for b in (self.action_space.low, self.action_space.high))
+            self._center, self._half = (high + low) / 2, (high - low) / 2
         self.n_obs = int(np.prod(self.observation_space.shape))
         self.envs_per_run = envs_per_run
         self.device = resolve_device(cfg.device)
@@ -156,7 +274,13 @@ class PolicyAgent(Agent):
         self.adam = StackedAdam(params=self.params, grads=self.grads, exp_avg=self.exp_avg, exp_avg_sq=self.exp_avg_sq,
                                 steps=self.adam_steps, offsets=self.net.offsets, eps=cfg.adam_eps)
         # one uniform per env per vector step, env-major within a step: E calls of one read each
-        self._act_u = UniformStreams([ch[1] for ch in children], per_step=envs_per_run, block=max(1, 4096 // envs_per_run))
+        # (a Box: A standard normals per env)
+        if self.continuous:
+            per_step = envs_per_run * self.n_actions
+            self._act_u = NormalStreams([ch[1] for ch in children], per_step=per_step, block=max(1, 4096 // per_step))
+        else:
+            self._act_u = UniformStreams([ch[1] for ch in children], per_step=envs_per_run,
+                                         block=max(1, 4096 // envs_per_run))
         # one uniform per rollout cell per epoch; their argsort is the epoch's order
         self._shuffle_u = UniformStreams([ch[2] for ch in children], per_step=cfg.n_steps * envs_per_run, block=64)
         self.env_steps_R = np.zeros(self.num_runs, dtype=np.int64)  # transitions learned from (the schedules' n)
@@ -167,10 +291,12 @@ class PolicyAgent(Agent):
     def _template(self) -> nn.Module:
         """One run's :class:`ActorCritic` (or :class:`SharedActorCritic` with ``agent.share_trunk``)."""
         cfg = self.config
+        dims = self.n_actions if self.continuous else 0  # a Gaussian's log-stds, one per dimension
         if getattr(cfg, "share_trunk", False):
-            return SharedActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions + 1))
+            return SharedActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions + 1),
+                                     log_std_dims=dims)
         return ActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions),
-                           build_network(cfg.network, n_inputs=self.n_obs, n_outputs=1))
+                           build_network(cfg.network, n_inputs=self.n_obs, n_outputs=1), log_std_dims=dims)
 
     def _init_params(self, rngs: list[np.random.Generator]) -> torch.Tensor:
         flat = self.net.init_flat(rngs)
@@ -205,26 +331,32 @@ class PolicyAgent(Agent):
     def _new_rollout(self) -> None:
         R, T, E, O = self.num_runs, self.config.n_steps, self.envs_per_run, self.n_obs
         self.buf = {"obs": np.zeros((R, T, E, O), np.float32), "next_obs": np.zeros((R, T, E, O), np.float32),
-                    "action": np.zeros((R, T, E), np.int64), "reward": np.zeros((R, T, E)),
+                    "action": np.zeros((R, T, E, *self.action_shape), self.action_dtype),
+                    "reward": np.zeros((R, T, E)),
                     "terminated": np.zeros((R, T, E), bool), "ended": np.ones((R, T, E), bool),
                     "valid": np.zeros((R, T, E), bool)}
         self.t = 0
 
     # ------------------------------------------------------------ acting
     def _logits(self, obs: np.ndarray) -> torch.Tensor:
-        """``(R, B, A)`` logits of ``(R, B, ...)`` or ``(R, ...)`` observations (B = 1)."""
+        """``(R, B, A)`` logits (a Box: ``(R, B, 2A)``, ``[mean, log_std]``) of ``(R, B, ...)``
+        or ``(R, ...)`` observations (B = 1)."""
         x = torch.as_tensor(np.asarray(obs, dtype=np.float32).reshape(self.num_runs, -1, self.n_obs), device=self.device)
         with torch.no_grad():
             return self.net.device_module.policy(self.param_views, x)
 
     def _shaped(self, action_RB: np.ndarray, obs: np.ndarray) -> np.ndarray:
-        """Actions ``(R, E)`` for ``(R, E, ...)`` observations, ``(R,)`` for ``(R, ...)``."""
+        """Actions ``(R, E)`` for ``(R, E, ...)`` observations, ``(R,)`` for ``(R, ...)`` (a Box:
+        ``(R, E, A)`` and ``(R, A)``)."""
         per_env = np.ndim(obs) > 1 + len(self.observation_space.shape)
         return action_RB if per_env else action_RB[:, 0]
 
     def act(self, obs_REO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
         """Samples every env's action (``(R, E, ...)`` observations, or ``(R, ...)`` with
-        one env per run) from its policy, by inverse CDF from the run's own stream."""
+        one env per run) from its policy, by inverse CDF from the run's own stream (a Box:
+        :meth:`_gaussian`)."""
+        if self.continuous:
+            return self._shaped(self._to_env(self._gaussian(obs_REO)), obs_REO)
         probs_REA = torch.softmax(self._logits(obs_REO).double(), dim=-1).cpu().numpy()
         u_RE = self._act_u.next()
         if probs_REA.shape[1] != u_RE.shape[1]:
@@ -233,7 +365,29 @@ class PolicyAgent(Agent):
         action_RE = np.minimum((probs_REA.cumsum(axis=2) <= u_RE[:, :, None]).sum(axis=2), self.n_actions - 1)
         return self._shaped(action_RE, obs_REO)
 
+    def _gaussian(self, obs_REO: np.ndarray) -> np.ndarray:
+        """``(R, E, A)`` float32 samples ``mu + std z``, ``z`` the run's standard normals (E A
+        per call, env-major), unclipped: the runner clips what it steps the env with."""
+        mean_REA, log_std_REA = (t.double().cpu().numpy() for t in gaussian_split(self._logits(obs_REO)))
+        z = self._act_u.next()
+        R, E, A = mean_REA.shape
+        if E * A != z.shape[1]:
+            raise ValueError(f"{self.config.name} acts on all {self.envs_per_run} envs of each run at once, got {E}")
+        return mean_REA + np.exp(log_std_REA) * z.reshape(R, E, A)
+
+    def _to_env(self, u: np.ndarray) -> np.ndarray:
+        """The policy's actions in the env's units, float32 (``agent.scale_actions``: center + half u)."""
+        return np.asarray(u if self._half is None else self._center + self._half * u, dtype=np.float32)
+
+    def _from_env(self, a: np.ndarray) -> np.ndarray:
+        """The inverse of :meth:`_to_env`: what the rollout stores and the loss sees."""
+        return a if self._half is None else ((np.asarray(a, dtype=np.float64) - self._center) / self._half)
+
     def greedy(self, obs_REO: np.ndarray) -> np.ndarray:
+        """The most probable action; a Box: the Gaussian's mean (unclipped, as :meth:`act`)."""
+        if self.continuous:
+            mean = gaussian_split(self._logits(obs_REO))[0].contiguous().cpu().numpy()
+            return self._shaped(mean if self._half is None else self._to_env(mean), obs_REO)
         return self._shaped(self._logits(obs_REO).argmax(dim=-1).cpu().numpy(), obs_REO)
 
     # ------------------------------------------------------------ learning
@@ -245,7 +399,8 @@ class PolicyAgent(Agent):
         term, trunc = (np.asarray(x, dtype=bool).reshape(R, E) for x in (batch.terminated_R, batch.truncated_R))
         b["obs"][:, t] = np.asarray(batch.obs_RO).reshape(R, E, -1)
         b["next_obs"][:, t] = np.asarray(batch.next_obs_RO).reshape(R, E, -1)
-        b["action"][:, t] = np.asarray(batch.action_R).reshape(R, E)
+        # a Box's unclipped sample, in the policy's units
+        b["action"][:, t] = self._from_env(np.asarray(batch.action_R)).reshape(R, E, *self.action_shape)
         b["reward"][:, t] = np.where(valid, np.asarray(batch.reward_R).reshape(R, E), 0.0)
         b["terminated"][:, t] = term & valid
         b["ended"][:, t] = term | trunc | ~valid
@@ -264,14 +419,14 @@ class PolicyAgent(Agent):
     def rollout_tensors(self) -> dict[str, torch.Tensor]:
         """The buffer as ``(R, T E, ...)`` tensors (time-major within a run), plus the
         values, next values and log-probabilities of the taken actions under the
-        current (acting) parameters."""
+        current (acting) parameters (a Box: of the unclipped samples the rollout stores)."""
         R = self.num_runs
         flat = {k: torch.as_tensor(v.reshape(R, -1, *v.shape[3:]), device=self.device) for k, v in self.buf.items()}
         with torch.no_grad():
             p = self.param_views
             logits, value = self.net.run_forward(p, flat["obs"])
             _, next_value = self.net.run_forward(p, flat["next_obs"])
-            logp = torch.log_softmax(logits, dim=-1).gather(-1, flat["action"].unsqueeze(-1)).squeeze(-1)
+            logp = log_prob(logits, flat["action"])
         valid = flat["valid"]
         flat.update(value=value * valid, next_value=next_value * valid, logp=logp)
         return flat

@@ -23,6 +23,12 @@ run has its own gradient, clipping, Adam step and KL stop
 (:mod:`rl_lab.agents.stacked`); a minibatch cell that is not a transition has
 weight 0. The loss is written once for all runs: its arguments carry the run
 axis, and it reduces over the batch axis only.
+
+The policy is categorical over a ``Discrete`` space and, over a ``Box``, a
+diagonal Gaussian with a learned state-independent log-std (SB3's default for
+Box actions): pi(a|s) is then the density of the unclipped sample the rollout
+stores, the runner stepping the env with it clipped to the bounds
+(:mod:`rl_lab.agents.policy`).
 """
 
 from __future__ import annotations
@@ -65,7 +71,8 @@ def ppo_loss(net, *args, **kwargs) -> torch.Tensor:
 
 
 class PPO(PolicyAgent):
-    """Clipped-surrogate PPO over a categorical policy; see the module docstring."""
+    """Clipped-surrogate PPO over a categorical policy (Discrete actions) or a diagonal Gaussian
+    one (Box); see the module docstring."""
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)

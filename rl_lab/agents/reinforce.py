@@ -24,7 +24,9 @@ those steps, ``(x - mean) / (std + 1e-8)`` (std with Bessel's correction), per
 run. Adam per run (:class:`~rl_lab.agents.stacked.StackedAdam`), gradient
 clipping per run, and the step size's linear decay are
 :class:`~rl_lab.agents.policy.PolicyAgent`'s, as are acting, greedy evaluation
-and the weights_only state_dicts.
+and the weights_only state_dicts; so is the policy, categorical over a
+``Discrete`` space or a diagonal Gaussian with a state-independent log-std over
+a ``Box`` (``log pi`` of the unclipped sample; :mod:`rl_lab.agents.policy`).
 
 **Whole episodes, no bootstrap.** Returns come from
 :func:`rl_lab.agents.returns.discounted_returns` without a bootstrap term. A
@@ -124,7 +126,8 @@ def reinforce_loss(net, obs, action, ret, w, *, baseline: bool, normalize: bool,
 
 
 class REINFORCE(PolicyAgent):
-    """Monte-Carlo policy gradient over whole episodes; see the module docstring."""
+    """Monte-Carlo policy gradient over whole episodes, with a categorical policy (Discrete
+    actions) or a diagonal Gaussian one (Box); see the module docstring."""
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
@@ -133,7 +136,8 @@ class REINFORCE(PolicyAgent):
     def _padding(self, length: int) -> dict[str, np.ndarray]:
         """``length`` non-transition cells per column, in the carry's layout."""
         R, E, O = self.num_runs, self.envs_per_run, self.n_obs
-        return {"obs": np.zeros((R, length, E, O), np.float32), "action": np.zeros((R, length, E), np.int64),
+        return {"obs": np.zeros((R, length, E, O), np.float32),
+                "action": np.zeros((R, length, E, *self.action_shape), self.action_dtype),
                 "reward": np.zeros((R, length, E)), "ended": np.ones((R, length, E), bool),
                 "valid": np.zeros((R, length, E), bool)}
 

@@ -44,7 +44,7 @@ class Discretizer:
         """From an agent config's ``bins``/``bounds`` (null: the env's), checked against the observation."""
         n_dims = int(np.prod(observation_space.shape))
         bins = per_dimension("bins", config.bins, env_config, n_dims, broadcast=True)
-        low, high = zip(*per_dimension("bounds", config.bounds, env_config, n_dims))
+        low, high = zip(*per_dimension("bounds", config.bounds, env_config, n_dims, space=observation_space))
         return cls(bins=bins, low=list(low), high=list(high))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -54,6 +54,8 @@ class Discretizer:
 
 class TabularQ(ValueBasedAgent):
     """Q table ``q_RSA`` (runs x states x actions) over a discretised state."""
+
+    observations = "bounded Box, or env.bounds"  # the grid needs [low, high] per dimension (rl-lab-info)
 
     def __init__(self, **kwargs):
         # keyword-only: config, observation_space, action_space, num_runs, rngs, env_config;

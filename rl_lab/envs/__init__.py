@@ -1,5 +1,8 @@
 """Environments: the registry entries and Gymnasium ids rl-lab provides.
 
+``cartpole`` and ``dpoac`` are rl-lab's own vector envs; ``gym`` is any registered
+Gymnasium id through :mod:`rl_lab.envs.gym` (``env=gym env.id=Acrobot-v1``).
+
 An env entry point is a factory ``make_vector(config, num_envs, render_mode=None) -> VectorEnv``
 returning a Gymnasium 1.x vector env with next-step autoreset and one RNG per
 sub-env (``reset(seed=[...])`` seeds each), so run k depends only on its seed.
@@ -16,6 +19,11 @@ envs.register(
     "cartpole",
     "rl_lab.envs.cartpole:make_vector",
     description="Gymnasium CartPole-v1, per-run seeded vector env",
+)
+envs.register(
+    "gym",
+    "rl_lab.envs.gym:make_vector",
+    description="any registered Gymnasium id: env=gym env.id=<id> (SyncVectorEnv, or the id's own vector env)",
 )
 envs.register(
     "dpoac",

@@ -6,8 +6,8 @@ single env :class:`DPOACEnv` (its docstring is the env's spec),
 :mod:`~rl_lab.envs.dpoac.vector` the vectorised :class:`DPOACVectorEnv` and
 rl-lab's factory :func:`make_vector`, :mod:`~rl_lab.envs.dpoac.rendering` the
 pygame drawing. The settings and their ranges are
-:class:`rl_lab.config.DPOACConfig`; the LQR reference controller is
-:mod:`rl_lab.agents.lqr`.
+:class:`rl_lab.config.DPOACConfig` (``force_levels=None``: a continuous force,
+a ``Box`` action); the LQR reference controller is :mod:`rl_lab.agents.lqr`.
 """
 
 from rl_lab.envs.dpoac.env import DPOACEnv, force_values, make_settings

@@ -41,9 +41,9 @@ def make_settings(values: Mapping[str, Any]) -> DPOACConfig:
     return settings
 
 
-def force_values(force_max: float, force_levels: int) -> np.ndarray:
-    """The ``force_levels`` evenly spaced forces in ``[-force_max, force_max]``."""
-    return np.linspace(-force_max, force_max, force_levels)
+def force_values(force_max: float, force_levels: int | None) -> np.ndarray | None:
+    """The ``force_levels`` evenly spaced forces in ``[-force_max, force_max]``; None for a continuous force."""
+    return None if force_levels is None else np.linspace(-force_max, force_max, force_levels)
 
 
 def check_render_mode(render_mode: str | None, allowed: list[str]) -> None:
@@ -62,7 +62,32 @@ class _Core:
     def __init__(self, settings: DPOACConfig):
         self.settings = settings
         self.params = DPOACParams.of(settings)
+        self.continuous = settings.force_levels is None
         self.forces = force_values(settings.force_max, settings.force_levels)
+
+    def action_space(self) -> spaces.Discrete | spaces.Box:
+        s = self.settings
+        if self.continuous:
+            return spaces.Box(-s.force_max, s.force_max, shape=(1,), dtype=np.float32)
+        return spaces.Discrete(s.force_levels)
+
+    def box_forces(self, actions: Any, shapes: tuple[tuple[int, ...], ...], n: int) -> np.ndarray | None:
+        """Forces (n,) float64 of continuous actions, or None if ``actions`` is not a finite number array of
+        one of ``shapes`` (the caller raises, naming its action space).
+
+        Out-of-range forces are clipped to ``[-force_max, force_max]`` rather than rejected: Box actions come
+        from users, policies and noise, and may overshoot (Gymnasium's Pendulum and MountainCarContinuous clip
+        too). Clipping in float64 against ``force_max`` itself also absorbs the float32 rounding of the Box
+        bounds. The value is not rounded to float32: a float64 action is applied as given.
+        """
+        try:
+            a = np.asarray(actions)
+        except (ValueError, TypeError):  # ragged or otherwise not an array
+            return None
+        if a.shape not in shapes or a.dtype.kind not in "biuf" or not np.isfinite(a).all():
+            return None
+        f = self.settings.force_max
+        return np.clip(a.astype(np.float64).reshape(n), -f, f)
 
     def observation_space(self) -> spaces.Box:
         # Positions: a state that just failed lies at most one step past a
@@ -84,14 +109,13 @@ class _Core:
         s[1:3] = rng.uniform(-noise, noise, size=2)
         return s
 
-    def advance(self, states: np.ndarray, actions: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
-        """States (N, 6) after one env step under action indices (N,).
+    def advance(self, states: np.ndarray, u: np.ndarray, active: np.ndarray | None = None) -> np.ndarray:
+        """States (N, 6) after one env step under the forces ``u`` (N,) float64, held for ``dt``.
 
         ``active`` (bool (N,)) limits the per-env DOP853 loop to sub-envs whose
         result is used; RK4 integrates the whole batch (cheaper than masking).
         """
         s = self.settings
-        u = self.forces[actions]
         if s.integrator == "rk4":
             y = np.ascontiguousarray(states.T)
             return np.ascontiguousarray(_rk4_T(y, u, s.dt, s.substeps, self.params.coeffs).T)
@@ -130,7 +154,10 @@ class SettingsViews:
 
     _core: _Core
     params = property(lambda self: self._core.params, doc="Physical parameters (:class:`DPOACParams`).")
-    forces = property(lambda self: self._core.forces.copy(), doc="Force (N) of each action index.")
+    forces = property(
+        lambda self: None if self._core.forces is None else self._core.forces.copy(),
+        doc="Force (N) of each action index; None with a continuous force (``force_levels=None``).",
+    )
     settings = property(
         lambda self: dataclasses.replace(self._core.settings), doc="A copy of all settings (``DPOACConfig``)."
     )
@@ -158,7 +185,7 @@ class SettingsViews:
         self._state = s
 
 
-class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
+class DPOACEnv(SettingsViews, gym.Env[np.ndarray, Any]):
     """Double inverted pendulum on a cart (DPOAC), balance task.
 
     ## Description
@@ -180,6 +207,20 @@ class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
     |-----|---------------------------------|
     | 0   | push the cart left  (-30 N)     |
     | 1   | push the cart right (+30 N)     |
+
+    ``force_levels=None``: a continuous force, ``Box(-force_max, force_max,
+    (1,), float32)``; action ``[u]`` applies ``u`` newtons, held for ``dt``.
+
+    | Num | Action                           | Min        | Max       |
+    |-----|----------------------------------|------------|-----------|
+    | 0   | horizontal force on the cart (N) | -force_max | force_max |
+
+    The env clips ``u`` to ``[-force_max, force_max]`` (an action beyond the
+    bounds pushes with ``force_max``, as Gymnasium's Pendulum does), so
+    actions from a policy or with added noise need no clipping of their own;
+    it takes ``u`` as float64 (a float32 action converts exactly) and raises
+    ``ValueError`` for a non-finite ``u`` or a shape other than ``(1,)`` (a
+    scalar is accepted too).
 
     ## Observation Space
 
@@ -229,7 +270,8 @@ class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
     allowed ranges (the same as rl-lab's ``env.*`` keys): physical
     parameters ``m_cart, m1, m2`` (kg), ``L1, L2`` (m, full rod lengths),
     ``g`` (``env.unwrapped.params``); ``dt`` (s per step), ``max_steps``,
-    ``x_threshold``, ``theta_threshold``, ``force_max`` (N), ``force_levels``,
+    ``x_threshold``, ``theta_threshold``, ``force_max`` (N), ``force_levels``
+    (an int >= 2, or ``None`` for a continuous force),
     ``integrator`` (``"rk4"`` or the ``"dop853"`` reference), ``substeps``
     (RK4 steps per env step), ``init_noise``, ``perturb_all``, ``reward``.
     An invalid value raises ``ValueError`` naming the argument and its allowed
@@ -237,12 +279,15 @@ class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
 
     ``env.unwrapped.state`` (6,) float64 can be read and set (e.g. to start
     from a chosen state after ``reset``); ``env.unwrapped.forces`` holds the
-    force of each action, ``env.unwrapped.settings`` all settings. The LQR
-    reference controller is :mod:`rl_lab.agents.lqr`.
+    force of each action (``None`` with a continuous force),
+    ``env.unwrapped.settings`` all settings. The LQR reference controller,
+    for either action space, is :mod:`rl_lab.agents.lqr`.
 
     ## Version History
 
-    * v0: initial version (rl-lab 0.1).
+    * v0: initial version (rl-lab 0.1). Later in 0.1: ``force_levels=None``, a
+      continuous force (the discrete env is unchanged, number for number, so
+      the id stays v0).
 
     ## Example
 
@@ -257,6 +302,13 @@ class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
     >>> obs, reward, terminated, truncated, info = env.step(4)  # push right at full force
     >>> reward, terminated, truncated, bool(obs[3] > 0)
     (1.0, False, False, True)
+    >>> env = gym.make("rl_lab/DPOAC-v0", force_levels=None)  # a continuous force
+    >>> env.action_space
+    Box(-30.0, 30.0, (1,), float32)
+    >>> _ = env.reset(seed=0)
+    >>> obs, *_ = env.step(np.array([-12.5], dtype=np.float32))  # push left with 12.5 N
+    >>> bool(obs[3] < 0), env.unwrapped.forces
+    (True, None)
     >>> DPOACEnv(force_levels=1)
     Traceback (most recent call last):
     ...
@@ -270,7 +322,7 @@ class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self._core.settings.dt))}
-        self.action_space = spaces.Discrete(self._core.settings.force_levels)
+        self.action_space = self._core.action_space()
         self.observation_space = self._core.observation_space()
         self._state: np.ndarray | None = None
         self._steps = 0
@@ -295,11 +347,17 @@ class DPOACEnv(SettingsViews, gym.Env[np.ndarray, np.integer]):
     def step(self, action: Any):
         if self._state is None:
             raise RuntimeError("Call reset before using step method.")
-        if not self.action_space.contains(action):
+        if self._core.continuous:
+            # not Box.contains: that rejects out-of-range actions, which the env clips instead
+            u = self._core.box_forces(action, ((1,), ()), 1)
+            if u is None:
+                raise ValueError(f"{action!r} ({type(action)}) is not a valid action in {self.action_space}")
+        elif self.action_space.contains(action):
+            u = self._core.forces[np.array([int(action)])]
+        else:
             raise ValueError(f"{action!r} ({type(action)}) is not a valid action in {self.action_space}")
-        a = np.array([int(action)])
-        self._state = self._core.advance(self._state[None, :], a)[0]
-        self._last_force = float(self._core.forces[a[0]])
+        self._state = self._core.advance(self._state[None, :], u)[0]
+        self._last_force = float(u[0])
         self._steps += 1
         terminated = bool(self._core.terminated(self._state[None, :])[0])
         truncated = self._steps >= self._core.settings.max_steps

@@ -8,7 +8,6 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
@@ -34,8 +33,14 @@ class DPOACVectorEnv(SettingsViews, VectorEnv[np.ndarray, np.ndarray, np.ndarray
     sub-env i draws only from its own generator. Sub-env i seeded with ``s``
     follows exactly the trajectory of ``DPOACEnv().reset(seed=s)`` under the
     same actions. ``state`` is the (N, 6) float64 state, readable and
-    settable. ``render()`` (``render_mode="rgb_array"``) returns one frame per
-    sub-env.
+    settable.
+
+    With ``force_levels=None`` the single action space is ``Box(-force_max,
+    force_max, (1,), float32)`` and ``step`` takes an (N, 1) batch of forces
+    (an (N,) array is accepted too), every entry finite, each clipped to
+    ``[-force_max, force_max]`` as the single env clips it.
+
+    ``render()`` (``render_mode="rgb_array"``) returns one frame per sub-env.
 
     >>> from rl_lab.envs.dpoac import DPOACEnv, DPOACVectorEnv
     >>> venv = DPOACVectorEnv(num_envs=3)
@@ -61,7 +66,7 @@ class DPOACVectorEnv(SettingsViews, VectorEnv[np.ndarray, np.ndarray, np.ndarray
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": max(1, round(1.0 / self._core.settings.dt))}
-        self.single_action_space = spaces.Discrete(self._core.settings.force_levels)
+        self.single_action_space = self._core.action_space()
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.single_observation_space = self._core.observation_space()
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -104,18 +109,24 @@ class DPOACVectorEnv(SettingsViews, VectorEnv[np.ndarray, np.ndarray, np.ndarray
     def step(self, actions: Any):
         if self._state is None:
             raise RuntimeError("Call reset before using step method.")
-        a = np.asarray(actions)
-        if (
-            a.shape != (self.num_envs,)
-            or not np.issubdtype(a.dtype, np.integer)
-            or (a < 0).any()
-            or (a >= self._core.settings.force_levels).any()
-        ):
-            raise ValueError(f"{actions!r} is not a valid action batch for {self.action_space}")
-        a = a.astype(np.int64, copy=False)
+        n = self.num_envs
+        if self._core.continuous:
+            u = self._core.box_forces(actions, ((n, 1), (n,)), n)
+            if u is None:
+                raise ValueError(f"{actions!r} is not a valid action batch for {self.action_space}")
+        else:
+            a = np.asarray(actions)
+            if (
+                a.shape != (n,)
+                or not np.issubdtype(a.dtype, np.integer)
+                or (a < 0).any()
+                or (a >= self._core.settings.force_levels).any()
+            ):
+                raise ValueError(f"{actions!r} is not a valid action batch for {self.action_space}")
+            u = self._core.forces[a.astype(np.int64, copy=False)]
         resetting = self._prev_done
-        self._state = self._core.advance(self._state, a, active=~resetting)
-        self._last_force = self._core.forces[a]
+        self._state = self._core.advance(self._state, u, active=~resetting)
+        self._last_force = u
         self._steps += 1
         terminated = self._core.terminated(self._state)
         truncated = self._steps >= self._core.settings.max_steps
