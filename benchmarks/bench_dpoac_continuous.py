@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_dpoac_dqn import BENCH_SEED, balanced, train  # noqa: E402  (the same starts and training)
+from bench_dpoac_dqn import balanced, greedy_balanced, train  # noqa: E402  (the same starts and training)
 
 
 def lqr_balanced(force_levels: str, runs: int, starts: int) -> tuple[np.ndarray, np.ndarray, int]:
@@ -34,18 +34,13 @@ def lqr_balanced(force_levels: str, runs: int, starts: int) -> tuple[np.ndarray,
     from hydra import compose, initialize_config_module
 
     from rl_lab.config import register_configs, to_object
-    from rl_lab.experiment import build, make_env
-    from rl_lab.runner import evaluate
+    from rl_lab.experiment import build
 
     register_configs()
     with initialize_config_module("rl_lab.conf", version_base="1.3"):
         cfg = to_object(compose("config", overrides=["env=dpoac", "agent=lqr", f"env.force_levels={force_levels}",
                                                      f"runner.runs={runs}"]))
-    built = build(cfg)
-    env_seeds = [int(s) for s in np.random.SeedSequence(BENCH_SEED).generate_state(runs)]
-    res = evaluate(built.agent, make_env(cfg.env, runs), episodes=starts, env_seeds=env_seeds, seeds=built.seeds)
-    limit = cfg.env.max_steps
-    return (res.lengths_RE >= limit).mean(axis=1), res.lengths_RE.mean(axis=1), limit
+    return greedy_balanced(cfg, build(cfg), starts)
 
 
 def main() -> int:

@@ -51,13 +51,21 @@ def train(preset: str, out: Path) -> float:
 def balanced(directory: Path, agents: str, starts: int) -> tuple[np.ndarray, np.ndarray, int]:
     """Per run: fraction of ``starts`` greedy episodes lasting the time limit, and mean length."""
     from rl_lab.evaluate import _agent_files, training_config
-    from rl_lab.experiment import build, make_env
-    from rl_lab.runner import evaluate
+    from rl_lab.experiment import build
     from rl_lab.saving import load_agents
 
     cfg = training_config(directory / "config.yaml")
     built = build(cfg)
     built.agent.load_state_dict(load_agents(_agent_files(directory / agents), agent_name=cfg.agent.name))
+    return greedy_balanced(cfg, built, starts)
+
+
+def greedy_balanced(cfg, built, starts: int) -> tuple[np.ndarray, np.ndarray, int]:
+    """``built.agent`` greedy on the benchmark's starts: per run, the fraction lasting the time
+    limit and the mean length."""
+    from rl_lab.experiment import make_env
+    from rl_lab.runner import evaluate
+
     R = cfg.runner.runs
     env_seeds = [int(s) for s in np.random.SeedSequence(BENCH_SEED).generate_state(R)]
     res = evaluate(built.agent, make_env(cfg.env, R), episodes=starts, env_seeds=env_seeds, seeds=built.seeds)

@@ -214,10 +214,13 @@ def _policy_actions(rng, states, K, forces, eps):
     return a
 
 
+@pytest.mark.parametrize("force_levels", [3, None])
 @pytest.mark.parametrize("integrator,steps", [("rk4", 400), ("dop853", 60)])
-def test_vector_env_equals_single_envs_step_for_step(integrator, steps):
+def test_vector_env_equals_single_envs_step_for_step(integrator, steps, force_levels):
+    """Three levels, and the continuous force (LQR forces, some beyond force_max, in both accepted
+    batch shapes: (N, 1) as the Box holds it, and (N,))."""
     n = 4
-    kwargs = dict(integrator=integrator, max_steps=30, force_levels=3)
+    kwargs = dict(integrator=integrator, max_steps=30, force_levels=force_levels)
     seeds = [11, 5, 2024, 7]
     venv = DPOACVectorEnv(num_envs=n, **kwargs)
     singles = [DPOACEnv(**kwargs) for _ in range(n)]
@@ -227,10 +230,15 @@ def test_vector_env_equals_single_envs_step_for_step(integrator, steps):
     rng = np.random.default_rng(0)
     done = [False] * n
     n_term = n_trunc = 0
-    for _ in range(steps):
+    eps = np.array([0.0, 0.3, 1.0, 1.0])
+    for t in range(steps):
         assert np.array_equal(v_obs, np.array(s_obs))
-        actions = _policy_actions(rng, venv.state, K, venv.forces, eps=np.array([0.0, 0.3, 1.0, 1.0]))
-        v_obs, v_rew, v_term, v_trunc, _ = venv.step(actions)
+        if force_levels is None:
+            actions = _force_actions(rng, venv.state, K, eps=eps)
+            v_obs, v_rew, v_term, v_trunc, _ = venv.step(actions if t % 2 else actions[:, 0])
+        else:
+            actions = _policy_actions(rng, venv.state, K, venv.forces, eps=eps)
+            v_obs, v_rew, v_term, v_trunc, _ = venv.step(actions)
         for i, env in enumerate(singles):
             if done[i]:
                 # next-step autoreset: the vector env ignored this action and reset sub-env i
@@ -238,7 +246,7 @@ def test_vector_env_equals_single_envs_step_for_step(integrator, steps):
                 assert v_rew[i] == 0.0 and not v_term[i] and not v_trunc[i]
                 done[i] = False
                 continue
-            s_obs[i], r, term, trunc, _ = env.step(int(actions[i]))
+            s_obs[i], r, term, trunc, _ = env.step(actions[i] if force_levels is None else int(actions[i]))
             assert (v_rew[i], bool(v_term[i]), bool(v_trunc[i])) == (r, term, trunc)
             done[i] = term or trunc
             n_term += term
@@ -410,39 +418,6 @@ def _force_actions(rng, states, K, eps):
     rand = rng.random(len(u)) < eps
     u[rand] = rng.uniform(-60.0, 60.0, size=rand.sum())
     return u.astype(np.float32)[:, None]
-
-
-@pytest.mark.parametrize("integrator,steps", [("rk4", 400), ("dop853", 60)])
-def test_continuous_vector_env_equals_single_envs_step_for_step(integrator, steps):
-    n = 4
-    kwargs = dict(integrator=integrator, max_steps=30, force_levels=None)
-    seeds = [11, 5, 2024, 7]
-    venv = DPOACVectorEnv(num_envs=n, **kwargs)
-    singles = [DPOACEnv(**kwargs) for _ in range(n)]
-    v_obs, _ = venv.reset(seed=seeds)
-    s_obs = [env.reset(seed=s)[0] for env, s in zip(singles, seeds)]
-    K = lqr_gain(venv.params)
-    rng = np.random.default_rng(0)
-    done = [False] * n
-    n_term = n_trunc = 0
-    for t in range(steps):
-        assert np.array_equal(v_obs, np.array(s_obs))
-        actions = _force_actions(rng, venv.state, K, eps=np.array([0.0, 0.3, 1.0, 1.0]))
-        # both accepted batch shapes: (N, 1) as the Box holds it, and (N,)
-        v_obs, v_rew, v_term, v_trunc, _ = venv.step(actions if t % 2 else actions[:, 0])
-        for i, env in enumerate(singles):
-            if done[i]:
-                s_obs[i], _ = env.reset()  # next-step autoreset: the vector env ignored this action
-                assert v_rew[i] == 0.0 and not v_term[i] and not v_trunc[i]
-                done[i] = False
-                continue
-            s_obs[i], r, term, trunc, _ = env.step(actions[i])
-            assert (v_rew[i], bool(v_term[i]), bool(v_trunc[i])) == (r, term, trunc)
-            done[i] = term or trunc
-            n_term += term
-            n_trunc += trunc and not term
-    assert np.array_equal(v_obs, np.array(s_obs))
-    assert n_term > 0 and n_trunc > 0  # both kinds of episode end were exercised
 
 
 def test_continuous_vector_get_state_set_state_resumes_bit_identically():
