@@ -114,11 +114,87 @@ def _store_lock(uri: str):
             fcntl.flock(handle, fcntl.LOCK_UN)
 
 
+# URI schemes MLflow's tracking stores accept (SQLAlchemy databases, servers, Databricks)
+DATABASE_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql")
+SERVER_SCHEMES = ("http", "https")
+OTHER_SCHEMES = ("databricks", "file")
+CHECK_TIMEOUT_S = 5.0  # a dead store is refused within this (plus start-up), not after MLflow's minutes of retries
+
+
+def check_uri(uri: str) -> None:
+    """Refuse an unusable ``tracking.uri`` in one line before anything is logged: an unknown
+    scheme, no server answering, a server refusing the credentials, a missing database driver,
+    or a database that does not connect (:class:`~rl_lab.config.ConfigError` names the key)."""
+    from urllib.parse import urlsplit
+
+    from rl_lab.config import ConfigError
+
+    scheme = urlsplit(uri).scheme.split("+")[0].lower()
+    if scheme in SERVER_SCHEMES:
+        _check_server(uri)
+    elif scheme in DATABASE_SCHEMES and scheme != "sqlite":
+        _check_database(uri, scheme)
+    elif scheme not in DATABASE_SCHEMES + OTHER_SCHEMES:
+        raise ConfigError(f"tracking.uri={uri!r}: unknown scheme {scheme or '(none)'!r}; use sqlite:///path/mlflow.db, "
+                          "http(s)://host:port (an mlflow server) or postgresql://user:password@host/db")
+
+
+def _check_server(uri: str) -> None:
+    import urllib.error
+    import urllib.request
+
+    from rl_lab.config import ConfigError
+
+    request = urllib.request.Request(uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
+    try:
+        with urllib.request.urlopen(request, timeout=CHECK_TIMEOUT_S):
+            return
+    except urllib.error.HTTPError as exc:
+        if exc.code in (401, 403):
+            raise ConfigError(f"tracking.uri={uri}: the server refused the credentials (HTTP {exc.code}); set "
+                              "MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (or MLFLOW_TRACKING_TOKEN)") from None
+        if exc.code >= 500 or exc.code == 404:
+            raise ConfigError(f"tracking.uri={uri}: the server answers HTTP {exc.code}, not as an MLflow tracking "
+                              "server") from None
+    except (urllib.error.URLError, OSError) as exc:
+        reason = getattr(exc, "reason", exc)
+        raise ConfigError(f"tracking.uri={uri}: no MLflow server answers there ({reason}); start one "
+                          "(mlflow server --host 127.0.0.1 --port <port>) or use tracking.uri=sqlite:///outputs/mlflow.db") from None
+
+
+def _check_database(uri: str, scheme: str) -> None:
+    from rl_lab.config import ConfigError
+
+    try:
+        import sqlalchemy
+    except ImportError:  # pragma: no cover - mlflow depends on it
+        raise ConfigError(f"tracking.uri={uri}: SQLAlchemy is not installed") from None
+    try:
+        engine = sqlalchemy.create_engine(uri, connect_args={"connect_timeout": int(CHECK_TIMEOUT_S)}
+                                          if scheme in ("postgresql", "mysql") else {})
+    except ModuleNotFoundError as exc:
+        hint = {"postgresql": "pip install 'psycopg[binary]'", "mysql": "pip install mysqlclient, or pymysql with "
+                "mysql+pymysql://", "mssql": "pip install pyodbc"}[scheme]
+        raise ConfigError(f"tracking.uri: the {scheme} database driver is not installed ({exc}); {hint}") from None
+    except Exception as exc:  # noqa: BLE001 - a malformed URL: say what SQLAlchemy said
+        raise ConfigError(f"tracking.uri: {' '.join(str(exc).split())}") from None
+    try:
+        with engine.connect():
+            pass
+    except Exception as exc:  # noqa: BLE001 - refused, unknown host, bad credentials: the driver's first line
+        first = " ".join(str(getattr(exc, "orig", exc)).split("\n")[0].split())
+        raise ConfigError(f"tracking.uri: cannot connect to the {scheme} database ({first})") from None
+    finally:
+        engine.dispose()
+
+
 class RetryingClient:
     """An ``MlflowClient`` whose every call retries transient sqlite errors."""
 
     def __init__(self, uri: str):
         from mlflow.tracking import MlflowClient
+
+        check_uri(uri)
 
         # MLflow creates and migrates a new sqlite store on first use; two
         # processes doing it at once corrupt the migration ("duplicate

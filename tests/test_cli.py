@@ -37,6 +37,18 @@ def test_cfg_job_introspection_trains_nothing(tmp_path):
     assert not (tmp_path / "outputs" / "mlflow.db").exists()
 
 
+def free_port() -> int:
+    """A loopback port nothing listens on (bound, then released)."""
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+DEAD_SERVER = f"http://127.0.0.1:{free_port()}"
+
+
 @pytest.mark.parametrize(
     "override,expected",
     [
@@ -58,16 +70,22 @@ def test_cfg_job_introspection_trains_nothing(tmp_path):
         ("env=gym env.id=Pendulum-v1 agent=dqn",
          "agent=dqn acts in Discrete action spaces, but env=gym (Pendulum-v1) has Box(-2.0, 2.0, (1,), float32); "
          "agents for Box actions: a2c, ppo, random, reinforce"),
+        # a dead or misconfigured store, refused at start-up (one line, before training)
+        (f"tracking.uri={DEAD_SERVER}", f"tracking.uri={DEAD_SERVER}: no MLflow server answers there"),
+        ("tracking.uri=foo://bar", "tracking.uri='foo://bar': unknown scheme 'foo'"),
+        ("tracking.uri=postgresql://u:p@127.0.0.1:1/db",
+         "tracking.uri: the postgresql database driver is not installed (No module named 'psycopg')"),
         ("env=gym env.id=MountainCar-v0 +env.kwargs.gravity=0.1",
          "env.kwargs={'gravity': 0.1} do not fit env.id='MountainCar-v0'"),
     ],
 )
 def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, expected):
     uri = f"sqlite:///{tmp_path / 'm.db'}"
-    proc = rl_lab_cli(*override.split(), f"tracking.uri={uri}", cwd=tmp_path, timeout=120)
+    store = [] if override.startswith("tracking.uri") else [f"tracking.uri={uri}"]
+    proc = rl_lab_cli(*override.split(), *store, cwd=tmp_path, timeout=120)
     assert proc.returncode != 0
     assert expected in proc.stderr, proc.stderr
-    if override.startswith("env=gym"):
+    if override.startswith(("env=gym", "tracking.uri")):
         assert proc.stderr.strip().count("\n") == 0, proc.stderr  # one line
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "m.db").exists() or all_runs(uri) == []
