@@ -46,9 +46,6 @@ def free_port() -> int:
         return sock.getsockname()[1]
 
 
-DEAD_SERVER = f"http://127.0.0.1:{free_port()}"
-
-
 @pytest.mark.parametrize(
     "override,expected",
     [
@@ -71,7 +68,8 @@ DEAD_SERVER = f"http://127.0.0.1:{free_port()}"
          "agent=dqn acts in Discrete action spaces, but env=gym (Pendulum-v1) has Box(-2.0, 2.0, (1,), float32); "
          "agents for Box actions: a2c, ppo, random, reinforce"),
         # a dead or misconfigured store, refused at start-up (one line, before training)
-        (f"tracking.uri={DEAD_SERVER}", f"tracking.uri={DEAD_SERVER}: no MLflow server answers there"),
+        # DEAD: a loopback port nothing listens on, chosen when the test runs (ids must match across xdist workers)
+        ("tracking.uri=http://127.0.0.1:DEAD", "tracking.uri=http://127.0.0.1:DEAD: no MLflow server answers there"),
         ("tracking.uri=foo://bar", "tracking.uri='foo://bar': unknown scheme 'foo'"),
         ("tracking.uri=postgresql://u:p@127.0.0.1:1/db",
          "tracking.uri: the postgresql database driver is not installed (No module named 'psycopg')"),
@@ -81,6 +79,8 @@ DEAD_SERVER = f"http://127.0.0.1:{free_port()}"
 )
 def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, expected):
     uri = f"sqlite:///{tmp_path / 'm.db'}"
+    port = str(free_port())
+    override, expected = override.replace("DEAD", port), expected.replace("DEAD", port)
     store = [] if override.startswith("tracking.uri") else [f"tracking.uri={uri}"]
     proc = rl_lab_cli(*override.split(), *store, cwd=tmp_path, timeout=120)
     assert proc.returncode != 0
