@@ -67,23 +67,17 @@ def with_time_limit(env_cfg: Any, max_steps: int | None) -> Any:
 
 def time_limit(env_cfg: Any) -> Optional[int]:
     """The env's episode time limit, if it has one (for env=gym: the spec's unless set)."""
-    if hasattr(env_cfg, "episode_limit"):
-        return env_cfg.episode_limit()
-    field_name = getattr(env_cfg, "time_limit_field", None)
-    return getattr(env_cfg, field_name) if field_name else None
+    return env_cfg.episode_limit()
 
 
 def solved_return(cfg: RLLabConfig) -> Optional[float]:
     """``runner.threshold``, or the env's "solved" return (for env=gym: its spec's)."""
-    if cfg.runner.threshold is not None:
-        return cfg.runner.threshold
-    env_cfg = cfg.env
-    return env_cfg.solved_return() if hasattr(env_cfg, "solved_return") else getattr(env_cfg, "reward_threshold", None)
+    return cfg.runner.threshold if cfg.runner.threshold is not None else cfg.env.solved_return()
 
 
 def env_label(env_cfg: Any) -> str:
     """``cartpole``, ``dpoac``; the id for env=gym (``Acrobot-v1``)."""
-    return env_cfg.label() if hasattr(env_cfg, "label") else env_cfg.name
+    return env_cfg.label()
 
 
 def space_kind(space: Any) -> str:

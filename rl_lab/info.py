@@ -89,8 +89,6 @@ GYM_IDS = ("Acrobot-v1", "CartPole-v1", "MountainCar-v0", "MountainCarContinuous
 def space_rows(*, check: bool = False) -> list[dict[str, str]]:
     """One row per agent: the action spaces it acts in, what it needs of the observations, and
     which of the envs below it fits; a plugin's agent only with ``check`` (it must be imported)."""
-    from rl_lab.experiment import space_kind
-
     envs = env_spaces()
     out = []
     for entry in registry.agents.entries():
