@@ -6,7 +6,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test bench install clean
+.PHONY: run test e2e bench install clean
 
 $(STAMP): pyproject.toml constraints.txt plugins/rl-lab-sarsa/pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -22,7 +22,11 @@ run: $(STAMP)
 
 # -n auto: one pytest worker per core (pytest-xdist); the tests share no state but their tmp dirs
 test: $(STAMP)
-	$(BIN)/python -m pytest -n auto $(ARGS)
+	$(BIN)/python -m pytest -n auto -m "not e2e" $(ARGS)
+
+# the slow end-to-end tests against real services (needs Debian's postgresql and chromium; .ci/run installs them)
+e2e: $(STAMP)
+	$(BIN)/python -m pytest -n auto -m e2e $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_foundation.py

@@ -106,14 +106,26 @@ def format_summary(report, cfg) -> str:
     if report.agent_paths:
         lines.append(f"  agents: {report.agent_paths[0].parent}/ (evaluate: rl-lab-evaluate evaluate.source={report.output_dir})")
     if report.parent_run_id:
-        uri = cfg.tracking.uri
-        lines += [
-            f"  MLflow: experiment {cfg.tracking.experiment!r}, parent run {report.parent_run_id} ({uri})",
-            f"  open it: mlflow ui --backend-store-uri {uri}"
-            if uri.startswith("sqlite")
-            else f"  open it: {uri}",
-        ]
+        lines += mlflow_lines(cfg.tracking, report)
     return "\n".join(lines)
+
+
+def mlflow_lines(tracking, report) -> list[str]:
+    """Where the runs are, the UI link that opens their table, and any writes still to send."""
+    from rl_lab.outbox import redact
+    from rl_lab.tracking import SERVER_SCHEMES, runs_table_url
+
+    uri = redact(tracking.uri)  # a summary is pasted into chats and issues: no passwords
+    lines = [f"  MLflow: experiment {tracking.experiment!r}, parent run {report.parent_run_id} ({uri})"]
+    if uri.startswith(SERVER_SCHEMES):
+        lines.append(f"  runs table: {runs_table_url(uri, report.experiment_id)}")
+    else:  # a store without a server: the UI is one command away, on MLflow's default port
+        lines.append(f"  open it: mlflow ui --backend-store-uri {uri}")
+        lines.append(f"    then: {runs_table_url('http://127.0.0.1:5000', report.experiment_id)}")
+    if report.tracking_pending is not None:
+        lines.append(f"  NOT ALL IN MLFLOW: the server did not answer by the end; the rest is in {report.tracking_pending}"
+                     f" (send it: rl-lab-sync {report.tracking_pending.parent})")
+    return lines
 
 
 def limit_threads(requested: int | None, cap: int | None = None) -> int:

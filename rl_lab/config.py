@@ -569,8 +569,15 @@ class TrackingConfig:
     enabled: bool = True  # false: train and write outputs/, no MLflow
     uri: str = "sqlite:///outputs/mlflow.db"  # MLflow tracking URI (sqlite file or http server)
     experiment: str = "rl-lab"  # MLflow experiment name
-    artifact_location: str = "outputs/mlartifacts"  # for new experiments; relative to the cwd
+    # where a new experiment keeps its artifacts (relative to the cwd); null: outputs/mlartifacts for a
+    # local store, the server's own artifact store (proxied, so every machine sees them) for http(s)
+    artifact_location: Optional[str] = None
     run_name: Optional[str] = None  # parent run name; null: "<env>-<agent>-<schedule>"
+    # metric points held in memory while the server is away; a full queue makes training wait
+    queue_points: int = field(1_000_000, ge=1000)
+    # at the end, how long to wait for an unreachable server before leaving the unsent writes in
+    # <output dir>/tracking_pending.json for `rl-lab-sync`
+    drain_timeout_s: float = field(120.0, ge=0)
 
 
 # --------------------------------------------------------------------- root

@@ -269,7 +269,9 @@ def checkpoint_callback(setup: Setup) -> Optional[CheckpointCallback]:
     return CheckpointCallback(setup.output_dir, every=rc.checkpoint_every, interval_s=rc.checkpoint_interval_s,
                               metadata=lambda: {"config_hash": setup.identity, "config": setup.resolved,
                                                 "mlflow": {"parent": tracker.parent_run_id,
-                                                           "children": list(tracker.run_ids)}})
+                                                           "children": list(tracker.run_ids)},
+                                                # writes a server outage held back (rl_lab.outbox)
+                                                "tracking_pending": tracker.pending_ops()})
 
 
 def open_runs(setup: Setup, runner: Runner, tags: dict[str, str]) -> None:
@@ -279,13 +281,13 @@ def open_runs(setup: Setup, runner: Runner, tags: dict[str, str]) -> None:
         payload = setup.resume.payload
         runner.restore(payload["runner"])
         tracker.resume(parent_run_id=payload["mlflow"]["parent"], run_ids=payload["mlflow"]["children"],
-                       result_arrays=runner)
+                       result_arrays=runner, pending=payload.get("tracking_pending", []), output_dir=setup.output_dir)
         log.info("resuming %s from its checkpoint at episode %d of the slowest run",
                  setup.output_dir, int(runner.episodes_R.min()))
     else:
         run_name = cfg.tracking.run_name or f"{env_label(cfg.env)}-{cfg.agent.name}-{cfg.schedule.name}"
         tracker.start(params=flatten(setup.resolved), tags=tags, run_name=run_name, seeds=setup.built.seeds,
-                      result_arrays=runner)
+                      result_arrays=runner, output_dir=setup.output_dir)
     if tracker.parent_run_id:
         (setup.output_dir / "mlflow_run_id").write_text(tracker.parent_run_id + "\n")
 
@@ -353,6 +355,8 @@ class Report:
     eval_result: Any = None  # RunResult of greedy evaluation, if any
     agent_paths: list[Path] = dataclasses.field(default_factory=list)
     value_slice_path: Path | None = None
+    experiment_id: str | None = None  # the MLflow experiment's id (for the UI link)
+    tracking_pending: Path | None = None  # writes the tracking server never got (send: rl-lab-sync)
 
 
 def value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | None:
@@ -424,7 +428,8 @@ def report(setup: Setup, trained: Trained, selected: Selected) -> Report:
     return Report(result=trained.result, curve=summary.curve, summary=summary.metrics, output_dir=out,
                   plot_path=plot_path, curves_path=curves_path, parent_run_id=setup.tracker.parent_run_id,
                   child_run_ids=list(setup.tracker.run_ids), eval_result=selected.eval_result,
-                  agent_paths=agent_paths, value_slice_path=slice_path)
+                  agent_paths=agent_paths, value_slice_path=slice_path, experiment_id=setup.tracker.experiment_id,
+                  tracking_pending=setup.tracker.pending_path)
 
 
 # ----------------------------------------------------------------- the experiment

@@ -13,12 +13,15 @@ that is still alive.
 from __future__ import annotations
 
 import fcntl
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Optional
 
 from rl_lab import checkpoint as ckpt
 from rl_lab.config import ConfigError
+
+log = logging.getLogger(__name__)
 
 LOCK_NAME = ".rl_lab.lock"
 
@@ -94,7 +97,12 @@ def find_resume(mode: str, resolved: dict, identity: str, tracker: Any, tracking
 
 
 def _newest_unfinished(identity: str, tracker: Any) -> Optional[Resume]:
+    from rl_lab.outbox import PENDING_NAME
+
     for directory in map(Path, tracker.unfinished_output_dirs(identity)):
+        if (directory / PENDING_NAME).exists():  # finished on disk while the server was away
+            log.warning("%s finished while MLflow was unreachable; its runs stay RUNNING until: rl-lab-sync %s",
+                        directory, directory)
         has_checkpoint = (directory / ckpt.NAME).exists() or (directory / ckpt.PREVIOUS).exists()
         if has_checkpoint and not is_running(directory):
             return Resume(directory, ckpt.load_latest(directory))

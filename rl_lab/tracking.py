@@ -12,12 +12,19 @@ env-step grid (``return_mean_by_step`` ..., step = env steps per run).
 Metrics go through ``log_batch`` in chunks, flushed every ``runner.log_every``
 episodes, so a crash keeps what was logged before it; a failed experiment's
 runs end FAILED (KILLED on Ctrl-C) rather than staying RUNNING.
+
+Only the runs are created synchronously (the URI is checked first, so a dead
+store is refused before training). Every later write goes through an
+:class:`~rl_lab.outbox.Outbox`: a sender thread, so a slow or absent server
+never stalls training, with the unsent writes in each checkpoint and, if the
+server is still away at the end, in ``tracking_pending.json`` for ``rl-lab-sync``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -26,11 +33,15 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from rl_lab.config import TrackingConfig
+from rl_lab.outbox import PENDING_NAME, Outbox, read_pending, redact, write_pending
 from rl_lab.runner import Interrupted
 
 log = logging.getLogger(__name__)
 
 PARENT_TAG = "mlflow.parentRunId"
+# the MLflow UI opens a training experiment on its runs table, not on the GenAI traces page
+EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
+SOURCE_TAGS = {"mlflow.source.name": "rl-lab", "mlflow.source.type": "LOCAL"}  # the runs table's Source column
 MAX_METRICS_PER_BATCH = 1000  # MLflow's log_batch limit
 MAX_PARAMS_PER_BATCH = 100
 MAX_PARAM_LENGTH = 6000
@@ -130,12 +141,13 @@ def check_uri(uri: str) -> None:
     from rl_lab.config import ConfigError
 
     scheme = urlsplit(uri).scheme.split("+")[0].lower()
+    shown = redact(uri)  # messages never carry a password
     if scheme in SERVER_SCHEMES:
         _check_server(uri)
     elif scheme in DATABASE_SCHEMES and scheme != "sqlite":
         _check_database(uri, scheme)
     elif scheme not in DATABASE_SCHEMES + OTHER_SCHEMES:
-        raise ConfigError(f"tracking.uri={uri!r}: unknown scheme {scheme or '(none)'!r}; use sqlite:///path/mlflow.db, "
+        raise ConfigError(f"tracking.uri={shown!r}: unknown scheme {scheme or '(none)'!r}; use sqlite:///path/mlflow.db, "
                           "http(s)://host:port (an mlflow server) or postgresql://user:password@host/db")
 
 
@@ -146,10 +158,17 @@ def _check_server(uri: str) -> None:
     from rl_lab.config import ConfigError
 
     request = urllib.request.Request(uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
+    uri = redact(uri)
     try:
         with urllib.request.urlopen(request, timeout=CHECK_TIMEOUT_S):
             return
     except urllib.error.HTTPError as exc:
+        body = exc.read(2000).decode(errors="replace")
+        if exc.code == 403 and "Invalid Host header" in body:  # MLflow's DNS-rebinding guard, not credentials
+            host = urlsplit_netloc(uri)
+            raise ConfigError(f"tracking.uri={uri}: the server refuses requests addressed to {host} (HTTP 403 Invalid "
+                              f"Host header); start it with --allowed-hosts {host} (the list replaces the default: "
+                              "name every host the jobs and the UI use)") from None
         if exc.code in (401, 403):
             raise ConfigError(f"tracking.uri={uri}: the server refused the credentials (HTTP {exc.code}); set "
                               "MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (or MLFLOW_TRACKING_TOKEN)") from None
@@ -162,13 +181,19 @@ def _check_server(uri: str) -> None:
                           "(mlflow server --host 127.0.0.1 --port <port>) or use tracking.uri=sqlite:///outputs/mlflow.db") from None
 
 
+def urlsplit_netloc(uri: str) -> str:
+    from urllib.parse import urlsplit
+
+    return urlsplit(uri).netloc.rsplit("@", 1)[-1]
+
+
 def _check_database(uri: str, scheme: str) -> None:
     from rl_lab.config import ConfigError
 
     try:
         import sqlalchemy
     except ImportError:  # pragma: no cover - mlflow depends on it
-        raise ConfigError(f"tracking.uri={uri}: SQLAlchemy is not installed") from None
+        raise ConfigError("tracking.uri: SQLAlchemy is not installed") from None
     try:
         engine = sqlalchemy.create_engine(uri, connect_args={"connect_timeout": int(CHECK_TIMEOUT_S)}
                                           if scheme in ("postgresql", "mysql") else {})
@@ -214,7 +239,12 @@ class NullTracker:
     """Tracking disabled (``tracking.enabled=false``): every call is a no-op."""
 
     parent_run_id = None
+    experiment_id = None
+    pending_path = None
     run_ids: list[str] = []
+
+    def pending_ops(self) -> list[list]:
+        return []
 
     def start(self, **_: Any) -> None: ...
     def resume(self, **_: Any) -> None: ...
@@ -233,13 +263,35 @@ class NullTracker:
 EPISODE_METRICS = ("episode_return", "episode_length", "epsilon", "episode_env_steps")
 
 
+def quick_http_requests(uri: str) -> None:
+    """MLflow's own HTTP retries (7, with backoff: minutes) would hold one request through an
+    outage; the outbox retries instead, so each request gives up within seconds. A user's own
+    MLFLOW_HTTP_REQUEST_* settings win."""
+    if uri.startswith(SERVER_SCHEMES):
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "2")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_BACKOFF_FACTOR", "1")
+        os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
+        # the summary prints the runs table's link once; MLflow would print two per run it ends
+        os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+
+
+def runs_table_url(ui: str, experiment_id: str) -> str:
+    """The MLflow UI page of an experiment's runs table (the training view, not GenAI traces)."""
+    return f"{ui.rstrip('/')}/#/experiments/{experiment_id}/runs?workflowType=machine_learning"
+
+
 class MlflowTracker:
     """Writes one experiment (parent + R children) into an MLflow store."""
 
     def __init__(self, config: TrackingConfig, log_every: int):
         self.config = config
         self.log_every = log_every
+        quick_http_requests(config.uri)
         self.client = RetryingClient(prepare_uri(config.uri))
+        self.outbox = Outbox(self.client, uri=config.uri, max_points=config.queue_points)
+        self.output_dir: Path | None = None  # where tracking_pending.json goes if the server stays away
+        self.pending_path: Path | None = None  # written at the end: operations rl-lab-sync must still send
+        self.experiment_id: str | None = None
         self.parent_run_id: str | None = None
         self.run_ids: list[str] = []
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
@@ -253,17 +305,25 @@ class MlflowTracker:
     # ------------------------------------------------------------ set-up
     def _experiment_id(self) -> str:
         exp = self.client.get_experiment_by_name(self.config.experiment)
-        if exp is not None:
-            return exp.experiment_id
-        location = Path(self.config.artifact_location).expanduser().resolve()
+        if exp is None:
+            self._create_experiment()
+            exp = self.client.get_experiment_by_name(self.config.experiment)
+        if exp.tags.get(EXPERIMENT_KIND[0]) is None:
+            self.client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
+        self.experiment_id = exp.experiment_id
+        return exp.experiment_id
+
+    def _create_experiment(self) -> None:
+        location = self.config.artifact_location
+        if location is None and not self.config.uri.startswith(SERVER_SCHEMES):
+            location = "outputs/mlartifacts"  # a local store's artifacts beside it; a server keeps its own
+        uri = Path(location).expanduser().resolve().as_uri() if location else None
         try:
-            return self.client._client.create_experiment(self.config.experiment, artifact_location=location.as_uri())
+            self.client._client.create_experiment(self.config.experiment, artifact_location=uri)
         except Exception:
             # another job of a parallel sweep created it between our two calls
-            exp = self.client.get_experiment_by_name(self.config.experiment)
-            if exp is None:
+            if self.client.get_experiment_by_name(self.config.experiment) is None:
                 raise
-            return exp.experiment_id
 
     def start(
         self,
@@ -273,12 +333,15 @@ class MlflowTracker:
         run_name: str,
         seeds: Sequence[int],
         result_arrays: Any,
+        output_dir: Path | None = None,
     ) -> None:
         """Create the parent and one child per seed, log params and tags."""
         from mlflow.entities import Param, RunTag
 
         self._result = result_arrays
+        self.output_dir = output_dir
         experiment_id = self._experiment_id()
+        tags = {**SOURCE_TAGS, **tags}
         parent = self.client.create_run(experiment_id, run_name=run_name, tags=dict(tags))
         self.parent_run_id = parent.info.run_id
         items = [Param(k, _param_value(v)) for k, v in params.items()]
@@ -296,6 +359,7 @@ class MlflowTracker:
                 tags=[RunTag("rl_lab.seed", str(int(seed)))],
             )
             self.run_ids.append(child.info.run_id)
+        self.outbox.start()
 
     # ------------------------------------------------------------ resume
     def unfinished_output_dirs(self, identity: str) -> list[str]:
@@ -319,8 +383,12 @@ class MlflowTracker:
         except Exception:
             return None
 
-    def resume(self, *, parent_run_id: str, run_ids: Sequence[str], result_arrays: Any) -> None:
+    def resume(self, *, parent_run_id: str, run_ids: Sequence[str], result_arrays: Any,
+               pending: Sequence[list] = (), output_dir: Path | None = None) -> None:
         """Continue logging into the same parent and children, without duplicate points.
+
+        ``pending``: the checkpoint's unsent operations; they are sent first (sending one twice is
+        harmless, see :mod:`rl_lab.outbox`), so MLflow then holds everything up to the checkpoint.
 
         Episodes (and periodic checks) that finished after the checkpoint may
         already be in MLflow (they were flushed before the crash); the resumed
@@ -329,8 +397,14 @@ class MlflowTracker:
         logged here, from the restored arrays.
         """
         self._result = result_arrays
+        self.output_dir = output_dir
         self.parent_run_id = parent_run_id
         self.run_ids = list(run_ids)
+        left_file = Path(output_dir) / PENDING_NAME if output_dir is not None else None
+        if left_file is not None and left_file.exists():  # an interrupted run's last writes, before the new ones
+            self._send_now(read_pending(left_file)[1], f"the writes left in {left_file}")
+            left_file.unlink()
+        self._send_now(pending, "the checkpoint's unsent tracking operations")
         self._logged = {
             name: np.array([len(self.client.get_metric_history(r, name)) for r in self.run_ids], dtype=np.int64)
             for name in EPISODE_METRICS
@@ -349,7 +423,22 @@ class MlflowTracker:
         for k, (first, done) in enumerate(zip(first_R, done_R)):
             if done > first:
                 self._pending.append((np.full(done - first, k), np.arange(first, done)))
+        self.outbox.start()
         self.flush()
+
+    def _send_now(self, ops: Sequence[list], what: str) -> None:
+        from rl_lab.config import ConfigError
+        from rl_lab.outbox import send_all
+
+        left = send_all(self.client, ops, uri=self.config.uri, timeout=self.config.drain_timeout_s) if ops else []
+        if left:
+            raise ConfigError(f"tracking.uri={redact(self.config.uri)}: could not send {what} ({len(left)} left) within "
+                              f"tracking.drain_timeout_s={self.config.drain_timeout_s:g}")
+
+    def pending_ops(self) -> list[list]:
+        """Operations queued but not yet in MLflow (each checkpoint keeps them; episodes not yet
+        flushed are in the checkpoint's arrays, and :meth:`resume` logs them from there)."""
+        return self.outbox.pending()
 
     # ------------------------------------------------------------ metrics
     def log_episodes(self, runs: np.ndarray, episodes: np.ndarray) -> None:
@@ -362,8 +451,6 @@ class MlflowTracker:
     def flush(self) -> None:
         if not self._pending:
             return
-        from mlflow.entities import Metric
-
         runs = np.concatenate([r for r, _ in self._pending])
         episodes = np.concatenate([e for _, e in self._pending])
         self._pending, self._pending_count = [], 0
@@ -378,7 +465,7 @@ class MlflowTracker:
         for k in np.unique(runs):
             eps = episodes[runs == k]
             metrics = [
-                Metric(name, float(values[k, e]), now, int(e))
+                [name, float(values[k, e]), now, int(e)]
                 for e in eps
                 for name, values in series.items()
                 if self._logged is None or e >= self._logged[name][k]
@@ -388,27 +475,24 @@ class MlflowTracker:
 
     def log_check(self, count: int, returns_RM: np.ndarray) -> None:
         """Periodic greedy evaluation at episode ``count``: per run, and the mean over runs."""
-        from mlflow.entities import Metric
-
         now = int(time.time() * 1000)
         mean_R = returns_RM.mean(axis=1)
         for k, run_id in enumerate(self.run_ids):
             if np.isfinite(mean_R[k]) and count > self._last_check.get(run_id, -1):
-                self._log_metrics(run_id, [Metric("periodic_eval_return", float(mean_R[k]), now, int(count))])
+                self._log_metrics(run_id, [["periodic_eval_return", float(mean_R[k]), now, int(count)]])
         finite = mean_R[np.isfinite(mean_R)]
         if finite.size and count > self._last_check.get(self.parent_run_id, -1):
-            self._log_metrics(self.parent_run_id, [Metric("periodic_eval_mean", float(finite.mean()), now, int(count))])
+            self._log_metrics(self.parent_run_id, [["periodic_eval_mean", float(finite.mean()), now, int(count)]])
 
     def log_metrics(self, metrics: Mapping[str, float], step: int) -> None:
         """A callback's own metrics (``Runner.log_metrics``), on the parent run at ``step``."""
-        from mlflow.entities import Metric
-
         now = int(time.time() * 1000)
-        self._log_metrics(self.parent_run_id, [Metric(k, float(v), now, int(step)) for k, v in metrics.items()])
+        self._log_metrics(self.parent_run_id, [[k, float(v), now, int(step)] for k, v in metrics.items()])
 
-    def _log_metrics(self, run_id: str, metrics: list) -> None:
+    def _log_metrics(self, run_id: str, metrics: list[list]) -> None:
+        """Queue ``[key, value, timestamp_ms, step]`` points in ``log_batch``-sized operations."""
         for i in range(0, len(metrics), MAX_METRICS_PER_BATCH):
-            self.client.log_batch(run_id, metrics=metrics[i : i + MAX_METRICS_PER_BATCH])
+            self.outbox.put(["metrics", run_id, metrics[i : i + MAX_METRICS_PER_BATCH]])
 
     # ------------------------------------------------------------ the end
     def finish(
@@ -422,39 +506,38 @@ class MlflowTracker:
         output_dir: Path | None = None,
         failed: Mapping[int, str] | None = None,
     ) -> None:
-        from mlflow.entities import Metric
-
         self.flush()
         now = int(time.time() * 1000)
         columns = ["return_mean", "return_std", "return_ci_low", "return_ci_high", "return_iqm"]
         metrics = [
-            Metric(col, float(row[col]), now, int(row["episode"]))
+            [col, float(row[col]), now, int(row["episode"])]
             for row in curve[["episode", *columns]].to_dict("records")
             for col in columns
         ]
         # the same statistics on a common env-step grid (step = env steps per run), comparable
         # across experiments whatever their budget or episode lengths
         metrics += [
-            Metric(f"{col}_by_step", float(row[col]), now, int(row["env_step"]))
+            [f"{col}_by_step", float(row[col]), now, int(row["env_step"])]
             for row in curve_by_step[["env_step", *columns]].to_dict("records")
             for col in columns
         ]
-        metrics += [Metric(k, float(v), now, 0) for k, v in summary.items()]
+        metrics += [[k, float(v), now, 0] for k, v in summary.items()]
         self._log_metrics(self.parent_run_id, metrics)
         for run_id, child in zip(self.run_ids, child_summaries, strict=True):
-            self._log_metrics(run_id, [Metric(k, float(v), now, 0) for k, v in child.items()])
+            self._log_metrics(run_id, [[k, float(v), now, 0] for k, v in child.items()])
         for path in artifacts:
             # keep sub-folders (agents/run-0.npz) as they are on disk
             rel = path.parent.relative_to(output_dir) if output_dir and path.parent != output_dir else None
-            self.client.log_artifact(self.parent_run_id, str(path), artifact_path=str(rel) if rel else None)
+            self.outbox.put(["artifact", self.parent_run_id, str(Path(path).resolve()), str(rel) if rel else None])
         failed = dict(failed or {})
         for k, run_id in enumerate(self.run_ids):
             if k in failed:  # a diverged run: FAILED, its history kept, the reason on it
-                self.client.set_tag(run_id, "rl_lab.error", failed[k])
-            self.client.set_terminated(run_id, "FAILED" if k in failed else "FINISHED")
+                self.outbox.put(["tag", run_id, "rl_lab.error", failed[k]])
+            self.outbox.put(["terminated", run_id, "FAILED" if k in failed else "FINISHED", now])
         if failed:
-            self.client.set_tag(self.parent_run_id, "rl_lab.failed_runs", ",".join(str(k) for k in sorted(failed)))
-        self.client.set_terminated(self.parent_run_id, "FINISHED")
+            self.outbox.put(["tag", self.parent_run_id, "rl_lab.failed_runs", ",".join(str(k) for k in sorted(failed))])
+        self.outbox.put(["terminated", self.parent_run_id, "FINISHED", now])
+        self._close(output_dir or self.output_dir)
 
     def fail(self, exc: BaseException) -> None:
         """Keep what was logged, record the error, end every run FAILED/KILLED."""
@@ -463,18 +546,33 @@ class MlflowTracker:
         status = "KILLED" if isinstance(exc, (KeyboardInterrupt, Interrupted)) else "FAILED"
         try:
             self.flush()
-        except Exception:  # the store itself may be what failed; still try to mark runs
+        except Exception:  # a half-built result; still mark the runs
             log.exception("could not flush metrics of the failed experiment")
-        try:
-            self.client.set_tag(self.parent_run_id, "rl_lab.error", f"{type(exc).__name__}: {exc}"[:5000])
-            for run_id in [*self.run_ids, self.parent_run_id]:
-                self.client.set_terminated(run_id, status)
-        except Exception:
-            log.exception("could not mark the MLflow runs %s", status)
+        now = int(time.time() * 1000)
+        self.outbox.put(["tag", self.parent_run_id, "rl_lab.error", f"{type(exc).__name__}: {exc}"[:5000]])
+        for run_id in [*self.run_ids, self.parent_run_id]:
+            self.outbox.put(["terminated", run_id, status, now])
+        # who pressed Ctrl-C does not want to wait minutes for an absent server
+        self._close(self.output_dir, timeout=min(self.config.drain_timeout_s, 10.0) if status == "KILLED" else None)
+
+    def _close(self, output_dir: Path | None, timeout: float | None = None) -> None:
+        """Send what is queued, waiting up to ``tracking.drain_timeout_s`` for an absent server;
+        what is still unsent then goes to ``tracking_pending.json`` for ``rl-lab-sync`` (or for
+        the resumed experiment, which sends it first)."""
+        left = self.outbox.close(self.config.drain_timeout_s if timeout is None else timeout)
+        if not left:
+            return
+        directory = Path(output_dir) if output_dir is not None else Path.cwd()
+        self.pending_path = write_pending(directory, self.config.uri, left)
+        log.warning("MLflow at %s did not answer within tracking.drain_timeout_s=%g: %d operations are saved in %s; "
+                    "send them with: rl-lab-sync %s", redact(self.config.uri), self.config.drain_timeout_s, len(left),
+                    self.pending_path, directory)
 
 
 def _param_value(value: Any) -> str:
     text = str(value)
+    if "://" in text:  # a URI's password (tracking.uri=postgresql://u:pw@...) stays out of the store
+        text = redact(text)
     return text if len(text) <= MAX_PARAM_LENGTH else text[: MAX_PARAM_LENGTH - 3] + "..."
 
 

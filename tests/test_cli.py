@@ -71,8 +71,11 @@ def free_port() -> int:
         # DEAD: a loopback port nothing listens on, chosen when the test runs (ids must match across xdist workers)
         ("tracking.uri=http://127.0.0.1:DEAD", "tracking.uri=http://127.0.0.1:DEAD: no MLflow server answers there"),
         ("tracking.uri=foo://bar", "tracking.uri='foo://bar': unknown scheme 'foo'"),
-        ("tracking.uri=postgresql://u:p@127.0.0.1:1/db",
-         "tracking.uri: the postgresql database driver is not installed (No module named 'psycopg')"),
+        # (psycopg is installed for the PostgreSQL tests, so a driver nobody installs stands in)
+        ("tracking.uri=mysql://u:p@127.0.0.1:1/db",
+         "tracking.uri: the mysql database driver is not installed (No module named 'MySQLdb'); pip install mysqlclient"),
+        ("tracking.uri=postgresql+psycopg://u:p@127.0.0.1:DEAD/db",
+         "tracking.uri: cannot connect to the postgresql database"),
         ("env=gym env.id=MountainCar-v0 +env.kwargs.gravity=0.1",
          "env.kwargs={'gravity': 0.1} do not fit env.id='MountainCar-v0'"),
     ],

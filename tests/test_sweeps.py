@@ -16,6 +16,7 @@ from mlflow.tracking import MlflowClient
 
 from rl_lab.compare import CompareError, compare, parse_args
 from tests.conftest import rl_lab_cli
+from tests.servers import MlflowServer
 
 E = 12
 
@@ -95,43 +96,26 @@ def test_submitit_local_runs_jobs_as_separate_processes(tmp_path):
     assert len(logs) >= 2
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def test_live_tracking_server_on_loopback(tmp_path):
-    port = free_port()
-    server = subprocess.Popen(
-        [str(Path(sys.executable).with_name("mlflow")), "server", "--backend-store-uri", f"sqlite:///{tmp_path / 'server.db'}",
-         "--artifacts-destination", str(tmp_path / "server-art"), "--host", "127.0.0.1", "--port", str(port),
-         "--workers", "1"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    try:
-        deadline = time.time() + 90
-        while True:
-            try:
-                with urllib.request.urlopen(f"http://127.0.0.1:{port}/health", timeout=2) as r:
-                    if r.status == 200:
-                        break
-            except OSError:
-                if server.poll() is not None or time.time() > deadline:
-                    raise AssertionError("mlflow server did not start: " + (server.stdout.read() if server.poll() is not None else "timeout"))
-                time.sleep(0.5)
-        uri = f"http://127.0.0.1:{port}"
+    with MlflowServer(tmp_path / "server") as server:
+        uri = server.url
         proc = rl_lab_cli("runner.runs=2", f"runner.episodes={E}", "runner.eval_episodes=0", f"tracking.uri={uri}",
-                          f"tracking.artifact_location={tmp_path / 'art'}", "runner.progress=none", cwd=tmp_path)
+                          "runner.progress=none", cwd=tmp_path)
         assert proc.returncode == 0, proc.stderr[-3000:]
-        assert f"open it: {uri}" in proc.stdout
         client, parents, children = parents_and_children(uri)
+        experiment_id = parents[0].info.experiment_id
+        # the link opens the training runs table, and the experiment says it is one (not GenAI)
+        assert f"runs table: {uri}/#/experiments/{experiment_id}/runs?workflowType=machine_learning" in proc.stdout
+        assert "View run" not in proc.stdout  # MLflow's own per-run links are suppressed
+        assert client.get_experiment(experiment_id).tags["mlflow.experimentKind"] == "custom_model_development"
+        assert {r.data.tags["mlflow.source.name"] for r in parents + children} == {"rl-lab"}
         assert len(parents) == 1
         assert_complete(client, parents, children, 2, E)
         assert parents[0].data.metrics["final_return_mean"] > 0
-    finally:
-        server.terminate()
-        server.wait(timeout=30)
+        # no artifact_location: the server's own store keeps the artifacts, proxied
+        assert client.get_experiment(experiment_id).artifact_location.startswith("mlflow-artifacts:")
+        assert {a.path for a in client.list_artifacts(parents[0].info.run_id)} >= {"curves.csv", "learning_curve.png"}
+        assert list((tmp_path / "server" / "artifacts").rglob("curves.csv"))
 
 
 def test_compare_overlays_one_curve_per_job_and_matches_mlflow(joblib_sweep, tmp_path):

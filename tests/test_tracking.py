@@ -144,6 +144,7 @@ def test_resume_logs_the_unflushed_checkpoint_episodes_and_skips_the_flushed_rep
         Metric(n, 0.0, 0, e) for e in (1, 2, 3) for n in ("episode_return", "episode_length", "epsilon")
     ] + [Metric("episode_return", float(arrays.returns_RE[1, 4]), 0, 4)])
     first.log_check(2, np.array([[1.0], [2.0]]))
+    assert first.outbox.drain(30)  # sent by the sender thread before the "crash"
 
     restored = Arrays(2, arrays.returns_RE.shape[1])
     restored.episodes_R = np.array([3, 2])  # the checkpoint: run 0 had finished 3 episodes, run 1 two
@@ -156,6 +157,7 @@ def test_resume_logs_the_unflushed_checkpoint_episodes_and_skips_the_flushed_rep
     second.log_check(2, np.array([[1.0], [2.0]]))  # replayed check: not logged again
     second.log_check(4, np.array([[3.0], [4.0]]))
     second.flush()
+    assert second.outbox.drain(30)
     for k, run_id in enumerate(first.run_ids):
         for name in ("episode_return", "episode_length", "epsilon"):
             steps = sorted(m.step for m in second.client.get_metric_history(run_id, name))
