@@ -6,11 +6,13 @@ For each case it times the start-up check alone (``rl_lab.tracking.check_uri``, 
 process) and the whole ``rl-lab`` command (imports included) until it exits, and prints a
 table: the case, both times, and the one line the command printed. The services the cases
 need run for real on loopback: a PostgreSQL cluster (Debian's ``postgresql``), an
-``mlflow server`` restricted by ``--allowed-hosts``.
+``mlflow server`` restricted by ``--allowed-hosts``, one with MLflow's basic-auth app.
 """
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -49,7 +51,15 @@ def main() -> None:
         root = Path(tmp)
         dead = free_port()
         rows.append(time_case("no server on the port", f"http://127.0.0.1:{dead}", root))
-        rows.append(time_case("unreachable host (no route; 5 s connect timeout)", "http://10.255.255.1:5000", root))
+        # another web service on the port (this sandbox answers every outbound address itself, so a host
+        # that does not answer at all, the 5 s connect timeout, cannot be shown here)
+        web, web_port = subprocess.Popen([sys.executable, "-m", "http.server", "--bind", "127.0.0.1", str(dead + 1)],
+                                         cwd=root, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL), dead + 1
+        time.sleep(2)
+        try:
+            rows.append(time_case("a web server that is not MLflow", f"http://127.0.0.1:{web_port}", root))
+        finally:
+            web.terminate()
         rows.append(time_case("unknown scheme", "mlfow://127.0.0.1:5000", root))
         rows.append(time_case("missing database driver", "mysql://u:p@127.0.0.1:3306/db", root))
         rows.append(time_case("no PostgreSQL on the port", f"postgresql+psycopg://u:p@127.0.0.1:{dead}/db", root))
@@ -57,6 +67,14 @@ def main() -> None:
             rows.append(time_case("PostgreSQL, wrong password", pg.uri_for(pg.dbname, password="WRONG"), root))
         with MlflowServer(root / "server", extra_args=("--allowed-hosts", "mlflow.lab:5000")) as server:
             rows.append(time_case("server refusing the host name", server.url, root))
+        password = "rl-lab-Admin-pass-1234"
+        with MlflowServer(root / "auth", extra_args=("--app-name", "basic-auth"),
+                          env={"MLFLOW_AUTH_ADMIN_PASSWORD": password, "MLFLOW_FLASK_SERVER_SECRET_KEY": "bench"}) as server:
+            os.environ.update(MLFLOW_TRACKING_USERNAME="admin", MLFLOW_TRACKING_PASSWORD="wrong")
+            try:
+                rows.append(time_case("server refusing the credentials (basic auth)", server.url, root))
+            finally:
+                del os.environ["MLFLOW_TRACKING_USERNAME"], os.environ["MLFLOW_TRACKING_PASSWORD"]
     table = pd.DataFrame(rows)
     with pd.option_context("display.max_colwidth", 200, "display.width", 250):
         print(table.to_string(index=False))

@@ -3,15 +3,16 @@
     python benchmarks/bench_tracking_outage.py                  # the issue's set-up (~8 min)
     python benchmarks/bench_tracking_outage.py --down-s 20 --episodes 400
 
-Runs the real ``rl-lab`` command (tabular Q on CartPole, 4 runs) twice against a real
-``mlflow server`` on loopback, in the same call:
+Runs the real ``rl-lab`` command (tabular Q on CartPole, 4 runs) against a real
+``mlflow server`` on loopback (a fresh one each time), in interleaved pairs, in the same call:
 
 * **undisturbed**: the server answers throughout;
 * **outage**: the server is SIGKILLed ``--kill-after-s`` seconds after the first episode
   reaches it and started again ``--down-s`` seconds later (same store, same port).
 
 It prints each training loop's wall time (the parent's ``wall_time_s``: the loop only, not
-the wait for the server at the end), their ratio, the command's whole wall time, and what
+the wait for the server at the end), the ratio of their medians (identical runs on this 2-core machine vary by about 20%),
+the command's whole wall time, and what
 MLflow holds afterwards: parents, children, and points per episode metric (each must be
 exactly the episode count, steps 0..E-1).
 """
@@ -19,6 +20,7 @@ exactly the episode count, steps 0..E-1).
 from __future__ import annotations
 
 import argparse
+import statistics
 import sys
 import tempfile
 import time
@@ -70,17 +72,25 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1000)
     parser.add_argument("--kill-after-s", type=float, default=10.0)
     parser.add_argument("--down-s", type=float, default=150.0)
+    parser.add_argument("--repeats", type=int, default=2, help="undisturbed/outage pairs, interleaved")
     args = parser.parse_args()
-    with tempfile.TemporaryDirectory() as tmp, MlflowServer(Path(tmp) / "server") as server:
-        base = one(Path(tmp), server, args, outage=False)
-        hit = one(Path(tmp), server, args, outage=True)
+    results = {"undisturbed": [], "outage": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for k in range(args.repeats):
+            for name in results:  # a fresh server and store for each: a store's history costs its server time
+                root = Path(tmp) / f"{name}-{k}"
+                with MlflowServer(root / "server") as server:
+                    results[name].append(one(root, server, args, outage=name == "outage"))
     print(f"tabular_q on cartpole, {args.runs} runs x {args.episodes} episodes; outage: server SIGKILLed "
-          f"{args.kill_after_s:g} s into training, back {args.down_s:g} s later")
-    for name, r in (("undisturbed", base), ("outage", hit)):
-        print(f"  {name:12s} training loop {r['wall_time_s']:7.1f} s   whole command {r['command_s']:7.1f} s   "
-              f"children {r['children']}  statuses {r['statuses']}  points per metric {r['points']}")
-    print(f"  training-loop ratio outage / undisturbed: {hit['wall_time_s'] / base['wall_time_s']:.3f}")
-    complete = all(r["points"][m] == [args.episodes] for r in (base, hit) for m in EPISODE_METRICS)
+          f"{args.kill_after_s:g} s into training, back {args.down_s:g} s later; {args.repeats} interleaved pairs")
+    for name, rows in results.items():
+        for r in rows:
+            print(f"  {name:12s} training loop {r['wall_time_s']:7.1f} s   whole command {r['command_s']:7.1f} s   "
+                  f"children {r['children']}  statuses {r['statuses']}  points per metric {r['points']}")
+    base = statistics.median(r["wall_time_s"] for r in results["undisturbed"])
+    hit = statistics.median(r["wall_time_s"] for r in results["outage"])
+    print(f"  training loop, median: undisturbed {base:.1f} s, outage {hit:.1f} s, ratio {hit / base:.3f}")
+    complete = all(r["points"][m] == [args.episodes] for rows in results.values() for r in rows for m in EPISODE_METRICS)
     print(f"  every episode metric exactly {args.episodes} points in every child: {complete}")
 
 

@@ -157,7 +157,8 @@ def _check_server(uri: str) -> None:
 
     from rl_lab.config import ConfigError
 
-    request = urllib.request.Request(uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1")
+    request = urllib.request.Request(uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1",
+                                     headers=_auth_headers())
     uri = redact(uri)
     try:
         with urllib.request.urlopen(request, timeout=CHECK_TIMEOUT_S):
@@ -179,6 +180,18 @@ def _check_server(uri: str) -> None:
         reason = getattr(exc, "reason", exc)
         raise ConfigError(f"tracking.uri={uri}: no MLflow server answers there ({reason}); start one "
                           "(mlflow server --host 127.0.0.1 --port <port>) or use tracking.uri=sqlite:///outputs/mlflow.db") from None
+
+
+def _auth_headers() -> dict[str, str]:
+    """The credentials MLflow's client sends (its environment variables), so the check sees what
+    the runs will see: basic auth from MLFLOW_TRACKING_USERNAME/_PASSWORD, or a bearer token."""
+    import base64
+
+    user, password = os.environ.get("MLFLOW_TRACKING_USERNAME"), os.environ.get("MLFLOW_TRACKING_PASSWORD")
+    if user and password:
+        return {"Authorization": "Basic " + base64.b64encode(f"{user}:{password}".encode()).decode()}
+    token = os.environ.get("MLFLOW_TRACKING_TOKEN")
+    return {"Authorization": f"Bearer {token}"} if token else {}
 
 
 def urlsplit_netloc(uri: str) -> str:

@@ -47,13 +47,14 @@ class MlflowServer:
     """
 
     def __init__(self, root: Path, backend_uri: Optional[str] = None, port: Optional[int] = None, workers: int = 1,
-                 extra_args: tuple[str, ...] = ()):
+                 extra_args: tuple[str, ...] = (), env: Optional[dict[str, str]] = None):
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
         self.backend_uri = backend_uri or f"sqlite:///{self.root / 'server.db'}"
         self.port = port or free_port()
         self.workers = workers
         self.extra_args = tuple(extra_args)
+        self.env = dict(env or {})
         self.url = f"http://127.0.0.1:{self.port}"
         self.log = self.root / "server.log"
         self.proc: Optional[subprocess.Popen] = None
@@ -64,7 +65,7 @@ class MlflowServer:
                "--artifacts-destination", str(self.root / "artifacts"), "--host", "127.0.0.1",
                "--port", str(self.port), "--workers", str(self.workers), *self.extra_args]
         # MLflow 3's job runner (background workers rl-lab never uses) costs ~20 s of start-up
-        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+        env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **self.env}
         with open(self.log, "a") as out:
             self.proc = subprocess.Popen(cmd, cwd=self.root, stdout=out, stderr=subprocess.STDOUT,
                                          start_new_session=True, env=env)

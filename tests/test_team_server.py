@@ -87,6 +87,23 @@ def test_a_server_guarding_its_host_names_is_not_reported_as_bad_credentials(tmp
     assert f"--allowed-hosts 127.0.0.1:{server.port}" in line and "credentials" not in line
 
 
+def test_a_server_asking_for_credentials_refuses_wrong_ones_and_takes_right_ones(tmp_path, monkeypatch):
+    """MLflow's basic-auth app: the start-up check sends the credentials MLflow's client would."""
+    password = "rl-lab-Admin-pass-1234"
+    with MlflowServer(tmp_path / "server", extra_args=("--app-name", "basic-auth"),
+                      env={"MLFLOW_AUTH_ADMIN_PASSWORD": password,
+                                           "MLFLOW_FLASK_SERVER_SECRET_KEY": "rl-lab-test-secret"}) as server:
+        monkeypatch.setenv("MLFLOW_TRACKING_USERNAME", "admin")
+        monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", "wrong")
+        line = assert_refused_in_one_line(server.url, tmp_path, "the server refused the credentials (HTTP 401)")
+        assert "MLFLOW_TRACKING_PASSWORD" in line
+        monkeypatch.setenv("MLFLOW_TRACKING_PASSWORD", password)
+        proc = rl_lab_cli(*TINY, f"tracking.uri={server.url}", cwd=tmp_path, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        _, parents, children = parents_and_children(server.url)
+        assert len(parents) == 1 and {r.info.status for r in parents + children} == {"FINISHED"}
+
+
 def test_eight_concurrent_jobs_on_mlflow_server_over_postgres(cluster, tmp_path):
     t0 = time.perf_counter()
     with MlflowServer(tmp_path / "server", backend_uri=cluster.uri) as server:
