@@ -28,6 +28,13 @@ from rl_lab.registry import PluginLoadError, RegistryError
 log = logging.getLogger("rl_lab")
 
 register_configs()
+try:  # hydra/sweeper=optuna. Hydra finds plugins by scanning the hydra_plugins namespace with pkgutil, which
+    # misses the packages of an editable install (`pip install -e .`): register its config and class by hand
+    from hydra_plugins.rl_lab_optuna_sweeper import ensure_registered as _register_optuna_sweeper
+except ImportError:
+    pass
+else:
+    _register_optuna_sweeper()
 
 
 def job_threads(requested: int | None) -> int:
@@ -53,7 +60,20 @@ def _hydra_context() -> tuple[Path, list[str], dict[str, str]]:
     tags = {}
     if hc.mode == RunMode.MULTIRUN:
         tags = {"rl_lab.sweep_dir": str(Path(hc.sweep.dir).resolve()), "rl_lab.job_num": str(hc.job.num)}
+        # an Optuna trial (hydra/sweeper=optuna): the sweeper sets these per job
+        env_set = hc.job.get("env_set") or {}
+        if "RL_LAB_OPTUNA_STUDY" in env_set:
+            tags["rl_lab.study"] = str(env_set["RL_LAB_OPTUNA_STUDY"])
+            tags["rl_lab.trial"] = str(env_set.get("RL_LAB_OPTUNA_TRIAL", ""))
     return Path(hc.runtime.output_dir), list(hc.overrides.task), tags
+
+
+def objective_value(summary: dict, name: str) -> float:
+    """The summary metric a sweeper optimises (``objective=``); a missing one is a config error."""
+    if name not in summary:
+        raise ConfigError(f"objective={name}: this experiment has no such summary metric; it has: "
+                          + ", ".join(sorted(summary)))
+    return float(summary[name])
 
 
 def format_summary(report, cfg) -> str:
@@ -171,7 +191,7 @@ def keep_freed_memory() -> bool:
 
 @hydra.main(version_base="1.3", config_path="pkg://rl_lab.conf", config_name="config")
 def main(cfg: DictConfig) -> float:
-    """Run one experiment; returns its final mean return (for sweepers)."""
+    """Run one experiment; returns its summary metric ``objective`` (for sweepers)."""
     # imported here, not at the top: `rl-lab --help` and config errors stay fast (scipy, pandas)
     from rl_lab.experiment import run_experiment
 
@@ -194,7 +214,11 @@ def main(cfg: DictConfig) -> float:
         print(f"rl-lab: {exc}. Re-run the same command to resume.", file=sys.stderr)
         sys.exit(128 + exc.signum)
     print(format_summary(report, cfg_obj))
-    return report.summary["final_return_mean"]
+    try:
+        return objective_value(report.summary, cfg_obj.objective)
+    except ConfigError as exc:  # the experiment is done and logged; only the sweeper's number is missing
+        print(f"rl-lab: error: {exc}", file=sys.stderr)
+        sys.exit(2)
 
 
 if __name__ == "__main__":

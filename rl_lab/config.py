@@ -588,6 +588,7 @@ class RLLabConfig:
     schedule: ScheduleConfig = MISSING  # epsilon schedule (conf/schedule/)
     runner: RunnerConfig = dataclasses.field(default_factory=RunnerConfig)
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
+    objective: str = "final_return_mean"  # the summary metric `rl-lab` returns to a sweeper (hydra/sweeper=optuna)
 
 
 @dataclass
