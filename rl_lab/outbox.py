@@ -1,8 +1,11 @@
 """Asynchronous MLflow writes that survive a tracking-server outage.
 
-The training thread never waits for MLflow: every write after the runs are
-created (metric batches, tags, artifacts, final statuses) is an *operation*
-put into an :class:`Outbox`, and one sender thread sends them in order. While
+The training thread never waits for a tracking server: every write after the
+runs are created (metric batches, tags, artifacts, final statuses) is an
+*operation* put into an :class:`Outbox`, and one sender thread sends them in
+order. (A local sqlite store is written from the training thread itself, in the
+same order: it has no outages to ride out, and a sender thread running
+SQLAlchemy would take Python's GIL from training.) While
 the server is away the sender keeps retrying the oldest operation with
 backoff and training goes on; the operations wait in memory (bounded by
 ``tracking.queue_points`` metric points: a full queue makes training wait
@@ -122,8 +125,11 @@ def first_line(exc: BaseException) -> str:
 class Outbox:
     """A FIFO of tracking operations and the thread that sends them (see the module)."""
 
-    def __init__(self, client: Any, *, uri: str, max_points: int = 1_000_000):
+    def __init__(self, client: Any, *, uri: str, max_points: int = 1_000_000, background: bool = True):
         self.client, self.uri, self.max_points = client, redact(uri), max_points  # uri: for messages
+        # False: each put() sends at once from the caller's thread (a local store: nothing to wait for, and a
+        # sender thread would take Python's GIL from training while it runs SQLAlchemy); what fails stays queued
+        self.background = background
         self._ops: collections.deque[list] = collections.deque()
         self._points = 0
         self._cond = threading.Condition()
@@ -148,6 +154,17 @@ class Outbox:
             self._ops.append(op)
             self._points += n
             self._cond.notify_all()
+        if not self.background:
+            self._send_queued()
+
+    def _send_queued(self) -> bool:
+        """Without a thread: send from the head until empty (True) or an outage (False)."""
+        while self._ops:
+            if not self._try_send(self._ops[0]):
+                return False
+            with self._cond:
+                self._points -= points(self._ops.popleft())
+        return True
 
     def pending(self) -> list[list]:
         """Every operation not yet acknowledged, oldest first (the checkpoint keeps these)."""
@@ -160,7 +177,7 @@ class Outbox:
 
     # ------------------------------------------------------------------ sender side
     def start(self) -> None:
-        if self._thread is None:
+        if self._thread is None and self.background:
             self._thread = threading.Thread(target=self._run, name="rl-lab-tracking", daemon=True)
             self._thread.start()
 
@@ -217,6 +234,14 @@ class Outbox:
         """Wait until everything is sent (True) or ``timeout`` seconds pass (False)."""
         self.start()
         deadline = time.monotonic() + timeout
+        if not self.background:
+            backoff = FIRST_BACKOFF_S
+            while not self._send_queued():
+                if time.monotonic() + backoff > deadline:
+                    return False
+                time.sleep(backoff)
+                backoff = min(backoff * 2, MAX_BACKOFF_S)
+            return True
         announced = False
         with self._cond:
             while self._ops:

@@ -301,7 +301,10 @@ class MlflowTracker:
         self.log_every = log_every
         quick_http_requests(config.uri)
         self.client = RetryingClient(prepare_uri(config.uri))
-        self.outbox = Outbox(self.client, uri=config.uri, max_points=config.queue_points)
+        # a local sqlite file has no outages to ride out, and a sender thread would compete with training
+        # for the GIL (the default experiment's training loop took 2x as long): it is written from this thread
+        self.outbox = Outbox(self.client, uri=config.uri, max_points=config.queue_points,
+                             background=not config.uri.startswith("sqlite"))
         self.output_dir: Path | None = None  # where tracking_pending.json goes if the server stays away
         self.pending_path: Path | None = None  # written at the end: operations rl-lab-sync must still send
         self.experiment_id: str | None = None

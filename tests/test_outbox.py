@@ -216,3 +216,24 @@ def test_tracker_left_without_a_server_writes_the_rest_for_rl_lab_sync(tmp_path,
     assert parent.info.status == "FINISHED" and parent.data.metrics["final_return_mean"] == 3.0
     assert [a.path for a in client.list_artifacts(tracker.parent_run_id)] == ["curves.csv"]
     assert sync.main([str(tmp_path)]) == 0 and "nothing to send" in capsys.readouterr().out
+
+
+def test_without_a_thread_each_write_goes_at_once_and_an_outage_keeps_it_queued(store):
+    """A local sqlite store: no sender thread (it would take the GIL from training); a failed
+    write stays queued and goes with the next one, in order."""
+    client, run = store
+    outage = Outage(client)
+    box = Outbox(outage, uri="test", background=False)
+    first = batch(0, 3)
+    first[1] = run
+    box.put(first)
+    assert steps_of(client, run) == [0, 1, 2] and box._thread is None  # sent by put() itself
+    outage.down.set()
+    second, third = batch(3, 3), batch(6, 3)
+    second[1] = third[1] = run
+    box.put(second)
+    assert box.pending() == [second]
+    outage.down.clear()
+    box.put(third)
+    assert steps_of(client, run) == list(range(9)) and box.pending() == []
+    assert box.close(1) == []
