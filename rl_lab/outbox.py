@@ -135,7 +135,6 @@ class Outbox:
         self._cond = threading.Condition()
         self._thread: Optional[threading.Thread] = None
         self._stopping = False
-        self._busy = False  # the head operation is being sent
         self.sent = 0  # operations sent (for the summary and tests)
         self.dropped: list[tuple[list, str]] = []  # refused operations and why (logged as errors)
         self.down_since: Optional[float] = None  # when the current outage began (None: server answers)
@@ -189,10 +188,9 @@ class Outbox:
                     self._cond.wait()
                 if self._stopping:  # close() drained first; what is left stays pending
                     return
-                op, self._busy = self._ops[0], True
+                op = self._ops[0]
             ok = self._try_send(op)
             with self._cond:
-                self._busy = False
                 if ok:
                     self._ops.popleft()
                     self._points -= points(op)

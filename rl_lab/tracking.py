@@ -575,13 +575,14 @@ class MlflowTracker:
         """Send what is queued, waiting up to ``tracking.drain_timeout_s`` for an absent server;
         what is still unsent then goes to ``tracking_pending.json`` for ``rl-lab-sync`` (or for
         the resumed experiment, which sends it first)."""
-        left = self.outbox.close(self.config.drain_timeout_s if timeout is None else timeout)
+        timeout = self.config.drain_timeout_s if timeout is None else timeout
+        left = self.outbox.close(timeout)
         if not left:
             return
         directory = Path(output_dir) if output_dir is not None else Path.cwd()
         self.pending_path = write_pending(directory, self.config.uri, left)
-        log.warning("MLflow at %s did not answer within tracking.drain_timeout_s=%g: %d operations are saved in %s; "
-                    "send them with: rl-lab-sync %s", redact(self.config.uri), self.config.drain_timeout_s, len(left),
+        log.warning("MLflow at %s did not answer within %g s (tracking.drain_timeout_s): %d operations are saved in %s; "
+                    "send them with: rl-lab-sync %s", redact(self.config.uri), timeout, len(left),
                     self.pending_path, directory)
 
 

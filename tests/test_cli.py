@@ -6,6 +6,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from tests.conftest import rl_lab_cli
+from tests.servers import free_port
 
 
 def all_runs(uri):
@@ -35,15 +36,6 @@ def test_cfg_job_introspection_trains_nothing(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "end: 0.05" in proc.stdout and "name: tabular_q" in proc.stdout
     assert not (tmp_path / "outputs" / "mlflow.db").exists()
-
-
-def free_port() -> int:
-    """A loopback port nothing listens on (bound, then released)."""
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 @pytest.mark.parametrize(
