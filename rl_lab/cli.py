@@ -19,6 +19,7 @@ from omegaconf import DictConfig, OmegaConf
 from threadpoolctl import threadpool_limits
 
 from rl_lab.agents.base import DivergenceError
+from rl_lab.callbacks.pruning import Pruned
 from rl_lab.checkpoint import CheckpointError
 from rl_lab.runner import Interrupted
 from rl_lab.config import ConfigError, register_configs, to_object
@@ -54,10 +55,11 @@ def job_threads(requested: int | None) -> int:
     return max(1, cores // max(n_jobs, 1)) if n_jobs > 0 else 1
 
 
-def _hydra_context() -> tuple[Path, list[str], dict[str, str]]:
-    """Output dir, override strings and sweep tags of the current Hydra job."""
+def _hydra_context() -> tuple[Path, list[str], dict[str, str], object]:
+    """Output dir, override strings, sweep tags and a search trial's reporter (or None) of the
+    current Hydra job."""
     hc = HydraConfig.get()
-    tags = {}
+    tags, reporter = {}, None
     if hc.mode == RunMode.MULTIRUN:
         tags = {"rl_lab.sweep_dir": str(Path(hc.sweep.dir).resolve()), "rl_lab.job_num": str(hc.job.num)}
         # an Optuna trial (hydra/sweeper=optuna): the sweeper sets these per job
@@ -65,7 +67,10 @@ def _hydra_context() -> tuple[Path, list[str], dict[str, str]]:
         if "RL_LAB_OPTUNA_STUDY" in env_set:
             tags["rl_lab.study"] = str(env_set["RL_LAB_OPTUNA_STUDY"])
             tags["rl_lab.trial"] = str(env_set.get("RL_LAB_OPTUNA_TRIAL", ""))
-    return Path(hc.runtime.output_dir), list(hc.overrides.task), tags
+            from hydra_plugins.rl_lab_optuna_sweeper.trial import reporter_from_env
+
+            reporter = reporter_from_env(env_set)  # None unless the sweeper prunes
+    return Path(hc.runtime.output_dir), list(hc.overrides.task), tags, reporter
 
 
 def objective_value(summary: dict, name: str) -> float:
@@ -197,12 +202,12 @@ def main(cfg: DictConfig) -> float:
 
     try:
         cfg_obj = to_object(cfg)
-        output_dir, overrides, tags = _hydra_context()
+        output_dir, overrides, tags, reporter = _hydra_context()
         cap = getattr(registry.agents.load(cfg_obj.agent.name), "max_threads", None)
         tags["rl_lab.threads"] = str(limit_threads(cfg_obj.runner.threads, cap))
         keep_freed_memory()
         report = run_experiment(cfg_obj, output_dir=output_dir, resolved=OmegaConf.to_container(cfg, resolve=True),
-                                overrides=overrides, extra_tags=tags)
+                                overrides=overrides, extra_tags=tags, reporter=reporter)
     except (ConfigError, RegistryError, PluginLoadError, CheckpointError) as exc:
         # bad input or a broken plugin: one clear line, non-zero exit, no traceback
         print(f"rl-lab: error: {exc}", file=sys.stderr)
@@ -213,6 +218,9 @@ def main(cfg: DictConfig) -> float:
     except Interrupted as exc:  # checkpointed; the MLflow runs are KILLED and a re-run resumes
         print(f"rl-lab: {exc}. Re-run the same command to resume.", file=sys.stderr)
         sys.exit(128 + exc.signum)
+    except Pruned as exc:  # the MLflow runs are KILLED, tagged rl_lab.pruned; the sweeper tells Optuna PRUNED
+        print(f"rl-lab: optuna {exc}; its runs end KILLED (tag rl_lab.pruned)", file=sys.stderr)
+        raise
     print(format_summary(report, cfg_obj))
     try:
         return objective_value(report.summary, cfg_obj.objective)

@@ -32,6 +32,7 @@ from rl_lab.callbacks.base import Callback, instantiate_callbacks
 from rl_lab.callbacks.checkpoint import CheckpointCallback
 from rl_lab.callbacks.evaluation import EvalCallback
 from rl_lab.callbacks.progress import progress_callback
+from rl_lab.callbacks.pruning import Pruned, PruningCallback
 from rl_lab.callbacks.tracking import TrackingCallback
 from rl_lab.config import ConfigError, RLLabConfig
 from rl_lab.resume import Resume, RunLock, find_resume
@@ -191,9 +192,10 @@ class Setup:
     output_dir: Path
     lock: RunLock
     user_callbacks: list[Callback]
+    reporter: Any = None  # a search trial's intermediate values (rl_lab.callbacks.pruning), or None
 
 
-def set_up(cfg: RLLabConfig, *, output_dir: Path, resolved: dict[str, Any]) -> Setup:
+def set_up(cfg: RLLabConfig, *, output_dir: Path, resolved: dict[str, Any], reporter: Any = None) -> Setup:
     """Build everything and find the checkpoint to resume; takes the run lock."""
     built = build(cfg)
     try:
@@ -208,7 +210,7 @@ def set_up(cfg: RLLabConfig, *, output_dir: Path, resolved: dict[str, Any]) -> S
     output_dir = resume.output_dir if resume else Path(output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
     lock = RunLock(output_dir)  # tells a later auto-resume that this experiment is running
-    return Setup(cfg, resolved, built, tracker, identity, resume, output_dir, lock, user_callbacks)
+    return Setup(cfg, resolved, built, tracker, identity, resume, output_dir, lock, user_callbacks, reporter)
 
 
 def experiment_tags(setup: Setup, overrides: list[str] | None, extra: dict[str, str] | None) -> dict[str, str]:
@@ -240,9 +242,20 @@ class Trained:
 
 
 def make_callbacks(setup: Setup) -> tuple[list[Callback], Optional[EvalCallback]]:
-    """Built-in callbacks in their order (MLflow, periodic checks, progress), the user's,
-    and the checkpoint last (it saves what the others did at the same episode end)."""
+    """Built-in callbacks in their order (MLflow, periodic checks, a search trial's pruning,
+    progress), the user's, and the checkpoint last (it saves what the others did at the same
+    episode end)."""
     cfg, built, rc = setup.cfg, setup.built, setup.cfg.runner
+    pruning = None
+    if setup.reporter is not None:
+        pruning = PruningCallback(setup.reporter, every=rc.log_every, final_episodes=rc.final_episodes,
+                                  uses_checks=rc.eval_every > 0)
+
+    def on_check(check: int, count: int, returns_RM: np.ndarray) -> None:
+        setup.tracker.log_check(count, returns_RM)  # logged first: a pruned trial keeps its last check
+        if pruning is not None:
+            pruning.on_check(check, count, returns_RM)
+
     periodic = None
     if rc.eval_every > 0:
         periodic = EvalCallback(
@@ -250,10 +263,10 @@ def make_callbacks(setup: Setup) -> tuple[list[Callback], Optional[EvalCallback]
             make_env=lambda: make_env(cfg.env, rc.runs), seeds=built.seeds, every=rc.eval_every,
             # a step budget's episode count is unknown; it is at most the steps (each episode >= 1 step)
             episodes=rc.eval_every_episodes, total_episodes=rc.episodes or rc.steps, stop_at=rc.stop_learning_at,
-            epsilon=rc.eval_epsilon, on_check=lambda check, count, returns_RM: setup.tracker.log_check(count, returns_RM),
+            epsilon=rc.eval_epsilon, on_check=on_check,
         )
-    callbacks = [TrackingCallback(setup.tracker), periodic, progress_callback(rc.progress), *setup.user_callbacks,
-                 checkpoint_callback(setup)]
+    callbacks = [TrackingCallback(setup.tracker), periodic, pruning, progress_callback(rc.progress),
+                 *setup.user_callbacks, checkpoint_callback(setup)]
     return [cb for cb in callbacks if cb is not None], periodic
 
 
@@ -443,11 +456,25 @@ def runs_marked_on_failure(tracker: Any):
         raise
 
 
+@contextlib.contextmanager
+def checkpoint_removed_when_pruned(output_dir: Path):
+    """A pruned trial is over, not paused: no checkpoint for a later command to resume."""
+    try:
+        yield
+    except Pruned:
+        ckpt.remove(output_dir)
+        raise
+
+
 def run_experiment(cfg: RLLabConfig, *, output_dir: str | Path, resolved: dict[str, Any],
-                   overrides: list[str] | None = None, extra_tags: dict[str, str] | None = None) -> Report:
-    """Set up, train, evaluate and select, report: one experiment of ``cfg.runner.runs`` runs."""
-    setup = set_up(cfg, output_dir=Path(output_dir), resolved=resolved)
-    with setup.lock, runs_marked_on_failure(setup.tracker):
+                   overrides: list[str] | None = None, extra_tags: dict[str, str] | None = None,
+                   reporter: Any = None) -> Report:
+    """Set up, train, evaluate and select, report: one experiment of ``cfg.runner.runs`` runs.
+
+    ``reporter``: a search trial's (``hydra.sweeper.pruner``), told intermediate values;
+    when it prunes, :class:`~rl_lab.callbacks.pruning.Pruned` ends the experiment."""
+    setup = set_up(cfg, output_dir=Path(output_dir), resolved=resolved, reporter=reporter)
+    with setup.lock, runs_marked_on_failure(setup.tracker), checkpoint_removed_when_pruned(setup.output_dir):
         trained = fit(setup, experiment_tags(setup, overrides, extra_tags))
         selected = evaluate_and_select(setup, trained)
         result = report(setup, trained, selected)

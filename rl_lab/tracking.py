@@ -34,6 +34,7 @@ import numpy as np
 
 from rl_lab.config import TrackingConfig
 from rl_lab.outbox import PENDING_NAME, Outbox, read_pending, redact, write_pending
+from rl_lab.callbacks.pruning import Pruned
 from rl_lab.runner import Interrupted
 
 log = logging.getLogger(__name__)
@@ -559,7 +560,8 @@ class MlflowTracker:
         """Keep what was logged, record the error, end every run FAILED/KILLED."""
         if self.parent_run_id is None:
             return
-        status = "KILLED" if isinstance(exc, (KeyboardInterrupt, Interrupted)) else "FAILED"
+        # a pruned trial was stopped on purpose, like a signal: KILLED, not FAILED
+        status = "KILLED" if isinstance(exc, (KeyboardInterrupt, Interrupted, Pruned)) else "FAILED"
         try:
             self.flush()
         except Exception:  # a half-built result; still mark the runs
@@ -567,6 +569,9 @@ class MlflowTracker:
         now = int(time.time() * 1000)
         self.outbox.put(["tag", self.parent_run_id, "rl_lab.error", f"{type(exc).__name__}: {exc}"[:5000]])
         for run_id in [*self.run_ids, self.parent_run_id]:
+            if isinstance(exc, Pruned):  # filter the UI with tags.rl_lab.pruned = 'true'
+                self.outbox.put(["tag", run_id, "rl_lab.pruned", "true"])
+                self.outbox.put(["tag", run_id, "rl_lab.pruned_at", str(exc.step)])
             self.outbox.put(["terminated", run_id, status, now])
         # who pressed Ctrl-C does not want to wait minutes for an absent server
         self._close(self.output_dir, timeout=min(self.config.drain_timeout_s, 10.0) if status == "KILLED" else None)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import doctest
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 from mlflow.tracking import MlflowClient
@@ -124,3 +125,150 @@ def test_a_param_out_of_range_stops_the_sweep_before_any_trial(tmp_path):
     assert proc.returncode == 2
     line = proc.stderr.strip().splitlines()[-1]
     assert line.startswith("rl-lab: error: hydra.sweeper: a trial with agent.gamma=1.5: ") and "gamma" in line[60:]
+
+
+# ------------------------------------------------------------------ pruning
+PRUNE = ("runner.runs=2", "runner.episodes=60", "runner.log_every=20", "runner.final_episodes=20",
+         "runner.eval_episodes=5", "runner.progress=none")
+
+
+@pytest.fixture(scope="module")
+def pruned_sweep(tmp_path_factory):
+    """One bad setting (random actions) beside a good one (the cart-pole heuristic): the median
+    pruner, with one complete trial to compare against, stops the bad trials at their first value."""
+    tmp = tmp_path_factory.mktemp("pruned")
+    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    proc = rl_lab_cli("-m", "hydra/sweeper=optuna", "hydra.sweeper.n_trials=5", "hydra.sweeper.pruner=median",
+                      "hydra.sweeper.pruner_args={n_startup_trials: 1}", "hydra.sweep.dir=sweep",
+                      "agent=choice(heuristic,random)", *PRUNE, f"tracking.uri={uri}", cwd=tmp)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
+    return tmp, uri, proc
+
+
+def test_the_bad_trials_are_pruned_before_their_end(pruned_sweep):
+    tmp, uri, proc = pruned_sweep
+    study = optuna.load_study(study_name="sweep", storage=f"sqlite:///{tmp / 'optuna.db'}")
+    states = {t.number: (t.state.name, t.params["agent"]) for t in study.trials}
+    pruned = [t for t in study.trials if t.state.name == "PRUNED"]
+    assert pruned, states  # this seed samples random after the first heuristic trial
+    assert all(t.params["agent"] == "random" for t in pruned)
+    assert all(t.last_step == 20 and t.last_step < 60 for t in pruned)  # the first report, of 3
+    # the value the trial reported: the mean over runs of each run's last 20 training returns
+    for t in pruned:
+        curves = (tmp / "sweep" / str(t.number) / "curves.csv")
+        assert not curves.exists()  # it never reached the report phase
+    complete = [t for t in study.trials if t.state.name == "COMPLETE"]
+    assert complete and {t.params["agent"] for t in complete} >= {"heuristic"}
+    assert f"{len(complete)} of 5 trials complete, {len(pruned)} pruned" in proc.stdout
+    results = yaml.safe_load((tmp / "sweep" / "optimization_results.yaml").read_text())
+    assert results["n_pruned"] == len(pruned)
+    assert {r["number"]: r.get("pruned_at") for r in results["trials"] if r["state"] == "PRUNED"} == \
+        {t.number: 20 for t in pruned}
+
+
+def test_a_pruned_trials_runs_end_killed_tagged_with_their_history(pruned_sweep):
+    tmp, uri, _ = pruned_sweep
+    client = MlflowClient(uri)
+    exp = client.get_experiment_by_name("rl-lab")
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    parents = {int(r.data.tags["rl_lab.trial"]): r for r in runs if "mlflow.parentRunId" not in r.data.tags}
+    study = optuna.load_study(study_name="sweep", storage=f"sqlite:///{tmp / 'optuna.db'}")
+    assert sorted(parents) == [t.number for t in study.trials]
+    for t in study.trials:
+        parent = parents[t.number]
+        children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
+        assert len(children) == 2
+        if t.state.name == "PRUNED":
+            for run in [parent, *children]:
+                assert run.info.status == "KILLED"
+                assert run.data.tags["rl_lab.pruned"] == "true" and run.data.tags["rl_lab.pruned_at"] == "20"
+            for child in children:  # what it logged stays: at least the 20 episodes it was judged on
+                steps = [m.step for m in client.get_metric_history(child.info.run_id, "episode_return")]
+                assert len(steps) == len(set(steps)) and set(range(20)) <= set(steps) and max(steps) < 59
+            mean = np.mean([np.mean([m.value for m in client.get_metric_history(c.info.run_id, "episode_return")
+                                     if m.step < 20]) for c in children])
+            assert t.intermediate_values == {20: pytest.approx(mean)}
+            assert not list((tmp / "sweep" / str(t.number)).glob("checkpoint*"))  # over, not resumable
+        else:
+            assert parent.info.status == "FINISHED" and "rl_lab.pruned" not in parent.data.tags
+            assert sorted(t.intermediate_values) == [20, 40, 60]
+
+
+class _Recorder:
+    """A reporter that keeps what it is told and prunes at a given step."""
+
+    number = 7
+
+    def __init__(self, prune_at=None):
+        self.told, self.prune_at = [], prune_at
+
+    def report(self, value, step):
+        self.told.append((step, value))
+        return step == self.prune_at
+
+
+def test_pruning_reports_training_means_at_the_slowest_runs_log_every():
+    from types import SimpleNamespace
+
+    from rl_lab.callbacks.pruning import Pruned, PruningCallback
+
+    returns_RE = np.array([[1.0, 2, 3, 4, 5, 6], [10, 20, 30, 40, 50, 60]])
+    runner = SimpleNamespace(returns_RE=returns_RE, failed_R=np.array([False, False]),
+                             episodes_R=np.array([0, 0]))
+    rec = _Recorder(prune_at=4)
+    cb = PruningCallback(rec, every=2, final_episodes=2, uses_checks=False)
+    for done in ([1, 3], [2, 3], [2, 4], [4, 5]):
+        runner.episodes_R = np.array(done)
+        try:
+            cb.on_episodes(runner, np.array([0]), np.array([0]))
+        except Pruned as exc:
+            assert (exc.trial, exc.step, exc.value) == (7, 4, 19.25)
+            break
+    else:
+        pytest.fail("not pruned")
+    # step 2 once the slower run has 2 episodes: mean of (1+2)/2 and (10+20)/2; step 4: (3+4)/2 and (30+40)/2
+    assert rec.told == [(2, 8.25), (4, 19.25)]
+    assert cb.state_dict() == {"reported_step": 4}
+
+
+def test_pruning_reports_each_periodic_check_once():
+    from rl_lab.callbacks.pruning import PruningCallback
+
+    rec = _Recorder()
+    cb = PruningCallback(rec, every=50, final_episodes=100, uses_checks=True)
+    cb.on_episodes(None, np.array([0]), np.array([0]))  # with checks, training returns are not reported
+    cb.on_check(0, 100, np.array([[10.0, 20.0], [np.nan, np.nan], [30.0, 50.0]]))  # a failed run's row is NaN
+    cb.on_check(0, 100, np.array([[99.0, 99.0]]))  # the same step again (a resumed trial): not told twice
+    assert rec.told == [(100, 27.5)]
+
+
+@pytest.mark.parametrize("args, message", [
+    (("hydra.sweeper.pruner=medain",), "pruner='medain' is not one of: none, median, percentile"),
+    (("hydra.sweeper.pruner=median", "hydra.sweeper.pruner_args={n_startup: 1}"), "unexpected keyword argument"),
+    (("hydra.sweeper.pruner=median", "hydra.sweeper.direction=minimize"), "needs direction=maximize"),
+])
+def test_a_bad_pruner_is_one_line_before_any_trial(tmp_path, args, message):
+    proc = rl_lab_cli("-m", "hydra/sweeper=optuna", *args, "agent.alpha=interval(0.1,0.5)", "runner.progress=none",
+                      f"tracking.uri=sqlite:///{tmp_path / 'm.db'}", cwd=tmp_path)
+    assert proc.returncode == 2
+    line = proc.stderr.strip().splitlines()[-1]
+    assert line.startswith("rl-lab: error: hydra.sweeper: ") and message in line, proc.stderr[-2000:]
+    assert not (tmp_path / "m.db").exists()
+
+
+def test_the_dpoac_tuning_preset_searches_its_space(tmp_path):
+    """experiment=tune_dpoac_qtable, shrunk to one short trial: its space validates and a trial
+    draws from it; the study is named after the preset."""
+    proc = rl_lab_cli("-m", "experiment=tune_dpoac_qtable", "hydra.sweeper.n_trials=1", "hydra.sweep.dir=sweep",
+                      "runner.runs=1", "runner.episodes=20", "runner.eval_episodes=2", "runner.progress=none",
+                      f"tracking.uri=sqlite:///{tmp_path / 'mlflow.db'}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    study = optuna.load_study(study_name="tune_dpoac_qtable", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    (trial,) = study.trials
+    assert set(trial.params) == {"agent.bins", "agent.alpha", "agent.gamma", "schedule.end", "schedule.horizon"}
+    assert 0.02 <= trial.params["agent.alpha"] <= 0.5 and trial.params["agent.gamma"] in (0.9, 0.95, 0.99, 0.995)
+    assert "[3,6,6,3,6,6]" in study.trials[0].distributions["agent.bins"].choices  # the paper preset's bins
+    config = yaml.safe_load((tmp_path / "sweep" / "0" / "config.yaml").read_text())
+    assert config["env"]["name"] == "dpoac" and config["agent"]["name"] == "tabular_q"
+    assert config["agent"]["bins"] == yaml.safe_load(trial.params["agent.bins"])
+    assert config["schedule"]["horizon"] == trial.params["schedule.horizon"]

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Dict, Optional
 
 from hydra.core.config_store import ConfigStore
@@ -18,10 +18,15 @@ class OptunaSweeperConf:
     study_name: Optional[str] = None
     # Optuna storage URL; null: sqlite optuna.db beside the sqlite MLflow store, else sqlite:///outputs/optuna.db
     storage: Optional[str] = None
+    # stop bad trials early on their intermediate values: none | median | percentile | successive_halving
+    # | hyperband (Optuna's pruners); needs direction=maximize (rl-lab reports mean returns)
+    pruner: Optional[str] = None
+    # the pruner's arguments, e.g. {n_startup_trials: 5, n_warmup_steps: 1000} for median
+    pruner_args: Any = None
     seed: Optional[int] = None  # TPE sampler seed; null: runner.seed (0 if it is not one number)
     # search space, key: override value, e.g. agent.alpha: interval(0.01,0.5) | tag(log,interval(1e-4,1e-1))
     # | choice(0.9,0.99) | range(1,9); a plain value is fixed; command-line sweeps win over these
-    params: Dict[str, Any] = field(default_factory=dict)
+    params: Any = None
 
 
 ConfigStore.instance().store(group="hydra/sweeper", name="optuna", node=OptunaSweeperConf, provider="rl_lab")

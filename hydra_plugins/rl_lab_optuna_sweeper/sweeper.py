@@ -11,7 +11,11 @@ command line (these win), in Hydra's override syntax:
 - a plain value                        -> fixed, passed to every trial
 
 Trials are asked ``n_jobs`` at a time, launched together, and told the job's
-return value (a failed job is told FAIL). Each job gets the study name and its
+return value (a failed job is told FAIL). With ``pruner`` (median, percentile,
+successive_halving, hyperband; ``pruner_args`` for their arguments), each job
+also gets the storage, its trial id and the pruner, reports intermediate values
+while it trains (rl-lab: :mod:`rl_lab.callbacks.pruning`) and stops when the
+pruner says so; it is told PRUNED. Each job gets the study name and its
 trial number as ``hydra.job.env_set.RL_LAB_OPTUNA_STUDY`` / ``RL_LAB_OPTUNA_TRIAL``
 (rl-lab tags its MLflow parent run with them). At the end the best trial is
 printed with the command that reproduces it, and written to
@@ -20,6 +24,7 @@ printed with the command that reproduces it, and written to
 
 from __future__ import annotations
 
+import json
 import logging
 import math
 import shlex
@@ -37,7 +42,9 @@ from omegaconf.errors import OmegaConfBaseException
 
 log = logging.getLogger(__name__)
 
-STUDY_ENV, TRIAL_ENV = "RL_LAB_OPTUNA_STUDY", "RL_LAB_OPTUNA_TRIAL"
+from hydra_plugins.rl_lab_optuna_sweeper.trial import (PRUNER_ENV, STORAGE_ENV, STUDY_ENV, TRIAL_ENV, TRIAL_ID_ENV,
+                                                       PrunerError, make_pruner)
+
 RESULTS_FILE = "optimization_results.yaml"
 DIRECTIONS = ("maximize", "minimize")
 
@@ -155,9 +162,13 @@ def default_storage(tracking_uri: Optional[str], cwd: Path) -> str:
 class OptunaSweeper(Sweeper):
     def __init__(self, n_trials: int = 20, n_jobs: int = 1, direction: str = "maximize",
                  study_name: Optional[str] = None, storage: Optional[str] = None,
-                 seed: Optional[int] = None, params: Optional[Mapping[str, Any]] = None) -> None:
+                 seed: Optional[int] = None, params: Optional[Mapping[str, Any]] = None,
+                 pruner: Optional[str] = None, pruner_args: Optional[Mapping[str, Any]] = None) -> None:
         self.n_trials, self.n_jobs, self.direction = n_trials, n_jobs, direction
         self.study_name, self.storage, self.seed = study_name, storage, seed
+        self.pruner = None if pruner in (None, "none", "null") else str(pruner)
+        args = OmegaConf.to_container(pruner_args) if isinstance(pruner_args, DictConfig) else pruner_args
+        self.pruner_args = dict(args or {})
         self.params = dict(params or {})
         self.config: Optional[DictConfig] = None
         self.launcher = None
@@ -171,7 +182,7 @@ class OptunaSweeper(Sweeper):
     def sweep(self, arguments: List[str]) -> Any:
         try:
             return self._sweep(arguments)
-        except SearchSpaceError as exc:  # bad input: one line, as `rl-lab` reports its own
+        except (SearchSpaceError, PrunerError) as exc:  # bad input: one line, as `rl-lab` reports its own
             print(f"rl-lab: error: hydra.sweeper: {exc}", file=sys.stderr)
             sys.exit(2)
 
@@ -183,6 +194,11 @@ class OptunaSweeper(Sweeper):
             raise SearchSpaceError(f"n_jobs must be a whole number >= 1 (got {self.n_jobs})")
         if self.direction not in DIRECTIONS:
             raise SearchSpaceError(f"direction must be one of {', '.join(DIRECTIONS)} (got {self.direction!r})")
+        make_pruner(self.pruner, self.pruner_args)  # a bad name or argument fails here, before any trial
+        if self.pruner and self.direction != "maximize":
+            # rl-lab's intermediate values are returns: a minimising pruner would stop the best trials
+            raise SearchSpaceError(f"pruner={self.pruner} needs direction=maximize: trials report mean returns "
+                                   "(higher is better) as their intermediate values")
 
     def _validate(self, dists: Mapping[str, Any], fixed: Sequence[str]) -> None:
         """Compose (and, for rl-lab, validate) trials at the corners of the space before any runs."""
@@ -244,20 +260,25 @@ class OptunaSweeper(Sweeper):
         name = self._study_name()
         try:
             study = optuna.create_study(study_name=name, storage=storage, direction=self.direction,
-                                        sampler=optuna.samplers.TPESampler(seed=self._seed()), load_if_exists=True)
+                                        sampler=optuna.samplers.TPESampler(seed=self._seed()),
+                                        pruner=make_pruner(self.pruner, self.pruner_args), load_if_exists=True)
         except ValueError as exc:  # e.g. a study of that name with another direction
             raise SearchSpaceError(f"study {name!r} in {storage}: {exc}") from None
-        log.info(f"Optuna study {name!r} ({storage}), {self.n_trials} trials, {self.n_jobs} at a time")
+        log.info(f"Optuna study {name!r} ({storage}), {self.n_trials} trials, {self.n_jobs} at a time"
+                 + (f", pruner {self.pruner}" if self.pruner else ""))
 
         returns = []
         left = self.n_trials
         while left > 0:
             batch = [study.ask(fixed_distributions=dict(dists)) for _ in range(min(self.n_jobs, left))]
             jobs = [tuple(fixed + [f"{k}={value_to_override(t.params[k])}" for k in dists]
-                          + [f"++hydra.job.env_set.{STUDY_ENV}={_quoted(name)}",
-                             f"++hydra.job.env_set.{TRIAL_ENV}={t.number}"]) for t in batch]
+                          + self._trial_env(name, storage, t)) for t in batch]
             results = self.launcher.launch(jobs, initial_job_idx=batch[0].number)
             for trial, ret in zip(batch, results):
+                if is_pruned(ret):
+                    log.info(f"trial {trial.number} pruned: {ret._return_value}")
+                    study.tell(trial, state=TrialState.PRUNED)
+                    continue
                 try:
                     value = float(ret.return_value)  # re-raises a failed job's exception
                 except Exception as exc:
@@ -274,15 +295,26 @@ class OptunaSweeper(Sweeper):
         self._report(study, dists, fixed, storage)
         return returns
 
+    def _trial_env(self, name: str, storage: str, trial) -> List[str]:
+        """The job's environment: study and trial (MLflow tags), and for pruning the storage,
+        the trial's id and the pruner (:func:`.trial.reporter_from_env`)."""
+        env = {STUDY_ENV: _quoted(name), TRIAL_ENV: str(trial.number)}
+        if self.pruner:
+            env[STORAGE_ENV] = _quoted(storage)
+            env[TRIAL_ID_ENV] = str(trial._trial_id)  # Optuna's ask() gives no public id; report needs it
+            env[PRUNER_ENV] = _quoted(json.dumps({"name": self.pruner, "args": self.pruner_args}))
+        return [f"++hydra.job.env_set.{key}={value}" for key, value in env.items()]
+
     def _report(self, study, dists: Mapping[str, Any], fixed: Sequence[str], storage: str) -> None:
         from optuna.trial import TrialState
 
         trials = study.get_trials(deepcopy=False)
         done = [t for t in trials if t.state == TrialState.COMPLETE]
+        pruned = [t for t in trials if t.state == TrialState.PRUNED]
         objective = OmegaConf.select(self.config, "objective", default=None) or "value"
         results: Dict[str, Any] = {
             "study_name": study.study_name, "storage": storage, "direction": self.direction,
-            "objective": objective, "n_trials": len(trials), "n_complete": len(done),
+            "objective": objective, "n_trials": len(trials), "n_complete": len(done), "n_pruned": len(pruned),
         }
         sweep_dir = Path(str(self.config.hydra.sweep.dir))
         if done:
@@ -291,18 +323,41 @@ class OptunaSweeper(Sweeper):
             command = " ".join(["rl-lab"] + [shlex.quote(x) for x in list(fixed) + params])
             results["best_trial"] = {"number": best.number, "value": best.value, "params": dict(best.params)}
             results["command"] = command
-            lines = [f"rl-lab optuna: study {study.study_name!r}: {len(done)} of {len(trials)} trials complete",
+            lines = [f"rl-lab optuna: study {study.study_name!r}: {len(done)} of {len(trials)} trials complete"
+                     + (f", {len(pruned)} pruned" if pruned else ""),
                      f"  best trial {best.number}: {objective} = {best.value:g} ({self.direction})",
                      f"  params: {' '.join(params)}",
                      f"  reproduce: {command}"]
         else:
             lines = [f"rl-lab optuna: study {study.study_name!r}: none of {len(trials)} trials completed"]
-        results["trials"] = [{"number": t.number, "state": t.state.name, "value": t.value, "params": dict(t.params)}
+        results["trials"] = [{"number": t.number, "state": t.state.name, "value": t.value, "params": dict(t.params),
+                              # a pruned trial's last intermediate value and its step
+                              **({"pruned_at": t.last_step} if t.state == TrialState.PRUNED else {})}
                              for t in trials]
         sweep_dir.mkdir(parents=True, exist_ok=True)
         OmegaConf.save(OmegaConf.create(results), sweep_dir / RESULTS_FILE)
         lines.append(f"  results: {sweep_dir / RESULTS_FILE} (storage {storage})")
         print("\n".join(lines))
+
+
+def is_pruned(ret) -> bool:
+    """Whether a job ended because its trial was pruned (rl-lab's Pruned, or Optuna's TrialPruned
+    raised by another app's task)."""
+    from hydra.core.utils import JobStatus
+
+    if ret.status != JobStatus.FAILED:
+        return False
+    exc = ret._return_value  # the property would print "Error executing job"; pruning is not an error
+    from optuna.exceptions import TrialPruned
+
+    kinds: Tuple[type, ...] = (TrialPruned,)
+    try:
+        from rl_lab.callbacks.pruning import Pruned
+    except ImportError:  # the sweeper used by another app
+        pass
+    else:
+        kinds += (Pruned,)
+    return isinstance(exc, kinds)
 
 
 def _quoted(text: str) -> str:

@@ -1,0 +1,38 @@
+# @package _global_
+# Tune the DPOAC paper's tabular Q-learning (experiment=dpoac_qtable_paper): the
+# paper gives no bins, alpha or gamma, and our preset's guesses stay below its
+# 55 of 500 steps. An Optuna study of 30 trials over bins, alpha, gamma and the
+# epsilon schedule, each trial the paper's 8000 episodes:
+#   rl-lab -m experiment=tune_dpoac_qtable
+# Each trial runs 5 runs, not 20: with a batched env a trial costs about the same
+# per vector step either way, and 5 runs take well under half of 20's time
+# (benchmarks: 4 runs 6.6k env steps/s, 20 runs 20k/s). Re-run the best at 20
+# with the printed command plus runner.runs=20.
+# Trials report the running final_return_mean every 500 episodes; the median
+# pruner stops a trial below the median of the earlier ones at the same episode,
+# after 5 complete trials and 2000 episodes.
+defaults:
+  - dpoac_qtable_paper
+  - override /hydra/sweeper: optuna
+
+runner:
+  runs: 5
+  eval_episodes: 100
+  save_agents: false
+  value_slice: false
+  progress: log
+
+hydra:
+  sweeper:
+    n_trials: 30
+    direction: maximize
+    study_name: tune_dpoac_qtable
+    pruner: median
+    pruner_args: {n_startup_trials: 5, n_warmup_steps: 2000}
+    params:
+      # [x, th1, th2, x', th1', th2'] over the env's bounds; 3-6-6-3-6-6 is the paper preset's
+      agent.bins: choice([3,6,6,3,6,6],[1,6,6,1,6,6],[1,8,8,1,8,8],[3,8,8,3,8,8],[1,4,4,3,6,6],[1,10,10,1,10,10])
+      agent.alpha: tag(log,interval(0.02,0.5))
+      agent.gamma: choice(0.9,0.95,0.99,0.995)
+      schedule.end: choice(0.0,0.01,0.05)
+      schedule.horizon: choice(4000,6000,8000)   # the decay's N, in episodes (the paper: the whole 8000)
