@@ -417,6 +417,7 @@ class MlflowTracker:
         self.output_dir = output_dir
         self.parent_run_id = parent_run_id
         self.run_ids = list(run_ids)
+        self.experiment_id = self.client.get_run(parent_run_id).info.experiment_id  # the summary's UI link
         left_file = Path(output_dir) / PENDING_NAME if output_dir is not None else None
         if left_file is not None and left_file.exists():  # an interrupted run's last writes, before the new ones
             self._send_now(read_pending(left_file)[1], f"the writes left in {left_file}")

@@ -168,7 +168,9 @@ def test_sigterm_checkpoints_marks_killed_and_rerun_resumes(tmp_path, reference)
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     pd.testing.assert_frame_equal(pd.read_csv(next(tmp_path.rglob("curves.csv"))), reference)
-    runs = client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id])
+    experiment_id = client.get_experiment_by_name("rl-lab").experiment_id
+    assert f"/#/experiments/{experiment_id}/runs?" in again.stdout  # the resumed run's UI link, not .../None/...
+    runs = client.search_runs([experiment_id])
     assert len(runs) == 3 and {r.info.status for r in runs} == {"FINISHED"}
 
 
