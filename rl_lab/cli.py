@@ -66,7 +66,10 @@ def _hydra_context() -> tuple[Path, list[str], dict[str, str], object]:
         env_set = hc.job.get("env_set") or {}
         if "RL_LAB_OPTUNA_STUDY" in env_set:
             tags["rl_lab.study"] = str(env_set["RL_LAB_OPTUNA_STUDY"])
-            tags["rl_lab.trial"] = str(env_set.get("RL_LAB_OPTUNA_TRIAL", ""))
+            if "RL_LAB_OPTUNA_TRIAL" in env_set:
+                tags["rl_lab.trial"] = str(env_set["RL_LAB_OPTUNA_TRIAL"])
+            if "RL_LAB_OPTUNA_RERUN_OF" in env_set:  # the best trial re-run (hydra.sweeper.rerun_best)
+                tags["rl_lab.rerun_of"] = str(env_set["RL_LAB_OPTUNA_RERUN_OF"])
             from hydra_plugins.rl_lab_optuna_sweeper.trial import reporter_from_env
 
             reporter = reporter_from_env(env_set)  # None unless the sweeper prunes

@@ -272,3 +272,39 @@ def test_the_dpoac_tuning_preset_searches_its_space(tmp_path):
     assert config["env"]["name"] == "dpoac" and config["agent"]["name"] == "tabular_q"
     assert config["agent"]["bins"] == yaml.safe_load(trial.params["agent.bins"])
     assert config["schedule"]["horizon"] == trial.params["schedule.horizon"]
+    rerun = yaml.safe_load((tmp_path / "sweep" / "1" / "config.yaml").read_text())  # the best, at the paper's 20 runs
+    assert rerun["runner"]["runs"] == 20 and rerun["agent"] == config["agent"] and rerun["schedule"] == config["schedule"]
+
+
+def test_the_best_trial_is_re_run_with_rerun_best(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    proc = rl_lab_cli("-m", "hydra/sweeper=optuna", "hydra.sweeper.n_trials=3", 'hydra.sweeper.rerun_best=["runner.runs=3"]',
+                      "hydra.sweep.dir=sweep", "agent.alpha=interval(0.1,0.5)", *TINY, f"tracking.uri={uri}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    study = optuna.load_study(study_name="sweep", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    assert len(study.trials) == 3  # the re-run is not a trial
+    best = study.best_trial
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id], max_results=1000)
+    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    (rerun,) = [p for p in parents if "rl_lab.rerun_of" in p.data.tags]
+    assert len(parents) == 4 and rerun.data.tags["rl_lab.rerun_of"] == str(best.number)
+    assert rerun.data.tags["rl_lab.study"] == "sweep" and "rl_lab.trial" not in rerun.data.tags
+    assert rerun.data.params["runner.runs"] == "3" and rerun.data.tags["rl_lab.job_num"] == "3"
+    assert float(rerun.data.params["agent.alpha"]) == pytest.approx(best.params["agent.alpha"])
+    assert len([r for r in runs if r.data.tags.get("mlflow.parentRunId") == rerun.info.run_id]) == 3
+    value = rerun.data.metrics["final_return_mean"]
+    assert f"re-run of the best with runner.runs=3 (job 3): final_return_mean = {value:g}" in proc.stdout
+    results = yaml.safe_load((tmp_path / "sweep" / "optimization_results.yaml").read_text())
+    assert results["rerun"]["value"] == pytest.approx(value) and results["rerun"]["job"] == 3
+    # the command given for the re-run has one runner.runs, the re-run's
+    assert results["rerun"]["command"] == results["command"].replace("runner.runs=2 ", "") + " runner.runs=3"
+
+
+def test_a_sweep_in_rerun_best_is_refused_before_any_trial(tmp_path):
+    proc = rl_lab_cli("-m", "hydra/sweeper=optuna", 'hydra.sweeper.rerun_best=["runner.runs=3,5"]',
+                      "agent.alpha=interval(0.1,0.5)", "runner.progress=none",
+                      f"tracking.uri=sqlite:///{tmp_path / 'm.db'}", cwd=tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip().splitlines()[-1] == (
+        "rl-lab: error: hydra.sweeper: rerun_best: runner.runs=3,5 is a sweep; the re-run takes plain overrides")

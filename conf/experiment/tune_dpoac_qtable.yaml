@@ -4,10 +4,10 @@
 # 55 of 500 steps. An Optuna study of 30 trials over bins, alpha, gamma and the
 # epsilon schedule, each trial the paper's 8000 episodes:
 #   rl-lab -m experiment=tune_dpoac_qtable
-# Each trial runs 5 runs, not 20: with a batched env a trial costs about the same
-# per vector step either way, and 5 runs take well under half of 20's time
-# (benchmarks: 4 runs 6.6k env steps/s, 20 runs 20k/s). Re-run the best at 20
-# with the printed command plus runner.runs=20.
+# Each trial runs 5 runs, not 20: a batched env costs about the same per vector
+# step either way, so 5 runs take well under half of 20's time. After the trials
+# the best one is re-run at the paper's 20 runs (rerun_best), and that is the
+# figure to compare with the paper's.
 # Trials report the running final_return_mean every 500 episodes; the median
 # pruner stops a trial below the median of the earlier ones at the same episode,
 # after 5 complete trials and 2000 episodes.
@@ -27,6 +27,7 @@ hydra:
     n_trials: 30
     direction: maximize
     study_name: tune_dpoac_qtable
+    rerun_best: ["runner.runs=20"]
     pruner: median
     pruner_args: {n_startup_trials: 5, n_warmup_steps: 2000}
     params:

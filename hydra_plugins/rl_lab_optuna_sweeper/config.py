@@ -23,6 +23,9 @@ class OptunaSweeperConf:
     pruner: Optional[str] = None
     # the pruner's arguments, e.g. {n_startup_trials: 5, n_warmup_steps: 1000} for median
     pruner_args: Any = None
+    # after the trials, run the best trial's params once more with these overrides, e.g. [runner.runs=20]
+    # (search on few runs, report the winner on many); null or []: no re-run
+    rerun_best: Any = None
     seed: Optional[int] = None  # TPE sampler seed; null: runner.seed (0 if it is not one number)
     # search space, key: override value, e.g. agent.alpha: interval(0.01,0.5) | tag(log,interval(1e-4,1e-1))
     # | choice(0.9,0.99) | range(1,9); a plain value is fixed; command-line sweeps win over these

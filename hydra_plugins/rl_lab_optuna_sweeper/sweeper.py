@@ -15,7 +15,10 @@ return value (a failed job is told FAIL). With ``pruner`` (median, percentile,
 successive_halving, hyperband; ``pruner_args`` for their arguments), each job
 also gets the storage, its trial id and the pruner, reports intermediate values
 while it trains (rl-lab: :mod:`rl_lab.callbacks.pruning`) and stops when the
-pruner says so; it is told PRUNED. Each job gets the study name and its
+pruner says so; it is told PRUNED. With ``rerun_best`` (override strings such as
+``[runner.runs=20]``), the best trial's params run once more as a last job with those
+overrides (not a trial: its MLflow parent is tagged ``rl_lab.rerun_of``), e.g. to
+search on few runs and report the winner on many. Each job gets the study name and its
 trial number as ``hydra.job.env_set.RL_LAB_OPTUNA_STUDY`` / ``RL_LAB_OPTUNA_TRIAL``
 (rl-lab tags its MLflow parent run with them). At the end the best trial is
 printed with the command that reproduces it, and written to
@@ -42,8 +45,8 @@ from omegaconf.errors import OmegaConfBaseException
 
 log = logging.getLogger(__name__)
 
-from hydra_plugins.rl_lab_optuna_sweeper.trial import (PRUNER_ENV, STORAGE_ENV, STUDY_ENV, TRIAL_ENV, TRIAL_ID_ENV,
-                                                       PrunerError, make_pruner)
+from hydra_plugins.rl_lab_optuna_sweeper.trial import (PRUNER_ENV, RERUN_ENV, STORAGE_ENV, STUDY_ENV, TRIAL_ENV,
+                                                       TRIAL_ID_ENV, PrunerError, make_pruner)
 
 RESULTS_FILE = "optimization_results.yaml"
 DIRECTIONS = ("maximize", "minimize")
@@ -163,12 +166,14 @@ class OptunaSweeper(Sweeper):
     def __init__(self, n_trials: int = 20, n_jobs: int = 1, direction: str = "maximize",
                  study_name: Optional[str] = None, storage: Optional[str] = None,
                  seed: Optional[int] = None, params: Optional[Mapping[str, Any]] = None,
-                 pruner: Optional[str] = None, pruner_args: Optional[Mapping[str, Any]] = None) -> None:
+                 pruner: Optional[str] = None, pruner_args: Optional[Mapping[str, Any]] = None,
+                 rerun_best: Optional[Sequence[str]] = None) -> None:
         self.n_trials, self.n_jobs, self.direction = n_trials, n_jobs, direction
         self.study_name, self.storage, self.seed = study_name, storage, seed
         self.pruner = None if pruner in (None, "none", "null") else str(pruner)
         args = OmegaConf.to_container(pruner_args) if isinstance(pruner_args, DictConfig) else pruner_args
         self.pruner_args = dict(args or {})
+        self.rerun_best = [str(x) for x in (rerun_best or [])]
         self.params = dict(params or {})
         self.config: Optional[DictConfig] = None
         self.launcher = None
@@ -218,23 +223,41 @@ class OptunaSweeper(Sweeper):
                     v = d.low if i % 2 == 0 else d.high
                 corner.append(f"{key}={value_to_override(v)}")
             corners.append(corner)
-        loader = self.hydra_context.config_loader
         for corner in corners:
-            line = " ".join(corner)  # the error names the searched values, not the fixed overrides
+            # the error names the searched values, not the fixed overrides
+            self._compose(list(fixed) + corner, f"a trial with {' '.join(corner)}")
+
+    def _validate_rerun(self, dists: Mapping[str, Any], fixed: Sequence[str]) -> None:
+        """``rerun_best`` must be plain overrides that compose with a trial's."""
+        if not self.rerun_best:
+            return
+        parser = OverridesParser.create()
+        for line in self.rerun_best:
             try:
-                cfg = loader.load_sweep_config(self.config, list(fixed) + corner)
+                (override,) = parser.parse_overrides([line])
             except Exception as exc:
-                raise SearchSpaceError(f"a trial with {line}: {str(exc).splitlines()[0]}") from None
-            try:
-                from rl_lab.config import ConfigError, to_object
-            except ImportError:  # the sweeper used by another app: composing is the check
-                continue
-            with read_write(cfg), open_dict(cfg):
-                del cfg["hydra"]  # the job's config, as Hydra hands it to the task
-            try:
-                to_object(cfg)
-            except (ConfigError, OmegaConfBaseException) as exc:
-                raise SearchSpaceError(f"a trial with {line}: {str(exc).splitlines()[0]}") from None
+                raise SearchSpaceError(f"rerun_best: cannot parse {line!r}: {str(exc).splitlines()[0]}") from None
+            if override.is_sweep_override():
+                raise SearchSpaceError(f"rerun_best: {line} is a sweep; the re-run takes plain overrides")
+        corner = [f"{k}={value_to_override(d.choices[0] if hasattr(d, 'choices') else d.low)}" for k, d in dists.items()]
+        self._compose(list(fixed) + corner + self.rerun_best, "the re-run with " + " ".join(self.rerun_best))
+
+    def _compose(self, overrides: List[str], what: str) -> None:
+        """Compose (and, for rl-lab, validate) one job's config; a failure is a SearchSpaceError naming ``what``."""
+        try:
+            cfg = self.hydra_context.config_loader.load_sweep_config(self.config, overrides)
+        except Exception as exc:
+            raise SearchSpaceError(f"{what}: {str(exc).splitlines()[0]}") from None
+        try:
+            from rl_lab.config import ConfigError, to_object
+        except ImportError:  # the sweeper used by another app: composing is the check
+            return
+        with read_write(cfg), open_dict(cfg):
+            del cfg["hydra"]  # the job's config, as Hydra hands it to the task
+        try:
+            to_object(cfg)
+        except (ConfigError, OmegaConfBaseException) as exc:
+            raise SearchSpaceError(f"{what}: {str(exc).splitlines()[0]}") from None
 
     def _study_name(self) -> str:
         if self.study_name:
@@ -251,6 +274,7 @@ class OptunaSweeper(Sweeper):
         self._check_settings()
         dists, fixed = parse_search_space(self.params, arguments)
         self._validate(dists, fixed)
+        self._validate_rerun(dists, fixed)
 
         import optuna
         from optuna.trial import TrialState
@@ -292,8 +316,39 @@ class OptunaSweeper(Sweeper):
                     study.tell(trial, state=TrialState.FAIL)
             returns.append(results)
             left -= len(batch)
-        self._report(study, dists, fixed, storage)
+        rerun = self._rerun_best(study, dists, fixed, name)
+        if rerun is not None:
+            returns.append([rerun[1]])
+        self._report(study, dists, fixed, storage, rerun)
         return returns
+
+    def _rerun_best(self, study, dists: Mapping[str, Any], fixed: Sequence[str], name: str):
+        """The best trial's params once more with ``rerun_best``: (job number, JobReturn), or None."""
+        from optuna.trial import TrialState
+
+        if not self.rerun_best or not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+            return None
+        best = study.best_trial
+        number = len(study.get_trials(deepcopy=False))  # the next job folder after every trial of the study
+        replaced = {_key(x) for x in self.rerun_best}
+        trial = list(fixed) + [f"{k}={value_to_override(best.params[k])}" for k in dists if k in best.params]
+        job = tuple([x for x in trial if _key(x) not in replaced] + self.rerun_best + [f"++hydra.job.env_set.{STUDY_ENV}={_quoted(name)}",
+                                         f"++hydra.job.env_set.{RERUN_ENV}={best.number}"])
+        log.info(f"re-running best trial {best.number} with {' '.join(self.rerun_best)}")
+        (ret,) = self.launcher.launch([job], initial_job_idx=number)
+        return number, ret
+
+    def _rerun_lines(self, rerun, command: str, objective: str, results: Dict[str, Any]) -> List[str]:
+        """The re-run's summary lines; adds it to ``results``."""
+        number, ret = rerun
+        value = _rerun_value(ret)
+        replaced = {_key(x) for x in self.rerun_best}  # the re-run's overrides replace the trial's of those keys
+        kept = [x for x in shlex.split(command)[1:] if _key(x) not in replaced]
+        again = " ".join(["rl-lab"] + [shlex.quote(x) for x in kept + self.rerun_best])
+        results["rerun"] = {"job": number, "overrides": list(self.rerun_best), "value": value, "command": again}
+        outcome = f"{objective} = {value:g}" if value is not None else f"FAILED ({ret._return_value!r})"
+        return [f"  re-run of the best with {' '.join(self.rerun_best)} (job {number}): {outcome}",
+                f"  reproduce the re-run: {again}"]
 
     def _trial_env(self, name: str, storage: str, trial) -> List[str]:
         """The job's environment: study and trial (MLflow tags), and for pruning the storage,
@@ -305,7 +360,7 @@ class OptunaSweeper(Sweeper):
             env[PRUNER_ENV] = _quoted(json.dumps({"name": self.pruner, "args": self.pruner_args}))
         return [f"++hydra.job.env_set.{key}={value}" for key, value in env.items()]
 
-    def _report(self, study, dists: Mapping[str, Any], fixed: Sequence[str], storage: str) -> None:
+    def _report(self, study, dists: Mapping[str, Any], fixed: Sequence[str], storage: str, rerun=None) -> None:
         from optuna.trial import TrialState
 
         trials = study.get_trials(deepcopy=False)
@@ -328,6 +383,8 @@ class OptunaSweeper(Sweeper):
                      f"  best trial {best.number}: {objective} = {best.value:g} ({self.direction})",
                      f"  params: {' '.join(params)}",
                      f"  reproduce: {command}"]
+            if rerun is not None:
+                lines += self._rerun_lines(rerun, command, objective, results)
         else:
             lines = [f"rl-lab optuna: study {study.study_name!r}: none of {len(trials)} trials completed"]
         results["trials"] = [{"number": t.number, "state": t.state.name, "value": t.value, "params": dict(t.params),
@@ -338,6 +395,22 @@ class OptunaSweeper(Sweeper):
         OmegaConf.save(OmegaConf.create(results), sweep_dir / RESULTS_FILE)
         lines.append(f"  results: {sweep_dir / RESULTS_FILE} (storage {storage})")
         print("\n".join(lines))
+
+
+def _key(override: str) -> str:
+    """An override string's key (``runner.runs=20`` -> ``runner.runs``; prefixes ``+``/``++``/``~`` dropped)."""
+    return override.split("=", 1)[0].lstrip("+~")
+
+
+def _rerun_value(ret) -> Optional[float]:
+    from hydra.core.utils import JobStatus
+
+    if ret.status != JobStatus.COMPLETED:
+        return None
+    try:
+        return float(ret.return_value)
+    except (TypeError, ValueError):
+        return None
 
 
 def is_pruned(ret) -> bool:

@@ -15,6 +15,7 @@ from typing import Any, Mapping, Optional
 
 STUDY_ENV, TRIAL_ENV = "RL_LAB_OPTUNA_STUDY", "RL_LAB_OPTUNA_TRIAL"
 STORAGE_ENV, TRIAL_ID_ENV, PRUNER_ENV = "RL_LAB_OPTUNA_STORAGE", "RL_LAB_OPTUNA_TRIAL_ID", "RL_LAB_OPTUNA_PRUNER"
+RERUN_ENV = "RL_LAB_OPTUNA_RERUN_OF"  # the re-run of the best trial (rerun_best): that trial's number
 
 # hydra.sweeper.pruner names -> Optuna's classes (the RL Zoo's --pruner choices, and the percentile one)
 PRUNERS = {
