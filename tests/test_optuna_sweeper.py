@@ -308,3 +308,16 @@ def test_a_sweep_in_rerun_best_is_refused_before_any_trial(tmp_path):
     assert proc.returncode == 2
     assert proc.stderr.strip().splitlines()[-1] == (
         "rl-lab: error: hydra.sweeper: rerun_best: runner.runs=3,5 is a sweep; the re-run takes plain overrides")
+
+
+def test_a_continued_study_draws_new_trials(tmp_path):
+    """The same study name again adds n_trials more; its random start-up trials are not the first ones again."""
+    args = ("-m", "hydra/sweeper=optuna", "hydra.sweeper.n_trials=2", "hydra.sweeper.study_name=again",
+            "agent.alpha=interval(0.05,0.5)", "runner.runs=1", "runner.episodes=5", "runner.eval_episodes=0",
+            "runner.progress=none", f"tracking.uri=sqlite:///{tmp_path / 'm.db'}")
+    for sweep in ("first", "second"):
+        proc = rl_lab_cli(*args, f"hydra.sweep.dir={sweep}", cwd=tmp_path)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    study = optuna.load_study(study_name="again", storage=f"sqlite:///{tmp_path / 'optuna.db'}")
+    alphas = [t.params["agent.alpha"] for t in study.trials]
+    assert len(alphas) == 4 and len(set(alphas)) == 4

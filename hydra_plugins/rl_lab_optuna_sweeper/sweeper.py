@@ -288,6 +288,11 @@ class OptunaSweeper(Sweeper):
                                         pruner=make_pruner(self.pruner, self.pruner_args), load_if_exists=True)
         except ValueError as exc:  # e.g. a study of that name with another direction
             raise SearchSpaceError(f"study {name!r} in {storage}: {exc}") from None
+        earlier = len(study.get_trials(deepcopy=False))
+        if earlier:
+            # a continued study: the same seed would draw the same random start-up trials again
+            # (TPE samples its first trials at random, from the seed alone)
+            study.sampler = optuna.samplers.TPESampler(seed=self._seed() + earlier)
         log.info(f"Optuna study {name!r} ({storage}), {self.n_trials} trials, {self.n_jobs} at a time"
                  + (f", pruner {self.pruner}" if self.pruner else ""))
 
