@@ -36,7 +36,7 @@ from rl_lab.callbacks.pruning import Pruned, PruningCallback
 from rl_lab.callbacks.tracking import TrackingCallback
 from rl_lab.config import ConfigError, RLLabConfig
 from rl_lab.resume import Resume, RunLock, find_resume
-from rl_lab.runner import Runner, RunResult, evaluate, stop_on_signals
+from rl_lab.runner import Runner, RunResult, evaluate, sigterm_deferred, sigterm_interrupts, stop_on_signals
 from rl_lab.saving import save_agents
 from rl_lab.schedules import make_schedule
 from rl_lab.seeding import eval_seeds, run_seeds, run_streams, sub_env_seeds
@@ -280,6 +280,7 @@ def checkpoint_callback(setup: Setup) -> Optional[CheckpointCallback]:
         return None
     tracker = setup.tracker
     return CheckpointCallback(setup.output_dir, every=rc.checkpoint_every, interval_s=rc.checkpoint_interval_s,
+                              at_end=True,  # a stop during the final evaluation resumes there, not in training
                               metadata=lambda: {"config_hash": setup.identity, "config": setup.resolved,
                                                 "mlflow": {"parent": tracker.parent_run_id,
                                                            "children": list(tracker.run_ids)},
@@ -474,9 +475,12 @@ def run_experiment(cfg: RLLabConfig, *, output_dir: str | Path, resolved: dict[s
     ``reporter``: a search trial's (``hydra.sweeper.pruner``), told intermediate values;
     when it prunes, :class:`~rl_lab.callbacks.pruning.Pruned` ends the experiment."""
     setup = set_up(cfg, output_dir=Path(output_dir), resolved=resolved, reporter=reporter)
-    with setup.lock, runs_marked_on_failure(setup.tracker), checkpoint_removed_when_pruned(setup.output_dir):
+    saved = setup.output_dir / ckpt.NAME
+    with setup.lock, runs_marked_on_failure(setup.tracker), checkpoint_removed_when_pruned(setup.output_dir), \
+            sigterm_interrupts(lambda: str(saved) if saved.exists() else None):
         trained = fit(setup, experiment_tags(setup, overrides, extra_tags))
         selected = evaluate_and_select(setup, trained)
-        result = report(setup, trained, selected)
+        with sigterm_deferred("the report"):  # it writes the final statuses: finished beats half-written
+            result = report(setup, trained, selected)
     ckpt.remove(setup.output_dir)  # finished: the saved agents are what stays
     return result

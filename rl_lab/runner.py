@@ -26,7 +26,7 @@ import signal
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Iterable, Optional, Protocol
+from typing import Any, Callable, Iterable, Optional, Protocol
 
 import numpy as np
 from gymnasium.spaces import Box, Discrete
@@ -407,6 +407,39 @@ def evaluate(agent: Agent, env, *, episodes: int, env_seeds: list[int], seeds: n
                         epsilon=epsilon, explore_rngs=explore_rngs)
     return Runner(env=env, agent=agent, schedule=None, episodes=episodes, seeds=seeds, env_seeds=env_seeds,
                   acting=acting).run()
+
+
+@contextlib.contextmanager
+def _on_sigterm(handler: Callable[[int, Any], None]):
+    """``handler`` for SIGTERM inside the block (signals can be caught in the main thread only)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGTERM, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def sigterm_interrupts(checkpoint: Callable[[], Optional[str]] = lambda: None):
+    """Outside the training loop (set-up, the final evaluation), SIGTERM raises
+    :class:`Interrupted` at once, naming ``checkpoint()``'s file. Python's default would end
+    the process on the spot, leaving its MLflow runs RUNNING; a scheduler's handler (submitit's)
+    may ignore it until SIGKILL. :func:`stop_on_signals` takes over inside the loop."""
+    def handler(signum: int, frame: Any) -> None:
+        raise Interrupted(signum, checkpoint())
+
+    return _on_sigterm(handler)
+
+
+def sigterm_deferred(what: str):
+    """SIGTERM waits until ``what`` is done (logged, not acted on): for the last writes of an
+    experiment, which a stop half-way through would leave neither finished nor resumable."""
+    def handler(signum: int, frame: Any) -> None:
+        log.warning("signal %d during %s: finishing it first", signum, what)
+
+    return _on_sigterm(handler)
 
 
 @contextlib.contextmanager

@@ -114,9 +114,9 @@ def checkpoints_under(tmp_path):
     return list((tmp_path / "outputs" / "runs").rglob(ckpt.NAME))
 
 
-def start_until_checkpoint(tmp_path):
+def start_until_checkpoint(tmp_path, args=ARGS):
     """Start the experiment as a real process and wait until it has written a checkpoint."""
-    cmd = [EXE, *ARGS, f"tracking.uri={store(tmp_path)}"]
+    cmd = [EXE, *args, f"tracking.uri={store(tmp_path)}"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not checkpoints_under(tmp_path):
@@ -223,3 +223,60 @@ def test_a_checkpoint_from_before_the_callbacks_is_refused_in_one_line(tmp_path)
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("rl-lab: error: ")
     assert "checkpoint version 1" in lines[0] and "runner.resume=never" in lines[0], lines[0]
+
+
+def test_sigterm_during_the_final_evaluation_resumes_there_without_training_again(tmp_path):
+    """Training writes a last checkpoint when it finishes; SIGTERM in the evaluation after it
+    ends the runs KILLED (Python's default would leave them RUNNING), and the same command
+    resumes from that checkpoint: no episode is trained twice, the numbers are an
+    uninterrupted run's."""
+    args = ["runner.runs=2", "runner.episodes=150", "runner.checkpoint_every=0", "runner.checkpoint_interval_s=0",
+            *ARGS[3:5], "runner.eval_episodes=300", "runner.progress=none", "runner.log_every=100",
+            "runner.save_agents=false"]
+    ref_dir = tmp_path / "ref"
+    ref_dir.mkdir()
+    ref = subprocess.run([EXE, *args, f"tracking.uri={store(ref_dir)}"], cwd=ref_dir, capture_output=True, text=True,
+                         timeout=600)
+    assert ref.returncode == 0, ref.stderr[-3000:]
+    cmd, proc = start_until_checkpoint(tmp_path, args)  # the only checkpoint: training has finished
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
+    assert "stopped by signal 15; checkpoint at" in err and "Re-run the same command to resume" in err
+    client = MlflowClient(store(tmp_path))
+    experiment_id = client.get_experiment_by_name("rl-lab").experiment_id
+    assert {r.info.status for r in client.search_runs([experiment_id])} == {"KILLED"}
+    assert ckpt.load_latest(checkpoints_under(tmp_path)[0].parent)["runner"]["episodes_R"].tolist() == [150, 150]
+    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "from its checkpoint at episode 150 of the slowest run" in again.stdout + again.stderr  # none to train
+    pd.testing.assert_frame_equal(pd.read_csv(next(tmp_path.rglob("curves.csv"))), pd.read_csv(next(ref_dir.rglob("curves.csv"))))
+    runs = client.search_runs([experiment_id])
+    assert len(runs) == 3 and {r.info.status for r in runs} == {"FINISHED"}
+    (parent,) = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
+    ref_client = MlflowClient(store(ref_dir))
+    (ref_parent,) = [r for r in ref_client.search_runs([ref_client.get_experiment_by_name("rl-lab").experiment_id])
+                     if "mlflow.parentRunId" not in r.data.tags]
+    assert parent.data.metrics["eval_return_mean"] == ref_parent.data.metrics["eval_return_mean"]
+    for child in [r for r in runs if "mlflow.parentRunId" in r.data.tags]:
+        steps = [m.step for m in client.get_metric_history(child.info.run_id, "episode_return")]
+        assert sorted(steps) == list(range(150))  # every episode once
+    assert not checkpoints_under(tmp_path)
+
+
+def test_sigterm_outside_the_loop_interrupts_or_waits_for_the_report(caplog):
+    import os
+
+    from rl_lab.runner import Interrupted, sigterm_deferred, sigterm_interrupts
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(Interrupted, match="stopped by signal 15; checkpoint at /x/checkpoint.pt"):
+        with sigterm_interrupts(lambda: "/x/checkpoint.pt"):
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(1)  # the handler raises here, at the next bytecode
+    with sigterm_interrupts(), sigterm_deferred("the report"):
+        os.kill(os.getpid(), signal.SIGTERM)  # logged; the block goes on to its end
+        time.sleep(0.1)
+        done = True
+    assert done and "signal 15 during the report: finishing it first" in caplog.text
+    assert signal.getsignal(signal.SIGTERM) == before  # both handlers put back

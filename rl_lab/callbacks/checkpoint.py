@@ -20,11 +20,15 @@ class CheckpointCallback(Callback):
 
     Put it last in the callback list, so the state it saves includes what the other
     callbacks did at the same episode end.
+
+    ``at_end``: also write one when training has finished, so that an experiment stopped
+    during its final evaluation or report resumes from there without training again.
     """
 
     def __init__(self, directory: str | Path, *, every: int = 0, interval_s: float = 0.0,
-                 metadata: Callable[[], dict[str, Any]] = dict):
+                 metadata: Callable[[], dict[str, Any]] = dict, at_end: bool = False):
         self.directory, self.every, self.interval_s, self.metadata = Path(directory), every, interval_s, metadata
+        self.at_end = at_end
         self.next_at: Optional[int] = None
         self.last_time = 0.0
 
@@ -52,3 +56,7 @@ class CheckpointCallback(Callback):
 
     def on_interrupt(self, runner) -> Optional[str]:
         return self.save(runner)
+
+    def on_end(self, runner) -> None:
+        if self.at_end and not runner.live_R.any():  # finished (not stopped by an exception mid-way)
+            self.save(runner)
