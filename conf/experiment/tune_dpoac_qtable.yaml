@@ -8,15 +8,21 @@
 # step either way, so 5 runs take well under half of 20's time. After the trials
 # the best one is re-run at the paper's 20 runs (rerun_best), and that is the
 # figure to compare with the paper's.
-# Trials report the running final_return_mean every 500 episodes; the median
-# pruner stops a trial below the median of the earlier ones at the same episode,
-# after 5 complete trials and 2000 episodes.
+# Trials report a greedy check every 500 episodes (20 fresh starts per run, no
+# exploration; they change nothing in training); the median pruner stops a trial
+# below the median of the earlier ones at the same episode, after 5 complete
+# trials and 2000 episodes. Greedy checks, not the training returns: those are
+# played with the schedule's epsilon, so at episode 2000 a trial that decays over
+# 8000 episodes looks worse than one that decays over 4000, and a median pruner on
+# them stopped every long-horizon trial at its first chance.
 defaults:
   - dpoac_qtable_paper
   - override /hydra/sweeper: optuna
 
 runner:
   runs: 5
+  eval_every: 500
+  eval_every_episodes: 20
   eval_episodes: 100
   save_agents: false
   value_slice: false
