@@ -62,17 +62,12 @@ def _hydra_context() -> tuple[Path, list[str], dict[str, str], object]:
     tags, reporter = {}, None
     if hc.mode == RunMode.MULTIRUN:
         tags = {"rl_lab.sweep_dir": str(Path(hc.sweep.dir).resolve()), "rl_lab.job_num": str(hc.job.num)}
-        # an Optuna trial (hydra/sweeper=optuna): the sweeper sets these per job
-        env_set = hc.job.get("env_set") or {}
-        if "RL_LAB_OPTUNA_STUDY" in env_set:
-            tags["rl_lab.study"] = str(env_set["RL_LAB_OPTUNA_STUDY"])
-            if "RL_LAB_OPTUNA_TRIAL" in env_set:
-                tags["rl_lab.trial"] = str(env_set["RL_LAB_OPTUNA_TRIAL"])
-            if "RL_LAB_OPTUNA_RERUN_OF" in env_set:  # the best trial re-run (hydra.sweeper.rerun_best)
-                tags["rl_lab.rerun_of"] = str(env_set["RL_LAB_OPTUNA_RERUN_OF"])
-            from hydra_plugins.rl_lab_optuna_sweeper.trial import reporter_from_env
+        # an Optuna trial (hydra/sweeper=optuna): the sweeper sets hydra.job.env_set per job
+        from hydra_plugins.rl_lab_optuna_sweeper.trial import reporter_from_env, trial_tags
 
-            reporter = reporter_from_env(env_set)  # None unless the sweeper prunes
+        env_set = hc.job.get("env_set") or {}
+        tags |= trial_tags(env_set)
+        reporter = reporter_from_env(env_set)  # None unless the sweeper prunes
     return Path(hc.runtime.output_dir), list(hc.overrides.task), tags, reporter
 
 

@@ -328,7 +328,8 @@ class OptunaSweeper(Sweeper):
         return returns
 
     def _rerun_best(self, study, dists: Mapping[str, Any], fixed: Sequence[str], name: str):
-        """The best trial's params once more with ``rerun_best``: (job number, JobReturn), or None."""
+        """The best trial's params once more with ``rerun_best``: (job number, JobReturn, the
+        job's overrides), or None. The re-run's overrides replace the trial's of the same keys."""
         from optuna.trial import TrialState
 
         if not self.rerun_best or not study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
@@ -337,19 +338,17 @@ class OptunaSweeper(Sweeper):
         number = len(study.get_trials(deepcopy=False))  # the next job folder after every trial of the study
         replaced = {_key(x) for x in self.rerun_best}
         trial = list(fixed) + [f"{k}={value_to_override(best.params[k])}" for k in dists if k in best.params]
-        job = tuple([x for x in trial if _key(x) not in replaced] + self.rerun_best + [f"++hydra.job.env_set.{STUDY_ENV}={_quoted(name)}",
-                                         f"++hydra.job.env_set.{RERUN_ENV}={best.number}"])
+        overrides = [x for x in trial if _key(x) not in replaced] + self.rerun_best
+        env = [f"++hydra.job.env_set.{STUDY_ENV}={_quoted(name)}", f"++hydra.job.env_set.{RERUN_ENV}={best.number}"]
         log.info(f"re-running best trial {best.number} with {' '.join(self.rerun_best)}")
-        (ret,) = self.launcher.launch([job], initial_job_idx=number)
-        return number, ret
+        (ret,) = self.launcher.launch([tuple(overrides + env)], initial_job_idx=number)
+        return number, ret, overrides
 
-    def _rerun_lines(self, rerun, command: str, objective: str, results: Dict[str, Any]) -> List[str]:
+    def _rerun_lines(self, rerun, objective: str, results: Dict[str, Any]) -> List[str]:
         """The re-run's summary lines; adds it to ``results``."""
-        number, ret = rerun
+        number, ret, overrides = rerun
         value = _rerun_value(ret)
-        replaced = {_key(x) for x in self.rerun_best}  # the re-run's overrides replace the trial's of those keys
-        kept = [x for x in shlex.split(command)[1:] if _key(x) not in replaced]
-        again = " ".join(["rl-lab"] + [shlex.quote(x) for x in kept + self.rerun_best])
+        again = " ".join(["rl-lab"] + [shlex.quote(x) for x in overrides])
         results["rerun"] = {"job": number, "overrides": list(self.rerun_best), "value": value, "command": again}
         outcome = f"{objective} = {value:g}" if value is not None else f"FAILED ({ret._return_value!r})"
         return [f"  re-run of the best with {' '.join(self.rerun_best)} (job {number}): {outcome}",
@@ -389,7 +388,7 @@ class OptunaSweeper(Sweeper):
                      f"  params: {' '.join(params)}",
                      f"  reproduce: {command}"]
             if rerun is not None:
-                lines += self._rerun_lines(rerun, command, objective, results)
+                lines += self._rerun_lines(rerun, objective, results)
         else:
             lines = [f"rl-lab optuna: study {study.study_name!r}: none of {len(trials)} trials completed"]
         results["trials"] = [{"number": t.number, "state": t.state.name, "value": t.value, "params": dict(t.params),

@@ -65,6 +65,19 @@ class TrialReporter:
         return self.trial.should_prune()
 
 
+def trial_tags(env: Mapping[str, Any]) -> dict[str, str]:
+    """The MLflow tags of a job the sweeper launched, from its ``hydra.job.env_set``: the study,
+    and the trial's number or, for the re-run of the best (``rerun_best``), that trial's."""
+    if STUDY_ENV not in env:
+        return {}
+    tags = {"rl_lab.study": str(env[STUDY_ENV])}
+    if TRIAL_ENV in env:
+        tags["rl_lab.trial"] = str(env[TRIAL_ENV])
+    if RERUN_ENV in env:
+        tags["rl_lab.rerun_of"] = str(env[RERUN_ENV])
+    return tags
+
+
 def reporter_from_env(env: Mapping[str, Any]) -> Optional[TrialReporter]:
     """The trial's reporter from ``hydra.job.env_set``, or None (no trial, or no pruner)."""
     if PRUNER_ENV not in env or STORAGE_ENV not in env:
