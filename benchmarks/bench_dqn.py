@@ -15,7 +15,16 @@
    buffer, FLOPs counted from the layer sizes) against the machine's measured
    fp32 matmul peak at the same thread count.
 
+4. The whole command a user types, ``rl-lab experiment=cartpole_dqn_article
+   runner.episodes=300`` (start-up, training with its periodic checks and uneven
+   tail, the final greedy evaluations and the report, into a fresh sqlite store):
+   its training env steps over its wall time, against the steady-state figure of
+   the same run (2. on all cores).
+5. Greedy evaluation: the 20 agents that command saved, 100 episodes per run played
+   side by side (what rl-lab does) against one after another, the same episodes.
+
     python benchmarks/bench_dqn.py [--steps 20000] [--threads 1,2] [--backprop auto,autograd]
+                                   [--command-episodes 300]
 
 ``--backprop`` times ``agent.backprop=auto`` (the preset's ReLU MLP on the
 hand-written batched forward/backward, rl_lab/agents/stacked.py ReluMLPStack)
@@ -164,7 +173,10 @@ def main() -> None:
     ap.add_argument("--backprop", default="auto,autograd",
                     help="agent.backprop values to time: auto (the hand-written ReLU MLP path the preset gets), "
                          "autograd (the generic torch.func path any network gets)")
-    ap.add_argument("--part", choices=("all", "ours"), default="all", help=argparse.SUPPRESS)
+    ap.add_argument("--command-episodes", type=int, default=300,
+                    help="runner.episodes of the whole-command figure (0: skip it and the evaluation figure)")
+    ap.add_argument("--part", choices=("all", "ours", "eval"), default="all", help=argparse.SUPPRESS)
+    ap.add_argument("--source", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--runs", type=int, default=None, help=argparse.SUPPRESS)
     ap.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -172,18 +184,91 @@ def main() -> None:
         print(json.dumps(ours(args.steps, int(args.threads), args.runs, args.seed, flops=args.runs is None,
                               backprop=args.backprop)))
         return
+    if args.part == "eval":
+        print(json.dumps(evaluation(Path(args.source))))
+        return
     print(f"reference: the article's loop, 2 processes x 1 thread at once, {args.steps} env steps each ...", flush=True)
     ref = reference(args.steps)
     for o in ref["procs"]:
         print(f"  process: {o['steps']} steps in {o['seconds']:.1f} s = {o['steps_per_s']:.0f} steps/s")
     print(f"  combined: {ref['steps_per_s']:.0f} env steps/s")
+    steady = {}
     for backprop in args.backprop.split(","):
         for threads in [int(t) for t in args.threads.split(",")]:
-            ours_line(args.steps, threads, backprop, ref)
+            steady[backprop, threads] = ours_line(args.steps, threads, backprop, ref)
     split(args.steps, ref)
+    if args.command_episodes > 0:
+        cores = max(t for _, t in steady)
+        command_line(args.command_episodes, steady.get(("auto", cores)), cores)
 
 
-def ours_line(steps: int, threads: int, backprop: str, ref: dict) -> None:
+def command_line(episodes: int, steady: dict | None, cores: int) -> None:
+    """The whole command (see the module docstring, 4. and 5.), printed."""
+    import re
+    import tempfile
+
+    exe = Path(sys.executable).with_name("rl-lab")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run"
+        cmd = [str(exe), "experiment=cartpole_dqn_article", f"runner.episodes={episodes}",
+               f"tracking.uri=sqlite:///{tmp}/mlflow.db", f"hydra.run.dir={out}"]
+        start = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.perf_counter() - start
+        if proc.returncode != 0:
+            sys.exit(proc.stderr[-3000:])
+        found = re.search(r"wall time ([\d.]+) s, (\d+) env steps", proc.stdout)
+        loop_s, steps = float(found.group(1)), int(found.group(2))
+        rate = steps / wall
+        against = ""
+        if steady is not None:
+            against = (f" = {100 * rate / steady['steps_per_s']:.0f}% of the steady state above "
+                       f"({steady['steps_per_s']:.0f}/s on {cores} core(s); target >= 80%)")
+        print(f"the whole command `rl-lab experiment=cartpole_dqn_article runner.episodes={episodes}`: "
+              f"{steps} env steps in {wall:.1f} s (training loop {loop_s:.1f} s) = {rate:.0f} env steps/s{against}")
+        ev = subprocess.run([sys.executable, __file__, "--part", "eval", "--source", str(out)], capture_output=True,
+                            text=True)
+        if ev.returncode != 0:
+            sys.exit(ev.stderr[-3000:])
+        e = json.loads(ev.stdout.strip().splitlines()[-1])
+        print(f"  greedy evaluation of its {e['runs']} saved agents, {e['episodes']} episodes each: side by side "
+              f"{e['side_by_side_s']:.1f} s ({e['side_by_side_steps']} steps), one after another "
+              f"{e['in_a_row_s']:.1f} s ({e['in_a_row_steps']} steps): {e['in_a_row_s'] / e['side_by_side_s']:.1f}x, "
+              f"the same returns: {e['equal']} (mean {e['mean']:.2f})")
+
+
+def evaluation(source: Path, episodes: int = 100) -> dict:
+    """The saved agents of ``source``: greedy episodes side by side and one after another."""
+    import numpy as np
+    import torch
+
+    from rl_lab.evaluate import training_config
+    from rl_lab.experiment import build, make_env
+    from rl_lab.runner import Evaluation, Runner, evaluate
+    from rl_lab.saving import load_agents
+    from rl_lab.seeding import eval_seeds
+
+    torch.set_num_threads(1)
+    cfg = training_config(source / "config.yaml")
+    cfg.agent.workers = 1
+    built = build(cfg)
+    paths = sorted((source / "agents").glob("run-*"), key=lambda p: int(p.stem.split("-")[1]))
+    built.agent.load_state_dict(load_agents(paths, agent_name=cfg.agent.name))
+    R, env_seeds = cfg.runner.runs, eval_seeds(built.seeds)
+    start = time.perf_counter()
+    wide = evaluate(built.agent, make_env(cfg.env, R), episodes=episodes, env_seeds=env_seeds, seeds=built.seeds)
+    wide_s = time.perf_counter() - start
+    start = time.perf_counter()
+    row = Runner(env=make_env(cfg.env, R), agent=built.agent, schedule=None, episodes=episodes, seeds=built.seeds,
+                 env_seeds=env_seeds, acting=Evaluation(built.agent, runs=R)).run()
+    row_s = time.perf_counter() - start
+    return {"runs": R, "episodes": episodes, "side_by_side_s": wide_s, "side_by_side_steps": wide.vector_steps,
+            "in_a_row_s": row_s, "in_a_row_steps": row.vector_steps, "mean": float(wide.returns_RE.mean()),
+            "equal": bool(np.array_equal(wide.returns_RE, row.returns_RE)
+                          and np.array_equal(wide.lengths_RE, row.lengths_RE))}
+
+
+def ours_line(steps: int, threads: int, backprop: str, ref: dict) -> dict:
     """One fresh process of :func:`ours`, printed against the reference."""
     proc = subprocess.run([sys.executable, __file__, "--part", "ours", "--steps", str(steps),
                            "--threads", str(threads), "--backprop", backprop], capture_output=True, text=True)
@@ -194,7 +279,7 @@ def ours_line(steps: int, threads: int, backprop: str, ref: dict) -> None:
     print(f"rl-lab experiment=cartpole_dqn_article agent.backprop={backprop} ({r['path']}), {r['runs']} runs, "
           f"{threads} core(s), {procs}: "
           f"{r['steps']} env steps in {r['seconds']:.1f} s = {r['steps_per_s']:.0f} env steps/s "
-          f"-> {r['steps_per_s'] / ref['steps_per_s']:.1f}x the reference (target >= 5x, aim 10x)")
+          f"-> {r['steps_per_s'] / ref['steps_per_s']:.1f}x the reference (target >= 12x: 20k/s where the issue measured it)")
     print(f"  update step (learn, all runs): {r['update_ms']:.2f} ms for {r['update_mflop']:.0f} MFLOP = "
           f"{r['update_gflops']:.0f} GFLOP/s; fp32 matmul peak measured on {threads} core(s): "
           f"{r['matmul_peak_gflops']:.0f} GFLOP/s ({100 * r['update_gflops'] / r['matmul_peak_gflops']:.0f}%)")
@@ -202,6 +287,7 @@ def ours_line(steps: int, threads: int, backprop: str, ref: dict) -> None:
         print(f"  tail, {r['tail_live']} of {r['runs']} runs still playing: learn() {r['tail_ms_compact']:.2f} ms "
               f"computing the live runs only, {r['tail_ms_full']:.2f} ms computing the whole stack "
               f"({r['tail_ms_full'] / r['tail_ms_compact']:.1f}x)")
+    return r
 
 
 def split(steps: int, ref: dict) -> None:

@@ -400,13 +400,58 @@ def evaluate(agent: Agent, env, *, episodes: int, env_seeds: list[int], seeds: n
     """M greedy (epsilon = 0) episodes per run, all runs in lockstep, no learning.
 
     The training loop itself acting :class:`Evaluation` (same episode
-    accounting); ``env`` has one sub-env per run of ``agent``.
+    accounting); ``env`` has one sub-env per run of ``agent``. Where the env can start
+    sub-envs at the starts of a sub-env's successive episodes (``side_by_side``) and the
+    agent computes many greedy actions per run exactly as one (``greedy_rows_exact``),
+    greedy episodes are played side by side instead (:func:`evaluate_side_by_side`):
+    the same episodes and numbers, in as many steps as the longest episode.
     """
     seeds = np.arange(len(env_seeds)) if seeds is None else seeds
+    if side_by_side_applies(agent, env, episodes, epsilon):
+        return evaluate_side_by_side(agent, env, episodes=episodes, env_seeds=env_seeds, seeds=seeds)
     acting = Evaluation(agent, runs=len(env_seeds), action_space=getattr(env, "single_action_space", None),
                         epsilon=epsilon, explore_rngs=explore_rngs)
     return Runner(env=env, agent=agent, schedule=None, episodes=episodes, seeds=seeds, env_seeds=env_seeds,
                   acting=acting).run()
+
+
+def side_by_side_applies(agent: Agent, env, episodes: int, epsilon: float) -> bool:
+    """Whether :func:`evaluate` can play its episodes side by side (see there)."""
+    return (epsilon == 0 and episodes > 1 and hasattr(env, "side_by_side")
+            and bool(getattr(agent, "greedy_rows_exact", False))
+            and getattr(env, "num_envs", None) == getattr(agent, "num_runs", None))
+
+
+def evaluate_side_by_side(agent: Agent, env, *, episodes: int, env_seeds: list[int], seeds: np.ndarray) -> RunResult:
+    """M greedy episodes per run played at once: sub-env ``k M + m`` of ``env.side_by_side``
+    starts where run k's m-th episode in a row would, and plays that one episode.
+
+    The episodes equal those of :func:`evaluate`'s one-after-another loop step for step:
+    the same starts, the same greedy actions (``agent.greedy_rows``, each row computed as
+    alone) and the rewards summed in the same order; tested equal. ``env`` is closed; the
+    wide env is its own. The loop takes as many steps as the longest episode of all R x M,
+    where one after another takes the sum over episodes of the longest run's."""
+    R, M = len(env_seeds), episodes
+    start = time.perf_counter()
+    env.close()
+    wide, obs_NO = env.side_by_side(env_seeds, M)
+    live_N = np.ones(R * M, dtype=bool)
+    return_N, length_N = np.zeros(R * M), np.zeros(R * M, dtype=np.int64)
+    vector_steps = 0
+    try:
+        while live_N.any():
+            action_RM = agent.greedy_rows(obs_NO.reshape(R, M, *obs_NO.shape[1:]), live_N.reshape(R, M))
+            obs_NO, reward_N, term_N, trunc_N, _ = wide.step(action_RM.reshape(-1))
+            vector_steps += 1
+            return_N += np.where(live_N, reward_N, 0.0)
+            length_N += live_N
+            live_N &= ~(term_N | trunc_N)
+    finally:
+        wide.close()
+    lengths_RE = length_N.reshape(R, M)
+    return RunResult(seeds=np.asarray(seeds), returns_RE=return_N.reshape(R, M), lengths_RE=lengths_RE,
+                     epsilon_RE=np.zeros((R, M)), env_steps=int(length_N.sum()), vector_steps=vector_steps,
+                     wall_time_s=time.perf_counter() - start, env_steps_RE=np.cumsum(lengths_RE, axis=1))
 
 
 @contextlib.contextmanager

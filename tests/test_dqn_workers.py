@@ -104,8 +104,17 @@ def test_the_pool_runs_any_run_range_step_handed_to_its_forked_helpers():
             np.testing.assert_array_equal(loss_shared, loss_alone)
         assert torch.equal(shared.acc, alone.acc)
         assert pool.bounds.tolist() == [0, 3, 6] and pool.procs[0].name == "rl-lab-toy-update-1"
-        assert (shared.pid[:3] == os.getpid()).all()
-        assert (shared.pid[3:] == pool.procs[0].pid).all()  # computed in the helper
+        # each step splits the runs where the active ones divide evenly (the last step's split here)
+        mid = int(pool.ctl["bounds"][1])
+        assert abs(int(active[:mid].sum()) - int(active[mid:].sum())) <= 1
+        assert (shared.pid[:mid] == os.getpid()).all()
+        assert (shared.pid[mid:] == pool.procs[0].pid).all()  # computed in the helper
+        # all active: the even split; the first two only: one each
+        pool.step(rows, np.ones(R, bool), lr, t_R, loss_shared)
+        assert pool.ctl["bounds"].tolist() == [0, 3, 6]
+        pool.step(rows, np.arange(R) < 2, lr, t_R, loss_shared)
+        assert pool.ctl["bounds"].tolist() == [0, 1, 6]
+        assert shared.pid[0] == os.getpid() and shared.pid[1] == pool.procs[0].pid
     finally:
         pool.close()
 

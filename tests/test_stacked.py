@@ -100,7 +100,9 @@ def test_stacked_adam_equals_separate_torch_adams_for_100_steps(net, fused):
 @pytest.mark.parametrize("net", sorted(NETS))
 def test_value_and_grad_is_each_runs_own_autograd_gradient(net):
     """vmap's batched kernels (a conv becomes one grouped conv) round differently from one
-    module's: equal to float32 rounding (rtol 1e-5), no cross-run terms."""
+    module's: equal to float32 rounding, no cross-run terms. The rounding is relative to the
+    tensor's largest entry (a grouped conv sums its terms in another order, so a small entry
+    can carry the error of a large sum; on some CPUs 1.2e-7 on an entry of 9e-4)."""
     stack = StackedModule(module=NETS[net](), num_runs=R)
     flat = stack.init_flat(rngs(range(R)))
     x, y = inputs(stack.module, 8, 0)
@@ -110,7 +112,8 @@ def test_value_and_grad_is_each_runs_own_autograd_gradient(net):
         loss.backward()
         torch.testing.assert_close(loss_R[k], loss.detach(), rtol=1e-6, atol=0)
         for name, p in plain.named_parameters():
-            torch.testing.assert_close(stack.module_views(grad)[name][k], p.grad, rtol=1e-5, atol=1e-7)
+            scale = p.grad.abs().max().item()
+            torch.testing.assert_close(stack.module_views(grad)[name][k], p.grad, rtol=1e-5, atol=1e-5 * scale)
 
 
 def test_masked_runs_keep_everything_bit_for_bit():

@@ -21,6 +21,10 @@ and answers:
   (exploration stream positions) are optional and only restore a full batch;
 * ``checkpoint_state() / load_checkpoint_state()``: everything needed to
   continue training bit for bit (default: ``state_dict``);
+* optionally ``greedy_rows(obs_RMO, live_RM) -> actions_RM`` with ``greedy_rows_exact``
+  true: greedy actions at M observations per run, each exactly what ``greedy`` gives
+  for it alone, so greedy evaluation plays its M episodes side by side
+  (:func:`rl_lab.runner.evaluate`);
 * optionally ``q_values(obs_RNO) -> q_RNA``: action values at N states per run
   (value-function plots); agents without Q values leave it unimplemented.
 
@@ -159,6 +163,16 @@ class Agent:
 
     def greedy(self, obs_RO: np.ndarray) -> np.ndarray:
         return self.act(obs_RO, np.zeros(self.num_runs))
+
+    # whether greedy_rows gives, bit for bit, what greedy gives for each observation alone
+    greedy_rows_exact = False
+
+    def greedy_rows(self, obs_RMO: np.ndarray, live_RM: np.ndarray) -> np.ndarray:
+        """Greedy actions ``(R, M)`` at M observations per run, each the action ``greedy``
+        chooses for that observation alone (the same float rounding: an agent sets
+        ``greedy_rows_exact`` only where that holds). Rows where ``live_RM`` is false are
+        not used and may hold anything."""
+        raise NotImplementedError(f"{type(self).__name__} has no greedy_rows")
 
     def learn(self, batch: Transitions) -> None:
         """Non-learning agents (controllers, random) keep this no-op."""

@@ -217,7 +217,18 @@ class Learner:
         if gathered:
             online = self.online.index_select(0, runs)
             return gathered, online, self.target.index_select(0, runs), torch.empty_like(online)
-        return gathered, self.online[runs], self.target[runs], self.grad[runs]
+        return gathered, *self._range_rows(runs.start, runs.stop)
+
+    def _range_rows(self, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The online, target and gradient rows ``[lo, hi)`` as views, the same tensor objects for
+        the same range, so that their :meth:`StackedModule.views` are built once (a process's
+        share of the runs is the same range step after step)."""
+        cache = self.__dict__.setdefault("_ranges", {})
+        if (lo, hi) not in cache:
+            rows = (self.online[lo:hi], self.target[lo:hi], self.grad[lo:hi])
+            self.net.keep_views(*rows)
+            cache[(lo, hi)] = rows
+        return cache[(lo, hi)]
 
     def _weighted_losses(self, s, a, r, s2, term, runs, weights) -> torch.Tensor:
         """:meth:`losses` with importance weights (a separate path, so the unweighted one stays as it was)."""
@@ -338,6 +349,7 @@ class DQN(ValueBasedAgent):
         if self.workers > 1:
             for t in tensors.values():  # before any view of them is taken
                 t.share_memory_()
+        self.net.keep_views(self.online, self.target, self.grad)  # after share_memory_: views of the final storage
         self.learner = Learner(config, self.net, tensors)
         self._pool = None  # the helper processes, started at the first update (rl_lab.agents.workers)
         self._loss_R = np.full(R, np.nan)
@@ -360,6 +372,25 @@ class DQN(ValueBasedAgent):
         # a float32 tensor on the agent's device: greedy is then torch's argmax there
         # (the article's), and act copies the (R, A) values to numpy for epsilon_greedy
         return self._q(self.online, obs_RO.reshape(self.num_runs, 1, self.n_obs))[:, 0]
+
+    @property
+    def greedy_rows_exact(self) -> bool:
+        # the hand-written ReLU MLP computes single rows bit for bit (ReluMLPStack.forward_rows)
+        return self.net.hand
+
+    def greedy_rows(self, obs_RMO: np.ndarray, live_RM: np.ndarray) -> np.ndarray:
+        """Greedy actions ``(R, M)``, each row's Q values computed as for that observation alone."""
+        if not self.net.hand:
+            raise NotImplementedError("greedy_rows needs the hand-written ReLU MLP path (agent.backprop=auto)")
+        x = torch.as_tensor(np.array(obs_RMO, dtype=np.float32), device=self.device)
+        action_RM = np.zeros(live_RM.shape, dtype=np.int64)
+        p = self.net.views(self.online)
+        with torch.no_grad():
+            for k in np.flatnonzero(live_RM.any(axis=1)):  # a loop over runs: each its own weights
+                rows = np.flatnonzero(live_RM[k])
+                q_NA = self.net.forward_rows(p, int(k), x[k, torch.as_tensor(rows, device=self.device)])
+                action_RM[k, rows] = q_NA.argmax(dim=-1).cpu().numpy()
+        return action_RM
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self._q(self.online, obs_RNO).cpu().numpy().astype(np.float64)

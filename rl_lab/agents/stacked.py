@@ -116,8 +116,25 @@ class StackedModule:
     def zeros(self) -> torch.Tensor:
         return torch.zeros(self.num_runs, self.size, device=self.device, dtype=self.dtype)
 
+    def keep_views(self, *flats_RP: torch.Tensor) -> None:
+        """Remember the :meth:`views` of tensors that change in place only (an agent's
+        parameters, target and gradient buffer): building the views costs more than a
+        small step's kernels, and a view of an in-place-updated tensor stays valid."""
+        self._kept = getattr(self, "_kept", {})
+        for flat in flats_RP:
+            self._kept[id(flat)] = (flat, None)  # holding the tensor keeps its id unique
+
     def views(self, flat_RP: torch.Tensor) -> dict[str, torch.Tensor]:
-        """Stored layout: 2-d parameters ``(R, in, out)``, the others ``(R, *shape)``."""
+        """Stored layout: 2-d parameters ``(R, in, out)``, the others ``(R, *shape)``
+        (the same dict each call for a tensor given to :meth:`keep_views`; do not modify it)."""
+        kept = getattr(self, "_kept", {}).get(id(flat_RP))
+        if kept is not None and kept[0] is flat_RP:
+            if kept[1] is None:
+                kept = self._kept[id(flat_RP)] = (flat_RP, self._make_views(flat_RP))
+            return kept[1]
+        return self._make_views(flat_RP)
+
+    def _make_views(self, flat_RP: torch.Tensor) -> dict[str, torch.Tensor]:
         R = flat_RP.shape[0]
         return {n: flat_RP[:, a:b].view(R, *s)
                 for n, s, a, b in zip(self.names, self.stored, self.offsets[:-1], self.offsets[1:])}
@@ -317,6 +334,16 @@ class ReluMLPStack(StackedModule):
         for i in range(self.n_trunk):
             h = torch.relu(self._linear(h, p[f"trunk.{i}.weight"], p[f"trunk.{i}.bias"]))
         return self._heads(p, h)
+
+    def forward_rows(self, p: Mapping[str, torch.Tensor], k: int, x_NI: torch.Tensor) -> torch.Tensor:
+        """Run k's outputs ``(N, O)`` at N inputs, each row rounded exactly as :meth:`forward`
+        rounds a batch of one row (B = 1, as when acting). A batch of several rows is a
+        matrix product, whose kernel sums in another order than the matrix-vector product
+        of one row; here the rows are N products of one row each (run k's weights expanded
+        over N without a copy, so ``baddbmm`` runs N matrix-vector products)."""
+        n = x_NI.shape[0]
+        run_p = {name: t[k].expand(n, *t.shape[1:]) for name, t in p.items()}  # (N, ...) views of run k
+        return self.forward(run_p, x_NI.unsqueeze(1))[:, 0]
 
     def forward_cached(self, p: Mapping[str, torch.Tensor], x_RBI: torch.Tensor):
         """:meth:`forward` keeping the trunk activations for :meth:`backward`."""

@@ -131,7 +131,8 @@ class UpdatePool:
         R, W, B = num_runs, workers, batch_size
         self.learner, self.name = learner, name
         self.bounds = np.linspace(0, R, W + 1).round().astype(int)  # process i: runs [bounds[i], bounds[i+1])
-        ctl = {"op": torch.zeros(1, dtype=torch.int64), "rows": torch.zeros(R, B, dtype=torch.int64),
+        ctl = {"op": torch.zeros(1, dtype=torch.int64), "bounds": torch.as_tensor(self.bounds, dtype=torch.int64),
+               "rows": torch.zeros(R, B, dtype=torch.int64),
                "active": torch.zeros(R, dtype=torch.bool), "lr": torch.zeros(R, dtype=torch.float64),
                "t": torch.zeros(R, dtype=torch.float64), "loss": torch.zeros(R, dtype=torch.float64),
                "error": torch.zeros(4096, dtype=torch.uint8)}
@@ -150,7 +151,7 @@ class UpdatePool:
         self.procs = []
         for i in range(1, W):
             p = ctx.Process(target=_helper_main, name=f"rl-lab-{name}-update-{i}", daemon=True,
-                            args=(learner, int(self.bounds[i]), int(self.bounds[i + 1]), ctl,
+                            args=(learner, i, ctl,
                                   self.gos[i - 1], self.done, os.getpid()))
             p.start()
             self.procs.append(p)
@@ -161,6 +162,9 @@ class UpdatePool:
              loss_R: np.ndarray) -> None:
         """``learner.step`` over all runs, shared out: the same arguments and effect."""
         c = self.ctl
+        # each process gets a contiguous range holding its share of the *active* runs: at the
+        # end of an experiment the live runs may sit in one half of a fixed split
+        c["bounds"][...] = balanced_bounds(active_R, len(self.procs) + 1)
         c["rows"][...] = rows_RB
         c["active"][...] = active_R
         c["lr"][...] = lr_R
@@ -168,7 +172,7 @@ class UpdatePool:
         c["op"][0] = _STEP
         for go in self.gos:  # a semaphore release/acquire pair orders the writes above
             go.release()
-        mine = int(self.bounds[1])
+        mine = int(c["bounds"][1])
         self.learner.step(0, mine, rows_RB, active_R, lr_R, t_R, loss_R)
         for _ in self.procs:
             _acquire(self.done, self._check_alive)
@@ -188,6 +192,27 @@ class UpdatePool:
         self._finalizer()
 
 
+def balanced_bounds(active_R: np.ndarray, parts: int) -> np.ndarray:
+    """Bounds ``(parts + 1,)`` of contiguous run ranges that share the active runs evenly
+    (the first ranges get one more where they do not divide); all runs when none is active.
+
+    >>> balanced_bounds(np.array([1, 1, 0, 0, 0, 1, 1, 1], bool), 2).tolist()
+    [0, 6, 8]
+    >>> balanced_bounds(np.ones(20, bool), 2).tolist()
+    [0, 10, 20]
+    """
+    R = len(active_R)
+    idx = np.flatnonzero(active_R)
+    if idx.size == 0:
+        return np.linspace(0, R, parts + 1).round().astype(np.int64)
+    # range i starts at its first active run; range 0 at run 0, the last ends at R
+    first = np.ceil(np.arange(parts) * idx.size / parts).astype(np.int64)
+    bounds = np.empty(parts + 1, dtype=np.int64)
+    bounds[0], bounds[-1] = 0, R
+    bounds[1:-1] = [idx[f] if f < idx.size else R for f in first[1:]]
+    return bounds
+
+
 def _acquire(sem, alive) -> bool:
     """Takes ``sem``: polls it for up to SPIN_S first, then blocks (checking ``alive()``
     every _WAIT_S). Polling keeps the core awake: a process blocked on a semaphore can
@@ -204,7 +229,7 @@ def _acquire(sem, alive) -> bool:
     return True
 
 
-def _helper_main(learner: RunRangeStep, lo: int, hi: int, ctl: dict[str, torch.Tensor],
+def _helper_main(learner: RunRangeStep, part: int, ctl: dict[str, torch.Tensor],
                  go, done, parent: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the main process checkpoints and stops us
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the main process's checkpointing handler
@@ -219,6 +244,7 @@ def _helper_main(learner: RunRangeStep, lo: int, hi: int, ctl: dict[str, torch.T
         if c["op"][0] == _STOP:
             return
         try:
+            lo, hi = int(c["bounds"][part]), int(c["bounds"][part + 1])  # this step's range (UpdatePool.step)
             learner.step(lo, hi, c["rows"], c["active"], c["lr"], c["t"], c["loss"])
         except BaseException:
             msg = traceback.format_exc().encode()[: c["error"].size - 1]

@@ -39,6 +39,7 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
 
     def __init__(self, num_envs: int = 1, **kwargs: Any):
         super().__init__(num_envs=num_envs, **kwargs)  # Gymnasium's arguments and defaults
+        self._kwargs = kwargs  # for side_by_side, a sibling with more sub-envs
         self.sub_rngs: list[np.random.Generator] = [
             seeding.np_random(None)[0] for _ in range(num_envs)
         ]
@@ -75,6 +76,28 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
             obs = self.state.T.astype(np.float32)
         return obs, reward, terminated, truncated, info
 
+
+    def side_by_side(self, seeds: Sequence[int], episodes: int) -> tuple["PerRunCartPoleVectorEnv", np.ndarray]:
+        """A new env of ``len(seeds) * episodes`` sub-envs, sub-env ``k * episodes + m`` at the
+        start of episode m of a sub-env reset with ``seeds[k]``, and its observations.
+
+        A reset draws ``uniform(-0.05, 0.05, size=4)`` from the sub-env's generator and a step
+        draws nothing, so the m-th episode played one after another in a sub-env starts from
+        the m-th draw of ``np_random(seeds[k])``; and the steps of an episode depend only on its
+        start. M episodes in a row are therefore M sub-envs played side by side, step for step
+        the same (rl_lab.runner.evaluate plays greedy evaluations this way). Each sub-env is
+        meant for one episode: its autoresets draw from one generator shared by all.
+        """
+        wide = type(self)(num_envs=len(seeds) * episodes, **self._kwargs)
+        wide.reset()
+        starts = []
+        for seed in seeds:  # the draws of reset(seed=[seed]) and of its next episodes' autoresets
+            rng = seeding.np_random(int(seed))[0]
+            starts += [rng.uniform(self.low, self.high, size=(4,)) for _ in range(episodes)]
+        wide.state = np.stack(starts, axis=1)
+        spare = seeding.np_random(0)[0]
+        wide.sub_rngs = [spare] * wide.num_envs
+        return wide, wide.state.T.astype(np.float32)
 
     def get_state(self) -> dict[str, Any]:
         """Everything the next steps depend on (rl-lab checkpoints): plain arrays and RNG states."""

@@ -62,6 +62,7 @@ class DPOACVectorEnv(SettingsViews, VectorEnv[np.ndarray, np.ndarray, np.ndarray
         if operator.index(num_envs) < 1:
             raise ValueError(f"num_envs={num_envs!r} is out of range: allowed 1 <= value")
         self.num_envs = int(num_envs)
+        self._settings = dict(settings)  # for side_by_side, a sibling with more sub-envs
         self._core = _Core(make_settings(settings))
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
@@ -141,6 +142,24 @@ class DPOACVectorEnv(SettingsViews, VectorEnv[np.ndarray, np.ndarray, np.ndarray
         truncated[resetting] = False
         self._prev_done = terminated | truncated
         return self._state.astype(np.float32), reward, terminated, truncated, {}
+
+    def side_by_side(self, seeds: Sequence[int], episodes: int) -> tuple["DPOACVectorEnv", np.ndarray]:
+        """A new env of ``len(seeds) * episodes`` sub-envs, sub-env ``k * episodes + m`` at the
+        start of episode m of a sub-env reset with ``seeds[k]``, and its observations.
+
+        Every (auto)reset draws a start from the sub-env's own generator and a step draws
+        nothing, so episode m played one after another starts from the m-th start drawn from
+        ``np_random(seeds[k])``, and its steps depend only on that start (see
+        :meth:`rl_lab.envs.cartpole.PerRunCartPoleVectorEnv.side_by_side`, the same contract).
+        """
+        wide = type(self)(num_envs=len(seeds) * episodes, **self._settings)
+        wide.reset(seed=[0] * wide.num_envs)  # generators for autoresets nobody uses
+        starts = []
+        for seed in seeds:
+            rng = seeding.np_random(int(seed))[0]
+            starts += [self._core.start_state(rng) for _ in range(episodes)]
+        wide._state = np.stack(starts)
+        return wide, wide._state.astype(np.float32)
 
     def get_state(self) -> dict[str, Any]:
         """Everything the next steps depend on (rl-lab checkpoints): plain arrays and RNG states."""
