@@ -16,7 +16,7 @@ settings, 20 runs), the whole command timed. Printed: env steps/s of each,
 the ratio, and the fraction of greedy starts that reach 500 steps.
 
     pip install -c constraints.txt -e ".[bench]"   # Stable-Baselines3
-    python benchmarks/bench_ppo.py [--algo ppo|a2c] [--steps N] [--skip-rl-lab]
+    python benchmarks/bench_ppo.py [--algo ppo|a2c] [--steps N] [--skip-rl-lab] [--workers auto,1]
 """
 
 from __future__ import annotations
@@ -80,17 +80,20 @@ def sb3_reference(algo: str, steps: int) -> dict:
             "steps_per_s": sum(o["steps"] for o in outs) / wall, "success": sum(o["success"] for o in outs) / 2}
 
 
-def rl_lab_run(algo: str, steps: int) -> dict:
+def rl_lab_run(algo: str, steps: int, workers: str = "auto") -> dict:
+    """The whole command, timed; ``workers``: agent.workers (``auto``: the preset's, null)."""
+    extra = [] if workers == "auto" else [f"agent.workers={workers}"]
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         start = time.perf_counter()
         proc = subprocess.run([RL_LAB, f"experiment=cartpole_{algo}", f"runner.steps={steps}", "runner.progress=none",
                                f"hydra.run.dir={out}", f"tracking.uri=sqlite:///{tmp}/m.db",
-                               f"tracking.artifact_location={tmp}/art"], capture_output=True, text=True, cwd=tmp)
+                               f"tracking.artifact_location={tmp}/art", *extra], capture_output=True, text=True, cwd=tmp)
         wall = time.perf_counter() - start
         if proc.returncode != 0:
             sys.exit(f"rl-lab failed:\n{proc.stderr[-3000:]}")
-        lines = [line.strip() for line in proc.stdout.splitlines() if "final return" in line or "greedy" in line]
+        lines = [line.strip() for line in proc.stdout.splitlines()
+                 if "final return" in line or "greedy" in line or "wall time" in line]
     return {"wall_s": wall, "steps": 20 * steps, "steps_per_s": 20 * steps / wall, "summary": lines}
 
 
@@ -99,6 +102,9 @@ def main() -> None:
     ap.add_argument("--algo", choices=sorted(DEFAULT_STEPS), default="ppo")
     ap.add_argument("--steps", type=int, help="env steps per run / per SB3 process (default: the Zoo's budget)")
     ap.add_argument("--skip-rl-lab", action="store_true")
+    ap.add_argument("--workers", default="auto",
+                    help="agent.workers values to time rl-lab's PPO with, comma-separated (auto: the default, "
+                         "the job's cores as processes; 1: one process)")
     args = ap.parse_args()
     steps = args.steps or DEFAULT_STEPS[args.algo]
     name = args.algo.upper()
@@ -110,11 +116,14 @@ def main() -> None:
               f"greedy {o['success']:.0%}")
     if args.skip_rl_lab:
         return
-    ours = rl_lab_run(args.algo, steps)
-    print(f"rl-lab experiment=cartpole_{args.algo}, 20 runs: {ours['steps']} env steps in {ours['wall_s']:.1f} s (whole "
-          f"command) = {ours['steps_per_s']:.0f} env steps/s -> {ours['steps_per_s'] / ref['steps_per_s']:.1f}x the reference")
-    for line in ours["summary"]:
-        print(f"  {line}")
+    for workers in (args.workers.split(",") if args.algo == "ppo" else ["auto"]):
+        ours = rl_lab_run(args.algo, steps, workers)
+        label = "" if workers == "auto" else f" agent.workers={workers}"
+        print(f"rl-lab experiment=cartpole_{args.algo}{label}, 20 runs: {ours['steps']} env steps in {ours['wall_s']:.1f} s "
+              f"(whole command) = {ours['steps_per_s']:.0f} env steps/s -> {ours['steps_per_s'] / ref['steps_per_s']:.1f}x "
+              "the reference (target >= 8x, aim 15x)")
+        for line in ours["summary"]:
+            print(f"  {line}")
 
 
 if __name__ == "__main__":

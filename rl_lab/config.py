@@ -438,6 +438,9 @@ class PPOConfig(PolicyConfig):
     clip_range_vf: Optional[float] = field(None, gt=0.0)  # clip the value around the rollout's (null: no clip)
     # a run's update stops at the first minibatch whose approximate KL passes 1.5 target_kl, as SB3 (null: never)
     target_kl: Optional[float] = field(None, gt=0.0)
+    # processes sharing each minibatch's gradient step, each with its share of the runs (rl_lab/agents/workers.py);
+    # null: the job's cores (a lone CLI job: all) with >= 4 runs each, on CPU; 1: this process only
+    workers: Optional[int] = field(None, ge=1)
 
 
 @dataclass

@@ -146,18 +146,18 @@ def test_the_env_steps_clipped_actions_and_the_loss_sees_the_unclipped_sample():
     agent, env, seeds, env_seeds = pendulum("ppo", n_steps=8, batch_size=16)
     set_log_std(agent, np.log(3.0))  # std 3 on bounds of +-2: many samples fall outside
     seen = []
-    update, gradient_step = agent.update, agent.gradient_step
+    update, loss_fn = agent.update, agent.learner.loss_fn
 
     def recording_update():
         rollout = {k: v.copy() for k, v in agent.buf.items()}
         seen.append({"buf": rollout, "ro": agent.rollout_tensors(), "params": agent.params.clone(), "args": []})
         update()
 
-    def recording_gradient_step(loss_fn, args_R, *rest, **kw):
-        seen[-1]["args"].append(args_R[1].clone())  # the minibatch's actions, as the loss gets them
-        return gradient_step(loss_fn, args_R, *rest, **kw)
+    def recording_loss(net, *args):
+        seen[-1]["args"].append(args[1].detach().clone())  # the minibatch's actions, as the loss gets them
+        return loss_fn(net, *args)
 
-    agent.update, agent.gradient_step = recording_update, recording_gradient_step
+    agent.update, agent.learner.loss_fn = recording_update, recording_loss
     train(agent, env, seeds, env_seeds, steps=16)  # one rollout of 8 vector steps x 2 envs
     first = seen[0]
     stored = first["buf"]["action"]  # (R, T, E, A), what act returned

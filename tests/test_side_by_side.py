@@ -65,19 +65,42 @@ def test_forward_rows_equals_one_row_at_a_time_where_a_batch_rounds_otherwise():
 @pytest.mark.parametrize("env, train_episodes", [("cartpole", 40), ("dpoac", 5)])
 def test_side_by_side_evaluation_equals_episodes_in_a_row_for_a_trained_dqn(env, train_episodes):
     built, cfg = dqn(3, train_episodes, env=env)
-    agent, seeds, env_seeds = built.agent, built.seeds, [101, 202, 303]
+    assert_side_by_side_equals_in_a_row(built, cfg)
+
+
+def assert_side_by_side_equals_in_a_row(built, cfg, episodes=12):
     from rl_lab.experiment import make_env
 
-    in_a_row = Runner(env=make_env(cfg.env, 3), agent=agent, schedule=None, episodes=12,
+    agent, seeds, env_seeds = built.agent, built.seeds, [101, 202, 303]
+    in_a_row = Runner(env=make_env(cfg.env, 3), agent=agent, schedule=None, episodes=episodes,
                       seeds=seeds, env_seeds=env_seeds, acting=Evaluation(agent, runs=3)).run()
     vec = make_env(cfg.env, 3)
-    assert side_by_side_applies(agent, vec, 12, 0.0)
-    wide = evaluate(agent, vec, episodes=12, env_seeds=env_seeds, seeds=seeds)
+    assert side_by_side_applies(agent, vec, episodes, 0.0)
+    wide = evaluate(agent, vec, episodes=episodes, env_seeds=env_seeds, seeds=seeds)
     assert len(np.unique(in_a_row.lengths_RE)) >= 3  # episodes of different lengths: a real check
     for name in ("returns_RE", "lengths_RE", "epsilon_RE", "env_steps_RE", "episodes_R", "seeds"):
         np.testing.assert_array_equal(getattr(wide, name), getattr(in_a_row, name), err_msg=name)
     assert wide.env_steps == in_a_row.env_steps
     assert wide.vector_steps == in_a_row.lengths_RE.max() < in_a_row.vector_steps
+
+
+@pytest.mark.parametrize("env, share", [("cartpole", False), ("cartpole", True), ("dpoac", False)])
+def test_side_by_side_evaluation_equals_episodes_in_a_row_for_a_trained_ppo(env, share):
+    cfg = make_cfg(f"env={env}", "agent=ppo", "runner.runs=3", "runner.episodes=60",
+                   "runner.envs_per_run=2", f"agent.share_trunk={str(share).lower()}", "agent.n_steps=16",
+                   "agent.batch_size=16", "agent.n_epochs=2", *(["env.max_steps=60"] if env == "dpoac" else []))
+    built = build(cfg)
+    train(built, 60)
+    assert_side_by_side_equals_in_a_row(built, cfg)
+    # why rows one at a time: the logits of a batch of rows round differently
+    agent, x = built.agent, torch.randn(3, 64, built.agent.n_obs, generator=torch.Generator().manual_seed(0))
+    obs = x.numpy()
+    with torch.no_grad():
+        one_by_one = np.stack([agent.greedy(obs[:, j]) for j in range(64)], axis=1)
+        logits = agent.net.device_module.policy(agent.param_views, x)
+        singles = torch.cat([agent.net.device_module.policy(agent.param_views, x[:, j : j + 1]) for j in range(64)], 1)
+    np.testing.assert_array_equal(agent.greedy_rows(obs, np.ones((3, 64), bool)), one_by_one)
+    assert not torch.equal(logits, singles)
 
 
 def test_side_by_side_is_not_used_where_it_would_change_numbers():

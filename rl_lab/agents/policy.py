@@ -68,9 +68,10 @@ import torch
 from torch import nn
 
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, require_discrete
-from rl_lab.agents.networks import build_network
+from rl_lab.agents.networks import MLP, QNetwork, build_network
 from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stacked_call,
                                    sub_params)
+from rl_lab.agents.workers import UpdatePool, job_cores, update_workers
 
 
 LOG_STD_INIT = 0.0  # Stable-Baselines3's log_std_init: every std starts at 1
@@ -236,6 +237,99 @@ def orthogonal(rng: np.random.Generator, shape: tuple[int, int], gain: float) ->
     return gain * (q if rows >= cols else q.T)[:rows, :cols]
 
 
+class MinibatchStep:
+    """One gradient step of a policy agent on minibatches of its rollout, for a range of runs:
+    a :class:`rl_lab.agents.workers.RunRangeStep`, so that helper processes
+    (``agent.workers``) compute their share of the runs on the same shared tensors.
+
+    ``sources`` are the rollout's ``(R, M, ...)`` tensors that ``loss_fn(net, *minibatch,
+    *per_run)`` takes, in its order, each gathered at a minibatch's cells ``rows_RB``; then
+    the ``(R,)`` tensors ``per_run`` (PPO's clip range). The agent sets both before the
+    steps of an update (with helpers: copies into shared tensors made at the first update,
+    :meth:`share`). A run steps where ``active_R`` and its loss is finite, unless ``veto``
+    (a ``(n,)`` bool of its terms, PPO's target-KL stop) stops it, which ``stopped_R``
+    reports. Everything per run (gradient, clipping, Adam) is that run's own, so a range's
+    numbers are those of the whole stack's rows (tested with helpers and without)."""
+
+    flush_denormal = False  # a helper computes as this process does (rl_lab.agents.workers)
+
+    def __init__(self, *, net: StackedModule, params: torch.Tensor, grads: torch.Tensor, adam: StackedAdam,
+                 loss_fn, max_grad_norm: float | None, veto=None):
+        self.net, self.params, self.grads, self.adam = net, params, grads, adam
+        self.loss_fn, self.max_grad_norm, self.veto = loss_fn, max_grad_norm, veto
+        self.sources: dict[str, torch.Tensor] = {}
+        self.per_run: dict[str, torch.Tensor] = {}
+        self.stopped_R = torch.zeros(params.shape[0], dtype=torch.bool)  # vetoed on the last step
+        self._ranges: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+
+    def share(self, sources: dict[str, torch.Tensor], per_run: dict[str, torch.Tensor]) -> None:
+        """Shared-memory copies of the first update's tensors, which later updates copy into
+        (helpers forked afterwards see them), and ``stopped_R`` in shared memory."""
+        self.sources = {k: v.clone().share_memory_() for k, v in sources.items()}
+        self.per_run = {k: v.clone().share_memory_() for k, v in per_run.items()}
+        self.stopped_R.share_memory_()
+
+    def load(self, sources: dict[str, torch.Tensor], per_run: dict[str, torch.Tensor]) -> None:
+        """This update's tensors: copied into the shared ones if :meth:`share` made them, else taken."""
+        if self.stopped_R.is_shared():
+            for mine, new in ((self.sources, sources), (self.per_run, per_run)):
+                for k, v in new.items():
+                    mine[k].copy_(v)
+        else:
+            self.sources, self.per_run = dict(sources), dict(per_run)
+
+    def _rows(self, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """The parameter and gradient rows ``[lo, hi)``, the same tensors for the same range
+        (their views are built once: :meth:`StackedModule.keep_views`)."""
+        if (lo, hi) not in self._ranges:
+            rows = (self.params[lo:hi], self.grads[lo:hi])
+            self.net.keep_views(*rows)
+            self._ranges[(lo, hi)] = rows
+        return self._ranges[(lo, hi)]
+
+    def step(self, lo: int, hi: int, rows_RB, active_R, lr_R, t_R, loss_R) -> None:
+        """The step of runs ``[lo, hi)`` on the cells ``rows_RB`` of each run's rollout; writes
+        their losses into ``loss_R[lo:hi]`` and their vetoes into ``stopped_R``. ``t_R`` is not
+        used: a run's Adam step count goes up by one where it steps."""
+        active = np.asarray(active_R, dtype=bool)
+        loss_R[lo:hi] = np.nan
+        self.stopped_R[lo:hi] = False
+        if not active[lo:hi].any():
+            return
+        device, n = self.params.device, hi - lo
+        # a batch of one run takes other kernels than a batch of two or more, which round the
+        # last bit differently (tested): a range of one run (the helpers' share can be one) is
+        # computed as a pair of copies of it, and the first kept
+        pair = n == 1 and self.params.shape[0] > 1
+        if pair:
+            sel = torch.tensor([lo, lo], device=device)
+            rows = lambda x: x.index_select(0, sel)  # noqa: E731
+            params = rows(self.params)
+            grads = torch.empty_like(params)
+        else:
+            rows = lambda x: x[lo:hi]  # noqa: E731
+            params, grads = self._rows(lo, hi)
+        idx = rows(torch.as_tensor(np.asarray(rows_RB), device=device))
+        pick = lambda x: rows(x).gather(1, idx if x.ndim == 2 else idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))  # noqa: E731
+        args = [pick(x) for x in self.sources.values()] + [rows(x) for x in self.per_run.values()]
+        loss, _, terms = self.net.batched_value_and_grad(params, self.loss_fn, *args, grad_RP=grads)
+        loss, terms = loss[:n], {k: v[:n] for k, v in terms.items()}
+        step = np.zeros(active.shape, dtype=bool)
+        step[lo:hi] = active[lo:hi]
+        if self.veto is not None:
+            stop = active[lo:hi] & self.veto(terms)
+            self.stopped_R[lo:hi] = torch.as_tensor(stop)
+            step[lo:hi] &= ~stop
+        if self.max_grad_norm is not None:
+            clip_grad_norm_(self.net, grads, self.max_grad_norm)
+        if pair:
+            self.grads[lo].copy_(grads[0])
+        loss_np = loss.cpu().numpy()
+        step[lo:hi] &= np.isfinite(loss_np)
+        self.adam.step(step, np.asarray(lr_R, dtype=np.float64), None, lo, hi)
+        loss_R[lo:hi] = np.where(active[lo:hi], loss_np, np.nan)
+
+
 class PolicyAgent(Agent):
     """Base of ``reinforce``, ``a2c`` and ``ppo`` (see the module docstring); subclasses
     implement :meth:`update` on the filled rollout."""
@@ -268,9 +362,19 @@ class PolicyAgent(Agent):
         # independent child streams per run: weights, actions, minibatch shuffling
         children = [rng.spawn(3) for rng in self.rngs]
         self.params = self._init_params([ch[0] for ch in children])
-        self.param_views = self.net.views(self.params)  # the params change in place only: views stay valid
         self.grads, self.exp_avg, self.exp_avg_sq = (self.net.zeros() for _ in range(3))
         self.adam_steps = torch.zeros(self.num_runs, device=self.device)
+        # agent.workers (PPO): processes sharing each minibatch step; their tensors in shared memory
+        # before any view of them is taken
+        state = {"params": self.params, "grads": self.grads, "adam_m": self.exp_avg, "adam_v": self.exp_avg_sq,
+                 "adam_t": self.adam_steps}
+        requested = getattr(cfg, "workers", 1)
+        self.workers = update_workers(requested, self.num_runs, self.device, state, cores=job_cores())
+        if self.workers > 1:
+            for t in state.values():
+                t.share_memory_()
+        self._pool = None  # the helper processes, started at the first update (rl_lab.agents.workers)
+        self.param_views = self.net.views(self.params)  # the params change in place only: views stay valid
         self.adam = StackedAdam(params=self.params, grads=self.grads, exp_avg=self.exp_avg, exp_avg_sq=self.exp_avg_sq,
                                 steps=self.adam_steps, offsets=self.net.offsets, eps=cfg.adam_eps)
         # one uniform per env per vector step, env-major within a step: E calls of one read each
@@ -389,6 +493,35 @@ class PolicyAgent(Agent):
             mean = gaussian_split(self._logits(obs_REO))[0].contiguous().cpu().numpy()
             return self._shaped(mean if self._half is None else self._to_env(mean), obs_REO)
         return self._shaped(self._logits(obs_REO).argmax(dim=-1).cpu().numpy(), obs_REO)
+
+    @property
+    def greedy_rows_exact(self) -> bool:
+        """A categorical policy whose network is rl-lab's own MLP: its forward is ``baddbmm``
+        per layer, and one row per batch element (:meth:`greedy_rows`) rounds as acting does."""
+        if self.continuous:
+            return False
+        module = self.net.module
+        policy_net = module.body if isinstance(module, SharedActorCritic) else module.actor
+        return type(policy_net) in (MLP, QNetwork)
+
+    def greedy_rows(self, obs_RMO: np.ndarray, live_RM: np.ndarray) -> np.ndarray:
+        """Greedy actions ``(R, M)``, each row's logits computed as for that observation alone:
+        run k's parameters expanded over its N live rows (views, no copy), each row a batch of
+        one, so every ``baddbmm`` is N matrix-vector products as in :meth:`greedy` (a batch of
+        several rows is a matrix product, which sums in another order)."""
+        if not self.greedy_rows_exact:
+            raise NotImplementedError("greedy_rows needs a categorical policy on rl-lab's MLP")
+        x = torch.as_tensor(np.asarray(obs_RMO, dtype=np.float32).reshape(*live_RM.shape, self.n_obs),
+                            device=self.device)
+        action_RM = np.zeros(live_RM.shape, dtype=np.int64)
+        module = self.net.device_module
+        with torch.no_grad():
+            for k in np.flatnonzero(live_RM.any(axis=1)):  # a loop over runs: each its own weights
+                rows = np.flatnonzero(live_RM[k])
+                p = {name: t[k].expand(rows.size, *t.shape[1:]) for name, t in self.param_views.items()}
+                logits = module.policy(p, x[k, torch.as_tensor(rows, device=self.device)].unsqueeze(1))
+                action_RM[k, rows] = logits[:, 0].argmax(dim=-1).cpu().numpy()
+        return action_RM
 
     # ------------------------------------------------------------ learning
     def learn(self, batch: Transitions) -> None:

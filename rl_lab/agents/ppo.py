@@ -24,6 +24,13 @@ run has its own gradient, clipping, Adam step and KL stop
 weight 0. The loss is written once for all runs: its arguments carry the run
 axis, and it reduces over the batch axis only.
 
+Each minibatch's step is one :class:`~rl_lab.agents.policy.MinibatchStep` over a
+range of runs, so ``agent.workers`` processes can share it, each computing its
+share of the runs on the same tensors in shared memory
+(:mod:`rl_lab.agents.workers`; the default: the job's cores, 4 runs each at
+least). The rollout, its returns, the shuffling and the target-KL bookkeeping
+stay in this process, and the numbers do not depend on the split (tested).
+
 The policy is categorical over a ``Discrete`` space and, over a ``Box``, a
 diagonal Gaussian with a learned state-independent log-std (SB3's default for
 Box actions): pi(a|s) is then the density of the unclipped sample the rollout
@@ -38,7 +45,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_lab.agents.policy import PolicyAgent, evaluate_actions, normalized, weighted_mean
+from rl_lab.agents.policy import MinibatchStep, PolicyAgent, evaluate_actions, normalized, weighted_mean
+from rl_lab.agents.workers import UpdatePool
 from rl_lab.agents.returns import gae
 
 
@@ -72,11 +80,27 @@ def ppo_loss(net, *args, **kwargs) -> torch.Tensor:
 
 class PPO(PolicyAgent):
     """Clipped-surrogate PPO over a categorical policy (Discrete actions) or a diagonal Gaussian
-    one (Box); see the module docstring."""
+    one (Box); see the module docstring. With ``agent.workers`` > 1 each minibatch's step is
+    shared between processes by runs (:class:`~rl_lab.agents.policy.MinibatchStep`)."""
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
+        cfg = self.config
         self.kl_stops_R = np.zeros(self.num_runs, dtype=np.int64)  # updates each run ended early on target_kl
+        self.learner = MinibatchStep(net=self.net, params=self.params, grads=self.grads, adam=self.adam,
+                                     loss_fn=self._terms, max_grad_norm=cfg.max_grad_norm,
+                                     veto=self._kl_passed if cfg.target_kl is not None else None)
+        self._loss_R = np.full(self.num_runs, np.nan)
+
+    def _terms(self, net, *args):
+        cfg = self.config
+        return ppo_terms(net, *args, normalize=cfg.normalize_advantage, clip_vf=cfg.clip_range_vf,
+                         vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
+
+    def _kl_passed(self, terms: dict[str, torch.Tensor]) -> np.ndarray:
+        # SB3: a minibatch whose KL before its step passes 1.5 target_kl is not stepped on, and
+        # the run's update ends there (its later minibatches and epochs are skipped)
+        return terms["approx_kl"].cpu().numpy() > 1.5 * self.config.target_kl
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "kl_stops_R": self.kl_stops_R.copy()}
@@ -94,35 +118,39 @@ class PPO(PolicyAgent):
         grid = lambda x: x.reshape(R, T, E)  # noqa: E731 - the (R, T E) cells as the (R, T, E) grid
         adv, ret = gae(grid(ro["reward"].float()), grid(ro["value"]), grid(ro["next_value"]), grid(ro["terminated"]),
                        grid(ro["ended"]), gamma=cfg.gamma, lam=cfg.gae_lambda)
-        adv, ret = adv.reshape(R, M), ret.reshape(R, M)
-        w = ro["valid"].float()
-        lr_R = self.step_size(cfg.lr, cfg.lr_end_fraction)
-        clip_R = torch.as_tensor(self.step_size(cfg.clip_range, cfg.clip_end_fraction), dtype=torch.float32,
-                                 device=self.device)
+        # ppo_terms' arguments in its order: the minibatch's cells, then the clip range per run
+        sources = {"obs": ro["obs"], "action": ro["action"], "logp": ro["logp"], "adv": adv.reshape(R, M),
+                   "ret": ret.reshape(R, M), "value": ro["value"], "w": ro["valid"].float()}
+        clip = {"clip": torch.as_tensor(self.step_size(cfg.clip_range, cfg.clip_end_fraction), dtype=torch.float32,
+                                        device=self.device)}
         batch = min(cfg.batch_size, M)
+        if self.workers > 1 and self._pool is None:  # shared copies, then the helpers that see them
+            self.learner.share(sources, clip)
+            self._pool = UpdatePool(self.learner, num_runs=R, workers=self.workers, batch_size=batch, name="ppo")
+        self.learner.load(sources, clip)
+        lr_R = self.step_size(cfg.lr, cfg.lr_end_fraction)
+        valid_RM = self.buf["valid"].reshape(R, M)
         going_R = np.ones(R, dtype=bool)  # false once a run's KL passed 1.5 target_kl: its update ends there
-
-        def terms(net, *args):
-            return ppo_terms(net, *args, normalize=cfg.normalize_advantage, clip_vf=cfg.clip_range_vf,
-                             vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
-
-        def kl_stop(terms: dict[str, torch.Tensor]) -> np.ndarray:
-            # SB3: a minibatch whose KL before its step passes 1.5 target_kl is not stepped on, and
-            # the run's update ends there (its later minibatches and epochs are skipped)
-            stop_R = going_R & (terms["approx_kl"].cpu().numpy() > 1.5 * cfg.target_kl)
-            going_R[stop_R] = False
-            self.kl_stops_R += stop_R
-            return stop_R
-
+        no_t = np.zeros(R)
         for _ in range(cfg.n_epochs):
             if not going_R.any():
                 break
-            order = torch.as_tensor(self.shuffled(), device=self.device)
+            order = self.shuffled()
             for start in range(0, M - batch + 1, batch):
                 idx = order[:, start : start + batch]
-                pick = lambda x: x.gather(1, idx if x.ndim == 2 else idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))  # noqa: E731
-                args = (pick(ro["obs"]), pick(ro["action"]), pick(ro["logp"]), pick(adv), pick(ret), pick(ro["value"]),
-                        pick(w), clip_R)
                 # a run steps if it has transitions in the minibatch (a run that stopped learning has none)
-                step_R = going_R & (args[6].sum(dim=1) > 0).cpu().numpy()
-                self.gradient_step(terms, args, step_R, lr_R, veto=kl_stop if cfg.target_kl is not None else None)
+                step_R = going_R & np.take_along_axis(valid_RM, idx, axis=1).any(axis=1)
+                if self._pool is not None:  # the helpers take their runs' share while this process computes its own
+                    self._pool.step(idx, step_R, lr_R, no_t, self._loss_R)
+                else:
+                    self.learner.step(0, R, idx, step_R, lr_R, no_t, self._loss_R)
+                if cfg.target_kl is not None:
+                    stop_R = self.learner.stopped_R.numpy().copy()
+                    going_R[stop_R] = False
+                    self.kl_stops_R += stop_R
+
+    def close(self) -> None:
+        """Stops the update helpers (``agent.workers``); the agent still acts afterwards."""
+        if self._pool is not None:
+            self._pool.close()
+            self._pool = None

@@ -79,20 +79,31 @@ def _shared_bytes(tensors: dict[str, torch.Tensor]) -> int:
     return sum(t.numel() * t.element_size() for t in tensors.values())
 
 
+JOB_CORES_ENV = "RL_LAB_JOB_CORES"  # set by the CLI (rl_lab.cli.limit_threads): this job's share of the cores
+
+
+def job_cores() -> int:
+    """The cores this job may use: what the CLI worked out for it (a lone job: all cores,
+    a parallel launcher's jobs a share) before an agent's ``max_threads`` capped torch's
+    threads, else torch's thread count (a notebook, a test)."""
+    value = os.environ.get(JOB_CORES_ENV, "")
+    return int(value) if value.isdigit() and int(value) > 0 else torch.get_num_threads()
+
+
 def update_workers(requested: int | None, num_runs: int, device: torch.device,
-                   tensors: dict[str, torch.Tensor]) -> int:
+                   tensors: dict[str, torch.Tensor], cores: int | None = None) -> int:
     """The number of processes for the gradient step on ``tensors`` (the state that would
-    go to shared memory). ``None`` (auto): torch's thread count for this job (the CLI
-    gives a lone job all cores, a parallel launcher's jobs a share), on CPU, with at
-    least AUTO_MIN_RUNS runs per process, if shared memory has room; else 1."""
+    go to shared memory). ``None`` (auto): ``cores`` (default torch's thread count for this
+    job: the CLI gives a lone job all cores, a parallel launcher's jobs a share), on CPU,
+    with at least AUTO_MIN_RUNS runs per process, if shared memory has room; else 1."""
     need = _shared_bytes(tensors)
     shm = shutil.disk_usage("/dev/shm").free if os.path.isdir("/dev/shm") else None
     if requested is None:
-        n = min(torch.get_num_threads(), num_runs // AUTO_MIN_RUNS)
+        n = min(torch.get_num_threads() if cores is None else cores, num_runs // AUTO_MIN_RUNS)
         if device.type != "cpu" or n < 2:
             return 1
         if shm is not None and need * 1.25 > shm:
-            log.warning("agent.workers: one process (the %.0f MB of DQN state do not fit in /dev/shm's %.0f MB free)",
+            log.warning("agent.workers: one process (the %.0f MB of agent state do not fit in /dev/shm's %.0f MB free)",
                         need / 1e6, shm / 1e6)
             return 1
         return n
@@ -104,7 +115,7 @@ def update_workers(requested: int | None, num_runs: int, device: torch.device,
             raise ConfigError(f"agent.workers={requested} must be at most runner.runs={num_runs} "
                               "(each process takes at least one run)")
         if shm is not None and need * 1.25 > shm:
-            raise ConfigError(f"agent.workers={requested} puts the DQN state ({need / 1e6:.0f} MB) in shared memory, "
+            raise ConfigError(f"agent.workers={requested} puts the agent's state ({need / 1e6:.0f} MB) in shared memory, "
                               f"but /dev/shm has {shm / 1e6:.0f} MB free; lower agent.buffer_size or use agent.workers=1")
     return requested
 
@@ -234,8 +245,9 @@ def _helper_main(learner: RunRangeStep, part: int, ctl: dict[str, torch.Tensor],
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C: the main process checkpoints and stops us
     signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the main process's checkpointing handler
     torch.set_num_threads(1)
-    # the main process flushes denormals around its update (see DQN.learn); this process only updates
-    torch.set_flush_denormal(True)
+    # as the main process computes its share: DQN.learn flushes denormals around its update
+    # (the learner's flush_denormal, default true), a policy agent's update does not
+    torch.set_flush_denormal(bool(getattr(learner, "flush_denormal", True)))
     c = {k: v.numpy() for k, v in ctl.items()}
     while True:
         # the main process gone (killed): nothing to wait for
