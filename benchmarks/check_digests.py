@@ -8,6 +8,16 @@ no number leaves all five equal. The digests are of the file's text without
 the ``env_steps`` column, which ``curves.csv`` gained after they were stored
 (it is the running sum of ``length``, so it carries no number of its own).
 
+Float rounding is the CPU's: torch picks its kernels by the instruction set
+(``torch.backends.cpu.get_cpu_capability()``: AVX512, AVX2, ...), and a DQN's
+matrix products sum in another order on another one, so the DQN curves
+differ between such machines (the tabular and linear ones do not). The top
+level of ``digests.json`` holds the digests of the machine they were first
+stored on; ``by_cpu_capability`` holds those of other instruction sets where
+they differ, each stored from the same commit as the top level's numbers
+(``--write`` stores this machine's under its capability), and a machine is
+compared with its own capability's where there is one.
+
     python benchmarks/check_digests.py            # compare; exit 1 on a difference
     python benchmarks/check_digests.py --write    # store the current digests
     python benchmarks/check_digests.py --only defaults linear_q
@@ -65,6 +75,23 @@ def without_column(csv_text: str, name: str) -> str:
     return "".join(out)
 
 
+def expected_digest(stored: dict, name: str, capability: str) -> str | None:
+    """The stored digest of ``name`` for this CPU capability, else the top level's.
+
+    >>> expected_digest({"a": "x", "by_cpu_capability": {"AVX2": {"a": "y"}}}, "a", "AVX2")
+    'y'
+    >>> expected_digest({"a": "x", "by_cpu_capability": {"AVX2": {"a": "y"}}}, "a", "AVX512")
+    'x'
+    """
+    return stored.get("by_cpu_capability", {}).get(capability, {}).get(name, stored.get(name))
+
+
+def cpu_capability() -> str:
+    import torch
+
+    return torch.backends.cpu.get_cpu_capability()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--write", action="store_true", help="store the digests instead of comparing")
@@ -72,16 +99,20 @@ def main() -> None:
     args = ap.parse_args()
     stored = json.loads(STORE.read_text()) if STORE.exists() else {}
     names = args.only or list(EXPERIMENTS)
+    capability = cpu_capability()
     different = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in names:
             value, wall = digest(name, Path(tmp))
-            expected = stored.get(name)
+            expected = expected_digest(stored, name, capability)
             verdict = "stored" if args.write else ("equal" if value == expected else "DIFFERENT")
             print(f"{name:22s} {value[:16]}  {verdict:9s}  ({wall:.0f} s: rl-lab {' '.join(EXPERIMENTS[name])})",
                   flush=True)
             if args.write:
-                stored[name] = value
+                if name not in stored:  # a new experiment: the top level
+                    stored[name] = value
+                elif value != stored[name]:  # another instruction set's rounding
+                    stored.setdefault("by_cpu_capability", {}).setdefault(capability, {})[name] = value
             elif value != expected:
                 different.append(name)
     if args.write:
@@ -89,7 +120,8 @@ def main() -> None:
         print(f"wrote {STORE}")
     else:
         print(f"{len(names) - len(different)} of {len(names)} digests equal"
-              f" (threads: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'all cores')})")
+              f" (threads: OMP_NUM_THREADS={os.environ.get('OMP_NUM_THREADS', 'all cores')};"
+              f" CPU capability {capability})")
         if different:
             sys.exit(f"curves changed: {', '.join(different)}")
 
