@@ -21,9 +21,9 @@ and answers:
   (exploration stream positions) are optional and only restore a full batch;
 * ``checkpoint_state() / load_checkpoint_state()``: everything needed to
   continue training bit for bit (default: ``state_dict``);
-* optionally ``greedy_rows(obs_RMO, live_RM) -> actions_RM`` with ``greedy_rows_exact``
-  true: greedy actions at M observations per run, each exactly what ``greedy`` gives
-  for it alone, so greedy evaluation plays its M episodes side by side
+* optionally ``greedy_of_run(k, obs_NO) -> actions_N`` with ``greedy_rows_exact``
+  true: run k's greedy actions at N observations, each exactly what ``greedy`` gives
+  for it alone, so that ``greedy_rows`` and greedy evaluation play M episodes side by side
   (:func:`rl_lab.runner.evaluate`);
 * optionally ``q_values(obs_RNO) -> q_RNA``: action values at N states per run
   (value-function plots); agents without Q values leave it unimplemented.
@@ -170,9 +170,17 @@ class Agent:
     def greedy_rows(self, obs_RMO: np.ndarray, live_RM: np.ndarray) -> np.ndarray:
         """Greedy actions ``(R, M)`` at M observations per run, each the action ``greedy``
         chooses for that observation alone (the same float rounding: an agent sets
-        ``greedy_rows_exact`` only where that holds). Rows where ``live_RM`` is false are
-        not used and may hold anything."""
-        raise NotImplementedError(f"{type(self).__name__} has no greedy_rows")
+        ``greedy_rows_exact`` only where that holds), from :meth:`greedy_of_run` run by run
+        (each run its own weights). Rows where ``live_RM`` is false are 0."""
+        action_RM = np.zeros(live_RM.shape, dtype=np.int64)
+        for k in np.flatnonzero(live_RM.any(axis=1)):
+            rows = np.flatnonzero(live_RM[k])
+            action_RM[k, rows] = self.greedy_of_run(int(k), obs_RMO[k, rows])
+        return action_RM
+
+    def greedy_of_run(self, k: int, obs_NO: np.ndarray) -> np.ndarray:
+        """Run k's greedy actions ``(N,)`` at N observations, each as for that observation alone."""
+        raise NotImplementedError(f"{type(self).__name__} has no greedy_of_run")
 
     def learn(self, batch: Transitions) -> None:
         """Non-learning agents (controllers, random) keep this no-op."""

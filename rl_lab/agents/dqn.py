@@ -378,19 +378,14 @@ class DQN(ValueBasedAgent):
         # the hand-written ReLU MLP computes single rows bit for bit (ReluMLPStack.forward_rows)
         return self.net.hand
 
-    def greedy_rows(self, obs_RMO: np.ndarray, live_RM: np.ndarray) -> np.ndarray:
-        """Greedy actions ``(R, M)``, each row's Q values computed as for that observation alone."""
+    def greedy_of_run(self, k: int, obs_NO: np.ndarray) -> np.ndarray:
+        """Run k's greedy actions at N observations, each row's Q values computed as for that
+        observation alone (:meth:`ReluMLPStack.forward_rows`)."""
         if not self.net.hand:
             raise NotImplementedError("greedy_rows needs the hand-written ReLU MLP path (agent.backprop=auto)")
-        x = torch.as_tensor(np.array(obs_RMO, dtype=np.float32), device=self.device)
-        action_RM = np.zeros(live_RM.shape, dtype=np.int64)
-        p = self.net.views(self.online)
+        x = torch.as_tensor(np.asarray(obs_NO, dtype=np.float32).reshape(-1, self.n_obs), device=self.device)
         with torch.no_grad():
-            for k in np.flatnonzero(live_RM.any(axis=1)):  # a loop over runs: each its own weights
-                rows = np.flatnonzero(live_RM[k])
-                q_NA = self.net.forward_rows(p, int(k), x[k, torch.as_tensor(rows, device=self.device)])
-                action_RM[k, rows] = q_NA.argmax(dim=-1).cpu().numpy()
-        return action_RM
+            return self.net.forward_rows(self.net.views(self.online), k, x).argmax(dim=-1).cpu().numpy()
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self._q(self.online, obs_RNO).cpu().numpy().astype(np.float64)

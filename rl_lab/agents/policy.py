@@ -71,7 +71,7 @@ from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams
 from rl_lab.agents.networks import MLP, QNetwork, build_network
 from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stacked_call,
                                    sub_params)
-from rl_lab.agents.workers import UpdatePool, job_cores, update_workers
+from rl_lab.agents.workers import job_cores, update_workers
 
 
 LOG_STD_INIT = 0.0  # Stable-Baselines3's log_std_init: every std starts at 1
@@ -504,24 +504,16 @@ class PolicyAgent(Agent):
         policy_net = module.body if isinstance(module, SharedActorCritic) else module.actor
         return type(policy_net) in (MLP, QNetwork)
 
-    def greedy_rows(self, obs_RMO: np.ndarray, live_RM: np.ndarray) -> np.ndarray:
-        """Greedy actions ``(R, M)``, each row's logits computed as for that observation alone:
-        run k's parameters expanded over its N live rows (views, no copy), each row a batch of
-        one, so every ``baddbmm`` is N matrix-vector products as in :meth:`greedy` (a batch of
-        several rows is a matrix product, which sums in another order)."""
+    def greedy_of_run(self, k: int, obs_NO: np.ndarray) -> np.ndarray:
+        """Run k's most probable actions at N observations, each row's logits computed as for
+        that observation alone (:meth:`StackedModule.run_rows`: every ``baddbmm`` is N
+        matrix-vector products, as in :meth:`greedy`)."""
         if not self.greedy_rows_exact:
             raise NotImplementedError("greedy_rows needs a categorical policy on rl-lab's MLP")
-        x = torch.as_tensor(np.asarray(obs_RMO, dtype=np.float32).reshape(*live_RM.shape, self.n_obs),
-                            device=self.device)
-        action_RM = np.zeros(live_RM.shape, dtype=np.int64)
-        module = self.net.device_module
+        x = torch.as_tensor(np.asarray(obs_NO, dtype=np.float32).reshape(-1, 1, self.n_obs), device=self.device)
         with torch.no_grad():
-            for k in np.flatnonzero(live_RM.any(axis=1)):  # a loop over runs: each its own weights
-                rows = np.flatnonzero(live_RM[k])
-                p = {name: t[k].expand(rows.size, *t.shape[1:]) for name, t in self.param_views.items()}
-                logits = module.policy(p, x[k, torch.as_tensor(rows, device=self.device)].unsqueeze(1))
-                action_RM[k, rows] = logits[:, 0].argmax(dim=-1).cpu().numpy()
-        return action_RM
+            logits = self.net.device_module.policy(self.net.run_rows(self.param_views, k, x.shape[0]), x)
+        return logits[:, 0].argmax(dim=-1).cpu().numpy()
 
     # ------------------------------------------------------------ learning
     def learn(self, batch: Transitions) -> None:
@@ -574,17 +566,15 @@ class PolicyAgent(Agent):
         return initial * (final_fraction + (1.0 - final_fraction) * remaining)
 
     def gradient_step(self, loss_fn, args_R: tuple[torch.Tensor, ...], step_R: np.ndarray, lr_R: np.ndarray,
-                      optimizer: Any = None, veto: Any = None) -> dict[str, torch.Tensor]:
+                      optimizer: Any = None) -> dict[str, torch.Tensor]:
         """Every run's loss, its own gradient, clipping, and its own optimizer step (Adam, or
         ``optimizer``) where ``step_R``; a run whose loss is not finite takes no step.
         ``loss_fn(net, *args_R)`` sees every run at once (``(R, B, ...)`` arguments, ``net``
         the stacked forward) and returns the ``(R,)`` losses, or a dict of ``(R,)`` terms
         with them under ``"loss"``, reducing over the batch axis only
-        (:meth:`StackedModule.batched_value_and_grad`). ``veto(terms) -> (R,) bool``: runs
-        that take no step on this batch after all (PPO's target-KL stop). Returns the terms."""
+        (:meth:`StackedModule.batched_value_and_grad`). Returns the terms. (PPO steps through
+        :class:`MinibatchStep`, which adds run ranges and the target-KL veto.)"""
         loss_R, _, terms = self.net.batched_value_and_grad(self.params, loss_fn, *args_R, grad_RP=self.grads)
-        if veto is not None:
-            step_R = step_R & ~veto(terms)
         if self.config.max_grad_norm is not None:
             clip_grad_norm_(self.net, self.grads, self.config.max_grad_norm)
         (optimizer or self.adam).step(step_R & np.isfinite(loss_R.cpu().numpy()), lr_R)

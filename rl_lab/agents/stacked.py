@@ -124,6 +124,14 @@ class StackedModule:
         for flat in flats_RP:
             self._kept[id(flat)] = (flat, None)  # holding the tensor keeps its id unique
 
+    @staticmethod
+    def run_rows(p: Mapping[str, torch.Tensor], k: int, n: int) -> dict[str, torch.Tensor]:
+        """Run k's parameters of the stored layout ``p`` as a stack of ``n`` identical runs
+        (views, no copy): a forward on ``(n, 1, ...)`` inputs then computes each row as a batch
+        of one, rounded as acting rounds it, where a batch of n rows is a matrix product that
+        sums in another order (greedy evaluation side by side, rl_lab.runner)."""
+        return {name: t[k].expand(n, *t.shape[1:]) for name, t in p.items()}
+
     def views(self, flat_RP: torch.Tensor) -> dict[str, torch.Tensor]:
         """Stored layout: 2-d parameters ``(R, in, out)``, the others ``(R, *shape)``
         (the same dict each call for a tensor given to :meth:`keep_views`; do not modify it)."""
@@ -341,9 +349,7 @@ class ReluMLPStack(StackedModule):
         matrix product, whose kernel sums in another order than the matrix-vector product
         of one row; here the rows are N products of one row each (run k's weights expanded
         over N without a copy, so ``baddbmm`` runs N matrix-vector products)."""
-        n = x_NI.shape[0]
-        run_p = {name: t[k].expand(n, *t.shape[1:]) for name, t in p.items()}  # (N, ...) views of run k
-        return self.forward(run_p, x_NI.unsqueeze(1))[:, 0]
+        return self.forward(self.run_rows(p, k, x_NI.shape[0]), x_NI.unsqueeze(1))[:, 0]
 
     def forward_cached(self, p: Mapping[str, torch.Tensor], x_RBI: torch.Tensor):
         """:meth:`forward` keeping the trunk activations for :meth:`backward`."""
