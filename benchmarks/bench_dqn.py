@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import subprocess
 import sys
 import time
@@ -210,10 +211,13 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
     exe = Path(sys.executable).with_name("rl-lab")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
+        timing = Path(tmp) / "timing.json"
         cmd = [str(exe), "experiment=cartpole_dqn_article", f"runner.episodes={episodes}",
-               f"tracking.uri=sqlite:///{tmp}/mlflow.db", f"hydra.run.dir={out}"]
-        start = time.perf_counter()
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+               f"tracking.uri=sqlite:///{tmp}/mlflow.db", f"hydra.run.dir={out}",
+               f"runner.callbacks=[{{_target_: step_timing.StepTiming, path: '{timing}'}}]"]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))}
+        start_wall, start = time.time(), time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
         wall = time.perf_counter() - start
         if proc.returncode != 0:
             sys.exit(proc.stderr[-3000:])
@@ -226,6 +230,7 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
                        f"({steady['steps_per_s']:.0f}/s on {cores} core(s); target >= 80%)")
         print(f"the whole command `rl-lab experiment=cartpole_dqn_article runner.episodes={episodes}`: "
               f"{steps} env steps in {wall:.1f} s (training loop {loop_s:.1f} s) = {rate:.0f} env steps/s{against}")
+        where_the_time_goes(json.loads(timing.read_text()), start_wall, wall)
         ev = subprocess.run([sys.executable, __file__, "--part", "eval", "--source", str(out)], capture_output=True,
                             text=True)
         if ev.returncode != 0:
@@ -235,6 +240,24 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
               f"{e['side_by_side_s']:.1f} s ({e['side_by_side_steps']} steps), one after another "
               f"{e['in_a_row_s']:.1f} s ({e['in_a_row_steps']} steps): {e['in_a_row_s'] / e['side_by_side_s']:.1f}x, "
               f"the same returns: {e['equal']} (mean {e['mean']:.2f})")
+
+
+def where_the_time_goes(record: dict, start_wall: float, wall: float) -> None:
+    """The whole command's seconds: before the loop, the loop by runs still playing (the
+    uneven tail), after it; and what the loop would take at its full-width step rate."""
+    from step_timing import live_runs_table
+
+    rows, runs = live_runs_table(record), record["runs"]
+    before, loop = record["start"] - start_wall, record["end"] - record["start"]
+    print(f"  where its {wall:.1f} s go: {before:.1f} s before the training loop (imports, store, build), "
+          f"{loop:.1f} s in it, {wall - before - loop:.1f} s after it (final evaluations, report, MLflow)")
+    for r in rows:
+        print(f"    {r['live']:>5} of {runs} runs playing: {r['steps']:6d} vector steps, {r['seconds']:6.1f} s, "
+              f"{r['ms_per_step']:.2f} ms per step, {r['env_steps_per_s']:6.0f} env steps/s")
+    full = rows[0]
+    if full["live"] == str(runs):
+        ideal = sum(r["env_steps"] for r in rows) / full["env_steps_per_s"]
+        print(f"    the loop's env steps at the rate of its {runs}-run steps throughout: {ideal:.1f} s")
 
 
 def evaluation(source: Path, episodes: int = 100) -> dict:

@@ -538,7 +538,8 @@ def clip_grad_norm_(stack: StackedModule, grad_RP: torch.Tensor, max_norm: float
     in the same order as for a plain module and the result is the same bit for bit."""
     R = grad_RP.shape[0]
     parts = [v.contiguous() for v in stack.module_views(grad_RP).values()]
-    norms_RN = torch.stack(torch._foreach_norm([p[k] for k in range(R) for p in parts])).view(R, len(parts))
+    runs = [p.unbind(0) for p in parts]  # one call per parameter, not one indexing per run and parameter
+    norms_RN = torch.stack(torch._foreach_norm([r[k] for k in range(R) for r in runs])).view(R, len(parts))
     total_R = torch.stack(torch._foreach_norm(list(norms_RN.unbind(0))))
     coef_R = torch.clamp(max_norm / (total_R + 1e-6), max=1.0)
     grad_RP.mul_(coef_R.unsqueeze(1))
