@@ -29,11 +29,15 @@ def runner_for(cfg, **kw):
                   seeds=built.seeds, env_seeds=built.env_seeds, **kw)
 
 
-@pytest.mark.parametrize("agent,env", [("tabular_q", "cartpole"), ("tabular_q", "dpoac"), ("random", "dpoac"),
-                                       ("linear_q", "cartpole"), ("dqn", "cartpole")])
-def test_restore_continues_bit_for_bit(agent, env, tmp_path):
+@pytest.mark.parametrize("agent,env,extra", [("tabular_q", "cartpole", ()), ("tabular_q", "dpoac", ()),
+                                             ("random", "dpoac", ()), ("linear_q", "cartpole", ()),
+                                             # episodes cut at 100 steps (truncations resume too): a DQN that
+                                             # learns to balance would make this test 3x slower
+                                             ("dqn", "cartpole", ("env.max_episode_steps=100",))],
+                         ids=lambda v: v if isinstance(v, str) else ("cap100" if v else "uncapped"))
+def test_restore_continues_bit_for_bit(agent, env, extra, tmp_path):
     """Same device and thread settings: DQN's optimizer, replay and streams resume exactly too (no tolerance)."""
-    cfg = make_cfg(f"agent={agent}", f"env={env}", "runner.runs=3", "runner.episodes=40", "schedule.horizon=1500")
+    cfg = make_cfg(f"agent={agent}", f"env={env}", "runner.runs=3", "runner.episodes=40", "schedule.horizon=1500", *extra)
     reference = runner_for(cfg).run()
     checkpoints = RecordedCheckpoints(tmp_path, every=15)
     runner_for(cfg, callbacks=[checkpoints]).run()
