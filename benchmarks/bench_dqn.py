@@ -216,9 +216,9 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
                f"tracking.uri=sqlite:///{tmp}/mlflow.db", f"hydra.run.dir={out}",
                f"runner.callbacks=[{{_target_: step_timing.StepTiming, path: '{timing}'}}]"]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))}
-        start_wall, start = time.time(), time.perf_counter()
+        start = time.monotonic()  # the clock the timing callback reads (the same in every process)
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-        wall = time.perf_counter() - start
+        wall = time.monotonic() - start
         if proc.returncode != 0:
             sys.exit(proc.stderr[-3000:])
         found = re.search(r"wall time ([\d.]+) s, (\d+) env steps", proc.stdout)
@@ -230,7 +230,7 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
                        f"({steady['steps_per_s']:.0f}/s on {cores} core(s); target >= 80%)")
         print(f"the whole command `rl-lab experiment=cartpole_dqn_article runner.episodes={episodes}`: "
               f"{steps} env steps in {wall:.1f} s (training loop {loop_s:.1f} s) = {rate:.0f} env steps/s{against}")
-        where_the_time_goes(json.loads(timing.read_text()), start_wall, wall)
+        where_the_time_goes(json.loads(timing.read_text()), start, wall)
         ev = subprocess.run([sys.executable, __file__, "--part", "eval", "--source", str(out)], capture_output=True,
                             text=True)
         if ev.returncode != 0:
@@ -242,15 +242,17 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
               f"the same returns: {e['equal']} (mean {e['mean']:.2f})")
 
 
-def where_the_time_goes(record: dict, start_wall: float, wall: float) -> None:
-    """The whole command's seconds: before the loop, the loop by runs still playing (the
-    uneven tail), after it; and what the loop would take at its full-width step rate."""
+def where_the_time_goes(record: dict, start: float, wall: float) -> None:
+    """The whole command's seconds: before the loop, the loop's steps by runs still playing
+    (the uneven tail), the loop's end (the last periodic checks, the MLflow flush), after
+    it; and what the steps would take at their full-width rate."""
     from step_timing import live_runs_table
 
     rows, runs = live_runs_table(record), record["runs"]
-    before, loop = record["start"] - start_wall, record["end"] - record["start"]
-    print(f"  where its {wall:.1f} s go: {before:.1f} s before the training loop (imports, store, build), "
-          f"{loop:.1f} s in it, {wall - before - loop:.1f} s after it (final evaluations, report, MLflow)")
+    before, steps, ending = record["start"] - start, record["last_step"] - record["start"], record["end"] - record["last_step"]
+    print(f"  where its {wall:.1f} s go: {before:.1f} s before the training loop (imports, store, build), {steps:.1f} s "
+          f"in its steps, {ending:.1f} s ending it (the last periodic checks, the MLflow flush), "
+          f"{wall - (record['end'] - start):.1f} s after it (final evaluations, report)")
     for r in rows:
         print(f"    {r['live']:>5} of {runs} runs playing: {r['steps']:6d} vector steps, {r['seconds']:6.1f} s, "
               f"{r['ms_per_step']:.2f} ms per step, {r['env_steps_per_s']:6.0f} env steps/s")

@@ -2,8 +2,10 @@
 
 ``rl-lab ... 'runner.callbacks=[{_target_: step_timing.StepTiming, path: t.json}]'``
 (with ``benchmarks/`` on ``PYTHONPATH``) writes, when the training loop ends, the
-wall-clock time (``time.time()``) at the loop's start and end, and per vector-env
-step the number of runs still playing and the seconds the step took. The
+times (``time.monotonic()``, one clock for every process of the machine) at the
+loop's start, its last step and its end (after the other callbacks' ``on_end``:
+the last periodic checks, the MLflow flush), and per vector-env step the number
+of runs still playing and the seconds the step took. The
 benchmark that passes it (``bench_dqn.py``) prints a table from it: the uneven
 tail of an experiment (runs of short episodes finish first) and the start-up and
 report around the loop, each in seconds.
@@ -29,18 +31,17 @@ class StepTiming(Callback):
         self.seconds: list[float] = []
 
     def on_start(self, runner) -> None:
-        self.start_wall = time.time()
-        self._last = time.perf_counter()
+        self.start = self._last = time.monotonic()
 
     def on_step(self, runner) -> None:
-        now = time.perf_counter()
+        now = time.monotonic()
         self.seconds.append(now - self._last)
         self._last = now
         self.live.append(int(runner.live_R.sum()))
 
     def on_end(self, runner) -> None:
-        self.path.write_text(json.dumps({"start": self.start_wall, "end": time.time(), "runs": len(runner.seeds),
-                                         "live": self.live, "seconds": self.seconds}))
+        self.path.write_text(json.dumps({"start": self.start, "last_step": self._last, "end": time.monotonic(),
+                                         "runs": len(runner.seeds), "live": self.live, "seconds": self.seconds}))
 
 
 def live_runs_table(record: dict, edges=(20, 15, 10, 5, 1)) -> list[dict]:
