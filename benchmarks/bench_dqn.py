@@ -19,7 +19,9 @@
    runner.episodes=300`` (start-up, training with its periodic checks and uneven
    tail, the final greedy evaluations and the report, into a fresh sqlite store):
    its training env steps over its wall time, against the steady-state figure of
-   the same run (2. on all cores).
+   the same run (2. on all cores); then where its seconds go (a timing callback,
+   benchmarks/step_timing.py): before the loop, its steps by the number of runs
+   still playing (the uneven tail), its end, after it.
 5. Greedy evaluation: the 20 agents that command saved, 100 episodes per run played
    side by side (what rl-lab does) against one after another, the same episodes.
 
