@@ -31,8 +31,8 @@ def runner_for(cfg, **kw):
 
 @pytest.mark.parametrize("agent,env,extra", [("tabular_q", "cartpole", ()), ("tabular_q", "dpoac", ()),
                                              ("random", "dpoac", ()), ("linear_q", "cartpole", ()),
-                                             # episodes cut at 100 steps (truncations resume too): a DQN that
-                                             # learns to balance would make this test 3x slower
+                                             # episodes cut at 100 steps (truncations resume too): uncut, a DQN
+                                             # that learns to balance made this case 40 s instead of 4 s
                                              ("dqn", "cartpole", ("env.max_episode_steps=100",))],
                          ids=lambda v: v if isinstance(v, str) else ("cap100" if v else "uncapped"))
 def test_restore_continues_bit_for_bit(agent, env, extra, tmp_path):
