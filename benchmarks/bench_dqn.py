@@ -21,7 +21,11 @@
    its training env steps over its wall time, against the steady-state figure of
    the same run (2. on all cores); then where its seconds go (a timing callback,
    benchmarks/step_timing.py): before the loop, its steps by the number of runs
-   still playing (the uneven tail), its end, after it.
+   still playing (the uneven tail), its end, after it; this one with
+   ``runner.shards=1`` (the timing callback needs the runner that steps). Then the
+   command as typed: the preset's ``runner.shards=null`` gives 2 shard processes of
+   10 runs, each training its own from start to end (rl_lab/shards.py), against the
+   steady state of 2 processes x 10 runs.
 5. Greedy evaluation: the 20 agents that command saved, 100 episodes per run played
    side by side (what rl-lab does) against one after another, the same episodes.
 
@@ -199,10 +203,11 @@ def main() -> None:
     for backprop in args.backprop.split(","):
         for threads in [int(t) for t in args.threads.split(",")]:
             steady[backprop, threads] = ours_line(args.steps, threads, backprop, ref)
-    split(args.steps, ref)
+    sharded = split(args.steps, ref)
     if args.command_episodes > 0:
         cores = max(t for _, t in steady)
         command_line(args.command_episodes, steady.get(("auto", cores)), cores)
+        sharded_command(args.command_episodes, sharded)
 
 
 def command_line(episodes: int, steady: dict | None, cores: int) -> None:
@@ -214,7 +219,8 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         timing = Path(tmp) / "timing.json"
-        cmd = [str(exe), "experiment=cartpole_dqn_article", f"runner.episodes={episodes}",
+        # one process (the timing callback needs the runner that steps): the update shared by agent.workers
+        cmd = [str(exe), "experiment=cartpole_dqn_article", f"runner.episodes={episodes}", "runner.shards=1",
                f"tracking.uri=sqlite:///{tmp}/mlflow.db", f"hydra.run.dir={out}",
                f"runner.callbacks=[{{_target_: step_timing.StepTiming, path: '{timing}'}}]"]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(HERE), os.environ.get("PYTHONPATH")]))}
@@ -230,7 +236,7 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
         if steady is not None:
             against = (f" = {100 * rate / steady['steps_per_s']:.0f}% of the steady state above "
                        f"({steady['steps_per_s']:.0f}/s on {cores} core(s); target >= 80%)")
-        print(f"the whole command `rl-lab experiment=cartpole_dqn_article runner.episodes={episodes}`: "
+        print(f"the whole command `rl-lab experiment=cartpole_dqn_article runner.episodes={episodes} runner.shards=1`: "
               f"{steps} env steps in {wall:.1f} s (training loop {loop_s:.1f} s) = {rate:.0f} env steps/s{against}")
         where_the_time_goes(json.loads(timing.read_text()), start, wall)
         ev = subprocess.run([sys.executable, __file__, "--part", "eval", "--source", str(out)], capture_output=True,
@@ -242,6 +248,31 @@ def command_line(episodes: int, steady: dict | None, cores: int) -> None:
               f"{e['side_by_side_s']:.1f} s ({e['side_by_side_steps']} steps), one after another "
               f"{e['in_a_row_s']:.1f} s ({e['in_a_row_steps']} steps): {e['in_a_row_s'] / e['side_by_side_s']:.1f}x, "
               f"the same returns: {e['equal']} (mean {e['mean']:.2f})")
+
+
+def sharded_command(episodes: int, steady_rate: float) -> None:
+    """The whole command as a user types it: the preset's ``runner.shards=null`` gives a lone
+    job on 2 cores 2 shard processes of 10 runs. Printed against the steady state of 2
+    processes x 10 runs above."""
+    import re
+    import tempfile
+
+    exe = Path(sys.executable).with_name("rl-lab")
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [str(exe), "experiment=cartpole_dqn_article", f"runner.episodes={episodes}",
+               f"tracking.uri=sqlite:///{tmp}/mlflow.db", f"hydra.run.dir={Path(tmp) / 'run'}"]
+        start = time.monotonic()
+        proc = subprocess.run(cmd, capture_output=True, text=True)
+        wall = time.monotonic() - start
+        if proc.returncode != 0:
+            sys.exit(proc.stderr[-3000:])
+        found = re.search(r"wall time ([\d.]+) s, (\d+) env steps", proc.stdout)
+        loop_s, steps = float(found.group(1)), int(found.group(2))
+        shards = re.search(r"runner\.shards=(\d+)", proc.stdout + proc.stderr)
+        print(f"the whole command `rl-lab experiment=cartpole_dqn_article runner.episodes={episodes}` "
+              f"(runner.shards={shards.group(1) if shards else 1}): "
+              f"{steps} env steps in {wall:.1f} s (training loop {loop_s:.1f} s) = {steps / wall:.0f} env steps/s "
+              f"= {100 * steps / wall / steady_rate:.0f}% of the 2 x 10-run steady state above ({steady_rate:.0f}/s)")
 
 
 def where_the_time_goes(record: dict, start: float, wall: float) -> None:
@@ -317,19 +348,21 @@ def ours_line(steps: int, threads: int, backprop: str, ref: dict) -> dict:
     return r
 
 
-def split(steps: int, ref: dict) -> None:
-    """The same 20 runs as two 10-run jobs at once, one per core, as a user would launch them:
-    ``rl-lab -m experiment=cartpole_dqn_article runner.runs=10 runner.seed=0,10
-    hydra/launcher=joblib``. Run k's streams come from seed + k, so the two jobs hold
-    exactly runs 0-19 of the single experiment (batch invariance is tested)."""
+def split(steps: int, ref: dict) -> float:
+    """The same 20 runs as two 10-run processes at once, one per core: what ``runner.shards=2``
+    does (rl_lab/shards.py), and what ``rl-lab -m experiment=cartpole_dqn_article runner.runs=10
+    runner.seed=0,10 hydra/launcher=joblib`` does as two experiments. Run k's streams come
+    from seed + k, so the two hold exactly runs 0-19 of the single experiment (tested).
+    Returns the combined rate."""
     cmd = [sys.executable, __file__, "--part", "ours", "--steps", str(steps), "--threads", "1", "--runs", "10",
            "--backprop", "auto"]
     ps = [subprocess.Popen([*cmd, "--seed", str(seed)], stdout=subprocess.PIPE, text=True) for seed in (0, 10)]
     outs = [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in ps]
     rate = sum(o["steps_per_s"] for o in outs)
-    print(f"rl-lab, the same 20 runs as 2 jobs x 10 runs at once (1 thread each): "
+    print(f"rl-lab, the same 20 runs as 2 processes x 10 runs at once (1 thread each; runner.shards=2): "
           + " + ".join(f"{o['steps_per_s']:.0f}" for o in outs)
-          + f" = {rate:.0f} env steps/s -> {rate / ref['steps_per_s']:.1f}x the reference")
+          + f" = {rate:.0f} env steps/s -> {rate / ref['steps_per_s']:.1f}x the reference (target >= 12x)")
+    return rate
 
 
 if __name__ == "__main__":

@@ -533,6 +533,10 @@ class RunnerConfig:
     # BLAS/torch threads for this job; null: all cores, divided by n_jobs under a parallel launcher, and at most
     # the agent's max_threads (the policy agents: 1)
     threads: Optional[int] = field(None, ge=1)
+    # processes that each train their own share of the runs from start to end, one core each (rl_lab/shards.py),
+    # at least 2 runs each; the same numbers as 1 (all runs in this process, DQN's update shared by agent.workers);
+    # null: one per core of the job (1 with a GPU agent, runner.callbacks or runner.stop_learning_at)
+    shards: Optional[int] = field(1, ge=1)
     # evaluation during training: every N episodes of each run, eval_every_episodes
     # greedy (see eval_epsilon) episodes on fresh seeds, logged per run (0: off)
     eval_every: int = field(0, ge=0)
@@ -560,6 +564,13 @@ class RunnerConfig:
             return [("stop_learning_at", f"{self.stop_learning_at} needs periodic checks: set runner.eval_every > 0")]
         if self.eval_epsilon > 0 and self.eval_every == 0:
             return [("eval_epsilon", f"{self.eval_epsilon} is the epsilon of the periodic checks: set runner.eval_every > 0")]
+        if self.shards is not None and self.shards > 1 and self.shards > self.runs // 2:
+            # a batch of one run can take other torch kernels, which round the last bit differently
+            return [("shards", f"{self.shards} must be at most runner.runs // 2 = {self.runs // 2}: each shard trains "
+                     "at least 2 runs, so that the numbers are those of runner.shards=1")]
+        if self.shards is not None and self.shards > 1 and self.callbacks:
+            return [("shards", f"{self.shards} does not take runner.callbacks yet (a callback expects the runner that "
+                     "steps, and with shards the runs step in other processes); use runner.shards=1")]
         for i, entry in enumerate(self.callbacks):
             if not (isinstance(entry, dict) and isinstance(entry.get("_target_"), str)):
                 return [(f"callbacks[{i}]", f"{entry!r} must be a mapping with a `_target_` (e.g. "

@@ -40,6 +40,7 @@ from rl_lab.runner import Runner, RunResult, evaluate, sigterm_deferred, sigterm
 from rl_lab.saving import save_agents
 from rl_lab.schedules import make_schedule
 from rl_lab.seeding import eval_seeds, run_seeds, run_streams, sub_env_seeds
+from rl_lab.shards import ShardedRunner, shard_count, sharded
 from rl_lab.summary import Summary
 from rl_lab.tracking import flatten, git_commit, make_tracker
 
@@ -195,8 +196,19 @@ class Setup:
     reporter: Any = None  # a search trial's intermediate values (rl_lab.callbacks.pruning), or None
 
 
+def with_shard_count(cfg: RLLabConfig) -> RLLabConfig:
+    """The config with ``runner.shards`` as a number (``null``: auto, see :func:`rl_lab.shards.shard_count`)."""
+    from rl_lab.agents.workers import job_cores  # torch, which the agent loads anyway
+
+    shards, why = shard_count(cfg, job_cores())
+    if shards > 1 or cfg.runner.shards is None:
+        log.info("runner.shards=%d (%s)", shards, why)
+    return dataclasses.replace(cfg, runner=dataclasses.replace(cfg.runner, shards=shards))
+
+
 def set_up(cfg: RLLabConfig, *, output_dir: Path, resolved: dict[str, Any], reporter: Any = None) -> Setup:
     """Build everything and find the checkpoint to resume; takes the run lock."""
+    cfg = with_shard_count(cfg)
     built = build(cfg)
     try:
         user_callbacks = instantiate_callbacks(cfg.runner.callbacks)
@@ -256,18 +268,28 @@ def make_callbacks(setup: Setup) -> tuple[list[Callback], Optional[EvalCallback]
         if pruning is not None:
             pruning.on_check(check, count, returns_RM)
 
-    periodic = None
-    if rc.eval_every > 0:
-        periodic = EvalCallback(
-            agent=built.agent, make_eval_agent=lambda: make_eval_agent(cfg, built.env, rc.runs),
-            make_env=lambda: make_env(cfg.env, rc.runs), seeds=built.seeds, every=rc.eval_every,
-            # a step budget's episode count is unknown; it is at most the steps (each episode >= 1 step)
-            episodes=rc.eval_every_episodes, total_episodes=rc.episodes or rc.steps, stop_at=rc.stop_learning_at,
-            epsilon=rc.eval_epsilon, on_check=on_check,
-        )
-    callbacks = [TrackingCallback(setup.tracker), periodic, pruning, progress_callback(rc.progress),
-                 *setup.user_callbacks, checkpoint_callback(setup)]
+    periodic = periodic_callback(cfg, built, on_check)
+    if sharded(cfg):  # the checks run in the shards (rl_lab.shards); no user callbacks there yet
+        callbacks = [TrackingCallback(setup.tracker), pruning, progress_callback(rc.progress), checkpoint_callback(setup)]
+    else:
+        callbacks = [TrackingCallback(setup.tracker), periodic, pruning, progress_callback(rc.progress),
+                     *setup.user_callbacks, checkpoint_callback(setup)]
     return [cb for cb in callbacks if cb is not None], periodic
+
+
+def periodic_callback(cfg: RLLabConfig, built: Built, on_check: Any) -> Optional[EvalCallback]:
+    """The periodic checks of ``built``'s runs (``runner.eval_every``; None when off), each
+    complete check handed to ``on_check(check, episodes, returns_RM)``."""
+    rc = cfg.runner
+    if rc.eval_every == 0:
+        return None
+    return EvalCallback(
+        agent=built.agent, make_eval_agent=lambda: make_eval_agent(cfg, built.env, rc.runs),
+        make_env=lambda: make_env(cfg.env, rc.runs), seeds=built.seeds, every=rc.eval_every,
+        # a step budget's episode count is unknown; it is at most the steps (each episode >= 1 step)
+        episodes=rc.eval_every_episodes, total_episodes=rc.episodes or rc.steps, stop_at=rc.stop_learning_at,
+        epsilon=rc.eval_epsilon, on_check=on_check,
+    )
 
 
 def checkpoint_callback(setup: Setup) -> Optional[CheckpointCallback]:
@@ -310,9 +332,13 @@ def fit(setup: Setup, tags: dict[str, str]) -> Trained:
     """The training loop over all runs, logged to MLflow, stoppable by a signal."""
     built, rc = setup.built, setup.cfg.runner
     callbacks, periodic = make_callbacks(setup)
-    runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=rc.episodes, steps=rc.steps,
-                    seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks,
-                    on_divergence=rc.on_divergence, logger=setup.tracker)
+    args = dict(env=built.env, agent=built.agent, schedule=built.schedule, episodes=rc.episodes, steps=rc.steps,
+                seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks, on_divergence=rc.on_divergence,
+                logger=setup.tracker)
+    if sharded(setup.cfg):  # the runs train in shard processes; this runner's arrays gather them
+        runner = ShardedRunner(cfg=setup.cfg, periodic=periodic, build=build, make_periodic=periodic_callback, **args)
+    else:
+        runner = Runner(**args)
     (setup.output_dir / "config.yaml").write_text(yaml.safe_dump(setup.resolved, sort_keys=False))
     open_runs(setup, runner, tags)
     with stop_on_signals(runner):

@@ -171,7 +171,8 @@ class Runner:
 
     def __init__(self, *, env, agent: Agent, schedule: Any, episodes: Optional[int], seeds: np.ndarray,
                  env_seeds: list[int], steps: Optional[int] = None, callbacks: Iterable[Callback] = (),
-                 on_divergence: str = "stop_experiment", acting: Any = None, logger: Optional[Logger] = None):
+                 on_divergence: str = "stop_experiment", acting: Any = None, logger: Optional[Logger] = None,
+                 first_run: int = 0):
         if (episodes is None) == (steps is None):
             raise ValueError(f"give exactly one budget: episodes={episodes}, steps={steps}")
         self.env, self.agent, self.schedule = env, agent, schedule
@@ -180,6 +181,7 @@ class Runner:
         self.on_divergence = on_divergence  # "stop_run": mask a diverged run, the others go on
         self.acting = acting if acting is not None else Training(agent, schedule)
         self.logger = logger
+        self.first_run = first_run  # run 0's number in messages: a shard's runs keep the experiment's numbers
         self.stop_requested: Optional[int] = None  # a signal number, set by a handler
         self.failed: dict[int, str] = {}
         runs = len(self.seeds)
@@ -331,8 +333,8 @@ class Runner:
             if self.on_divergence != "stop_run":
                 raise err from None
             for k, e in zip(err.runs, err.episodes):
-                self.failed[k] = f"{err.quantity} is not finite in run {k} (episode {e})"
-                log.error("run %d stopped: %s", k, self.failed[k])
+                self.failed[k] = f"{err.quantity} is not finite in run {k + self.first_run} (episode {e})"
+                log.error("run %d stopped: %s", k + self.first_run, self.failed[k])
             self.live_R[err.runs] = False  # masked from now on, like a finished run
             self.callbacks.on_runs_failed(self, err.runs)
             if not self.live_R.any() and len(self.failed) == len(self.seeds):

@@ -21,3 +21,6 @@ runner:
   eval_every: 50
   eval_every_episodes: 20
   keep_best: true
+  # not in the article either: one shard process per core, each training its share of the runs
+  # from start to end (the same numbers as one process, faster; rl_lab/shards.py)
+  shards: null
