@@ -9,7 +9,7 @@ on every core at once, where ``agent.workers`` shares only DQN's gradient step a
 leaves the rest of each step to one process (``benchmarks/bench_dqn.py`` prints both).
 
 Run k's numbers do not depend on which runs share its batch (run k's streams come
-from seed + k; tested for every agent), so a shard over runs ``[lo, hi)`` is built
+from seed + k; each agent's tests check it), so a shard over runs ``[lo, hi)`` is built
 from ``runner.seed = seed + lo`` and ``runner.runs = hi - lo`` and computes exactly
 runs ``lo .. hi-1`` of the whole experiment: the curves, checks and agents equal
 those of ``runner.shards=1`` bit for bit (tested). One exception is
@@ -56,12 +56,13 @@ from rl_lab.runner import Interrupted, Runner, RunResult
 log = logging.getLogger(__name__)
 
 
+_POLL_S = 0.2  # how often the waiting main process looks at a stop signal and at its shards' health
+
+
 def _send(conn: Connection, message: tuple) -> None:
     # plain pickle: tensors go by value (torch's multiprocessing pickler would pass them as
     # shared-memory handles that need this process alive, and a shard leaves once it has sent)
     conn.send_bytes(pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL))
-
-_POLL_S = 0.2  # how often the waiting main process looks at a stop signal and at its shards' health
 
 
 def shard_bounds(runs: int, shards: int) -> list[tuple[int, int]]:
