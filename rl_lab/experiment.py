@@ -235,6 +235,7 @@ def experiment_tags(setup: Setup, overrides: list[str] | None, extra: dict[str, 
         "rl_lab.runs": str(cfg.runner.runs),
         "rl_lab.episodes": str(cfg.runner.episodes),
         "rl_lab.steps": str(cfg.runner.steps),
+        "rl_lab.shards": str(cfg.runner.shards),  # the processes it trained in (runner.shards, auto resolved)
         "rl_lab.overrides": " ".join(overrides or []),
         "rl_lab.output_dir": str(setup.output_dir.resolve()),
         "rl_lab.config_hash": setup.identity,

@@ -71,6 +71,7 @@ def test_two_shards_give_one_process_numbers_bit_for_bit(tmp_path, case, one_tor
         pytest.approx({k: v for k, v in one.summary.items() if k not in TIMING}, rel=0, abs=0, nan_ok=True)
     np.testing.assert_array_equal(two.eval_result.returns_RE, one.eval_result.returns_RE)
     assert histories(two_client, two.parent_run_id) == histories(one_client, one.parent_run_id)
+    assert two_client.get_run(two.parent_run_id).data.tags["rl_lab.shards"] == "2"
     assert [histories(two_client, r) for r in two.child_run_ids] == [histories(one_client, r) for r in one.child_run_ids]
     if case == "dqn":  # checks logged per run, each run's best agent kept
         checks = two_client.get_metric_history(two.parent_run_id, "periodic_eval_mean")
