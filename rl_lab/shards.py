@@ -105,10 +105,19 @@ class _Relay(Callback):
 
 class _Requests(Callback):
     """Answers the main process's checkpoint requests at an episode end (last in the list, so
-    the state includes what the other callbacks did at that episode end)."""
+    the state includes what the other callbacks did at that episode end), and keeps the
+    runner's last state when the loop ends, before the runner closes its env: the whole
+    checkpoint state where the env can snapshot itself, else the per-run arrays."""
 
     def __init__(self, conn: Connection, requests: Connection):
         self.conn, self.requests = conn, requests
+        self.final: Optional[dict] = None
+
+    def on_end(self, runner) -> None:
+        if hasattr(runner.env, "get_state") and hasattr(runner.env, "set_state"):
+            self.final = runner.checkpoint_state()
+        else:
+            self.final = {name: getattr(runner, name).copy() for name in PER_RUN}
 
     def on_episodes(self, runner, runs_K, episodes_K) -> None:
         while self.requests.poll():
@@ -125,7 +134,8 @@ def _train_shard(cfg: Any, lo: int, hi: int, conn: Connection, requests: Connect
     sub = shard_config(cfg, lo, hi)
     built = build(sub)
     periodic = make_periodic(sub, built, lambda check, count, returns_RM: _send(conn, ("check", check, count, returns_RM)))
-    callbacks = [cb for cb in (_Relay(conn, lo), periodic, _Requests(conn, requests)) if cb is not None]
+    answers = _Requests(conn, requests)
+    callbacks = [cb for cb in (_Relay(conn, lo), periodic, answers) if cb is not None]
     runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=sub.runner.episodes,
                     steps=sub.runner.steps, seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks,
                     on_divergence=sub.runner.on_divergence, first_run=lo)
@@ -139,12 +149,13 @@ def _train_shard(cfg: Any, lo: int, hi: int, conn: Connection, requests: Connect
             raise
         # every run of this shard stopped: the experiment goes on while another shard's runs play
         quantity, result = exc.quantity, runner.result()
-    final = runner.checkpoint_state()  # for a checkpoint after this (the main process's at_end one)
     if hasattr(built.agent, "close"):
         built.agent.close()
     state = {name: (v.detach().cpu() if isinstance(v, torch.Tensor) else v)
              for name, v in built.agent.state_dict().items()}
-    _send(conn, ("done", result, state, periodic.state_dict() if periodic is not None else None, final, quantity))
+    # the last state: the per-run arrays, and for a checkpoint after this (the main process's at_end one)
+    _send(conn, ("done", result, state, periodic.state_dict() if periodic is not None else None, answers.final,
+                 quantity))
 
 
 def _shard_main(cfg: Any, lo: int, hi: int, conn: Connection, requests: Connection, restore: Optional[dict],
