@@ -156,6 +156,30 @@ def test_per_run_clipping_equals_clip_grad_norm_per_run(net):
             assert torch.equal(stack.module_views(grad)[name][k], p.grad), (k, name)
 
 
+@pytest.mark.parametrize("runs", [2, 20])
+def test_batched_norms_equal_clip_grad_norm_of_each_run(runs):
+    """The per-parameter norms are one reduction over all runs' rows: at the RL Zoo PPO's 64 x 64
+    actor-critic sizes and at DQN's 2 x 128, each run's total equals torch's own clip_grad_norm_ on
+    that run's plain module bit for bit, and so do the clipped gradients."""
+    for module in (MLP(4, 2, hidden=[64, 64], activation="tanh"), MLP(4, 2, hidden=[128, 128], activation="relu")):
+        stack = StackedModule(module=module, num_runs=runs)
+        g = torch.Generator().manual_seed(runs)
+        grad = torch.randn(runs, stack.size, generator=g) * torch.logspace(-3, 1, runs).unsqueeze(1)
+        expected, clipped = [], []
+        for k in range(runs):
+            plain = copy.deepcopy(module)
+            for name, p in plain.named_parameters():
+                p.grad = stack.module_views(grad)[name][k].clone(memory_format=torch.contiguous_format)
+            expected.append(torch.nn.utils.clip_grad_norm_(plain.parameters(), max_norm=0.5).item())
+            clipped.append({name: p.grad for name, p in plain.named_parameters()})
+        total_R = clip_grad_norm_(stack, grad, 0.5)
+        assert total_R.tolist() == expected
+        assert min(expected) < 0.5 < max(expected)  # some runs clipped, some not
+        for k in range(runs):
+            for name, view in stack.module_views(grad).items():
+                assert torch.equal(view[k], clipped[k][name]), (runs, k, name)
+
+
 # ------------------------------------------------------------------ init
 @pytest.mark.parametrize("net", sorted(NETS))
 def test_init_is_per_run_batch_invariant_and_reproducible(net):
@@ -337,3 +361,30 @@ def test_the_batched_path_equals_vmap_per_run_for_losses_and_gradients():
         out = fast.run_forward(fast.views(flat), x)
     for k in range(R):  # and each run is the plain module with its weights
         np.testing.assert_allclose(out[k].numpy(), fast.run_module(flat, k)(x[k]).detach().numpy(), rtol=1e-5, atol=1e-6)
+
+
+# ------------------------------------------------------------------ narrow heads
+@pytest.mark.parametrize("outputs", [1, 2])
+def test_narrow_head_backward_matches_autograd_of_baddbmm(outputs):
+    """MLP.stacked_forward's head of 1 or 2 outputs backpropagates through NarrowLinear, whose dW
+    is computed the other way round: the forward is baddbmm's bit for bit, dX and db are equal
+    to autograd's of baddbmm, and dW is equal up to the kernel's summation order (on the
+    machine of benchmarks/bench_floor.py it is equal bit for bit too)."""
+    from rl_lab.agents.networks import NarrowLinear, stacked_head
+
+    g = torch.Generator().manual_seed(outputs)
+    x, w, b = torch.randn(4, 256, 64, generator=g), torch.randn(4, 64, outputs, generator=g), torch.randn(4, outputs, generator=g)
+    dz = torch.randn(4, 256, outputs, generator=g)
+    leaves = [t.clone().requires_grad_() for t in (x, w, b)]
+    out = stacked_head(*leaves)
+    assert out.grad_fn is not None and type(out.grad_fn).__name__ == "NarrowLinearBackward"
+    ours = torch.autograd.grad(out, leaves, dz)
+    ref_leaves = [t.clone().requires_grad_() for t in (x, w, b)]
+    ref_out = torch.baddbmm(ref_leaves[2].unsqueeze(1), ref_leaves[0], ref_leaves[1])
+    ref = torch.autograd.grad(ref_out, ref_leaves, dz)
+    assert torch.equal(out, ref_out)
+    assert torch.equal(ours[0], ref[0]) and torch.equal(ours[2], ref[2])  # dX, db
+    torch.testing.assert_close(ours[1], ref[1], rtol=1e-5, atol=1e-5)  # dW
+    with torch.no_grad():  # acting: plain baddbmm, the same numbers
+        assert torch.equal(stacked_head(x, w, b), ref_out)
+    assert NarrowLinear.apply(x, w, b).shape == (4, 256, outputs)

@@ -38,6 +38,47 @@ def activation_module(name: str) -> nn.Module:
     return ACTIVATIONS[name]()
 
 
+NARROW_HEAD = 2  # outputs up to which a stacked head takes NarrowLinear's backward
+
+
+class NarrowLinear(torch.autograd.Function):
+    """``x W + b`` for R runs (``x`` ``(R, B, I)``, ``W`` ``(R, I, O)``, ``b`` ``(R, O)``),
+    forward as ``baddbmm``, with autograd's backward of it except for dW: computed as
+    ``(dZ^T x)^T`` where autograd computes ``x^T dZ``. For a head of 1 or 2 outputs the
+    batched matrix product is several times faster that way round (an (O x B)(B x I)
+    product instead of (I x B)(B x O): 0.08 against 0.47 ms at PPO's 20 runs x 256 rows x 64
+    units, ``benchmarks/bench_floor.py``'s machine) and gave the same bits there for every
+    shape tried with O <= 3. It sums in the kernel's order for that orientation, so on another
+    CPU it may round dW's last bit differently. dX and db are autograd's own operations, but
+    for one output dX is ``dZ W^T`` as a broadcast product (each entry a single multiply)."""
+
+    @staticmethod
+    def forward(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(b.unsqueeze(1), x, w)
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        ctx.save_for_backward(inputs[0], inputs[1])
+
+    @staticmethod
+    def backward(ctx, dz: torch.Tensor):
+        x, w = ctx.saved_tensors
+        dx = None
+        if ctx.needs_input_grad[0]:  # one output: each dX entry is one product, the same multiply as bmm's, 10x faster
+            dx = dz * w.transpose(1, 2) if w.shape[-1] == 1 else torch.bmm(dz, w.transpose(1, 2))
+        dw = torch.bmm(dz.transpose(1, 2), x).transpose(1, 2) if ctx.needs_input_grad[1] else None
+        db = dz.sum(1) if ctx.needs_input_grad[2] else None
+        return dx, dw, db
+
+
+def stacked_head(x_RBI: torch.Tensor, w_RIO: torch.Tensor, b_RO: torch.Tensor) -> torch.Tensor:
+    """The last layer of a stacked forward: :class:`NarrowLinear` for a narrow head under
+    autograd, else one ``baddbmm`` (the same forward either way)."""
+    if torch.is_grad_enabled() and w_RIO.shape[-1] <= NARROW_HEAD < w_RIO.shape[-2] and w_RIO.requires_grad:
+        return NarrowLinear.apply(x_RBI, w_RIO, b_RO)
+    return torch.baddbmm(b_RO.unsqueeze(1), x_RBI, w_RIO)
+
+
 def _trunk(n_inputs: int, hidden: Sequence[int]) -> nn.ModuleList:
     sizes = [n_inputs, *hidden]
     return nn.ModuleList(nn.Linear(i, o) for i, o in zip(sizes[:-1], sizes[1:]))
@@ -74,7 +115,7 @@ class MLP(nn.Module):
         h = x_RBI
         for i in range(len(self.trunk)):
             h = self.act.forward(torch.baddbmm(p[f"trunk.{i}.bias"].unsqueeze(1), h, p[f"trunk.{i}.weight"]))
-        return torch.baddbmm(p["head.bias"].unsqueeze(1), h, p["head.weight"])
+        return stacked_head(h, p["head.weight"], p["head.bias"])
 
 
 class QNetwork(MLP):

@@ -533,14 +533,15 @@ def clip_grad_norm_(stack: StackedModule, grad_RP: torch.Tensor, max_norm: float
     the 2-norm of the per-parameter 2-norms, then ``g <- g min(max_norm / (norm + 1e-6), 1)``.
     Returns the per-run norms ``(R,)`` before clipping.
 
-    The norms are taken with torch's own ``torch._foreach_norm`` (what clip_grad_norm_
-    calls) on each run's parameters in the module's layout, so each run's norm is summed
-    in the same order as for a plain module and the result is the same bit for bit."""
+    Each parameter's norms, one per run, come from one reduction over its ``(R, n)`` rows in
+    the module's layout, and the total from one over the ``(R, parameters)`` norms: each
+    reduces every run's contiguous row on its own, with the same bits as the per-tensor
+    ``torch._foreach_norm`` that clip_grad_norm_ calls (tested against it), in a handful of
+    calls instead of one per run and parameter."""
     R = grad_RP.shape[0]
-    parts = [v.contiguous() for v in stack.module_views(grad_RP).values()]
-    runs = [p.unbind(0) for p in parts]  # one call per parameter, not one indexing per run and parameter
-    norms_RN = torch.stack(torch._foreach_norm([r[k] for k in range(R) for r in runs])).view(R, len(parts))
-    total_R = torch.stack(torch._foreach_norm(list(norms_RN.unbind(0))))
+    norms_RN = torch.stack([torch.linalg.vector_norm(v.contiguous().view(R, -1), dim=1)
+                            for v in stack.module_views(grad_RP).values()], dim=1)
+    total_R = torch.linalg.vector_norm(norms_RN, dim=1)
     coef_R = torch.clamp(max_norm / (total_R + 1e-6), max=1.0)
     grad_RP.mul_(coef_R.unsqueeze(1))
     return total_R
