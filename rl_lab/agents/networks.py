@@ -45,11 +45,11 @@ class NarrowLinear(torch.autograd.Function):
     """``x W + b`` for R runs (``x`` ``(R, B, I)``, ``W`` ``(R, I, O)``, ``b`` ``(R, O)``),
     forward as ``baddbmm``, with autograd's backward of it except for dW: computed as
     ``(dZ^T x)^T`` where autograd computes ``x^T dZ``. For a head of 1 or 2 outputs the
-    batched matrix product is several times faster that way round (an (O x B)(B x I)
-    product instead of (I x B)(B x O): 0.08 against 0.47 ms at PPO's 20 runs x 256 rows x 64
-    units, ``benchmarks/bench_floor.py``'s machine) and gave the same bits there for every
-    shape tried with O <= 3. It sums in the kernel's order for that orientation, so on another
-    CPU it may round dW's last bit differently. dX and db are autograd's own operations, but
+    batched matrix product is several times faster that way round, an (O x B)(B x I) product
+    instead of (I x B)(B x O) (README, Figures: the PPO rows), and on the machine measured there
+    it gave the same bits for every shape tried with O <= 3 (not for O = 4 to 8, hence
+    :data:`NARROW_HEAD`). It sums in the kernel's order for that orientation, so another CPU
+    may round dW's last bit differently. dX and db are autograd's own operations, except that
     for one output dX is ``dZ W^T`` as a broadcast product (each entry a single multiply)."""
 
     @staticmethod
@@ -64,7 +64,7 @@ class NarrowLinear(torch.autograd.Function):
     def backward(ctx, dz: torch.Tensor):
         x, w = ctx.saved_tensors
         dx = None
-        if ctx.needs_input_grad[0]:  # one output: each dX entry is one product, the same multiply as bmm's, 10x faster
+        if ctx.needs_input_grad[0]:  # one output: each dX entry is one product, the multiply bmm would make
             dx = dz * w.transpose(1, 2) if w.shape[-1] == 1 else torch.bmm(dz, w.transpose(1, 2))
         dw = torch.bmm(dz.transpose(1, 2), x).transpose(1, 2) if ctx.needs_input_grad[1] else None
         db = dz.sum(1) if ctx.needs_input_grad[2] else None

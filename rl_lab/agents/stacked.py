@@ -535,9 +535,11 @@ def clip_grad_norm_(stack: StackedModule, grad_RP: torch.Tensor, max_norm: float
 
     Each parameter's norms, one per run, come from one reduction over its ``(R, n)`` rows in
     the module's layout, and the total from one over the ``(R, parameters)`` norms: each
-    reduces every run's contiguous row on its own, with the same bits as the per-tensor
-    ``torch._foreach_norm`` that clip_grad_norm_ calls (tested against it), in a handful of
-    calls instead of one per run and parameter."""
+    reduces every run's contiguous row on its own, in a handful of calls instead of one per
+    run and parameter. On one torch thread (the policy agents' default) that is the same bits
+    as the per-tensor ``torch._foreach_norm`` that clip_grad_norm_ calls (tested against it);
+    with several threads torch may split a long reduction between them in either form, and
+    the two can then round differently."""
     R = grad_RP.shape[0]
     norms_RN = torch.stack([torch.linalg.vector_norm(v.contiguous().view(R, -1), dim=1)
                             for v in stack.module_views(grad_RP).values()], dim=1)
