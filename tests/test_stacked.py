@@ -370,7 +370,7 @@ def test_narrow_head_backward_matches_autograd_of_baddbmm(outputs):
     is computed the other way round: the forward is baddbmm's bit for bit, dX and db are equal
     to autograd's of baddbmm, and dW is equal up to the kernel's summation order (on the
     machine of benchmarks/bench_floor.py it is equal bit for bit too)."""
-    from rl_lab.agents.networks import NarrowLinear, stacked_head
+    from rl_lab.agents.networks import stacked_head
 
     g = torch.Generator().manual_seed(outputs)
     x, w, b = torch.randn(4, 256, 64, generator=g), torch.randn(4, 64, outputs, generator=g), torch.randn(4, outputs, generator=g)
@@ -387,4 +387,3 @@ def test_narrow_head_backward_matches_autograd_of_baddbmm(outputs):
     torch.testing.assert_close(ours[1], ref[1], rtol=1e-5, atol=1e-5)  # dW
     with torch.no_grad():  # acting: plain baddbmm, the same numbers
         assert torch.equal(stacked_head(x, w, b), ref_out)
-    assert NarrowLinear.apply(x, w, b).shape == (4, 256, outputs)
