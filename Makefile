@@ -5,30 +5,38 @@ PYTHON ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: run test e2e bench install clean
+.PHONY: run test e2e bench install install-test clean
 
-$(STAMP): pyproject.toml constraints.txt plugins/rl-lab-sarsa/pyproject.toml
+# what running needs: rl-lab and its dependencies, pinned by constraints.txt
+$(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade "pip>=24"
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test]"
-	$(BIN)/python -m pip install --quiet -c constraints.txt -e plugins/rl-lab-sarsa
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e .
 	touch $(STAMP)
 
+# the test stack on top (pytest, the launchers, PostgreSQL's driver, Playwright, Optuna) and the example plugin
+$(TEST_STAMP): $(STAMP) plugins/rl-lab-sarsa/pyproject.toml
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test]" -e plugins/rl-lab-sarsa
+	touch $(TEST_STAMP)
+
 install: $(STAMP)
+
+install-test: $(TEST_STAMP)
 
 run: $(STAMP)
 	$(BIN)/rl-lab $(ARGS)
 
 # -n auto: one pytest worker per core (pytest-xdist); the tests share no state but their tmp dirs
-test: $(STAMP)
+test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -n auto -m "not e2e" $(ARGS)
 
 # the slow end-to-end tests against real services (needs Debian's postgresql and chromium; .ci/run installs them)
-e2e: $(STAMP)
+e2e: $(TEST_STAMP)
 	$(BIN)/python -m pytest -n auto -m e2e $(ARGS)
 
-bench: $(STAMP)
+bench: $(TEST_STAMP)
 	$(BIN)/python benchmarks/bench_foundation.py
 	$(BIN)/python benchmarks/bench_dpoac.py
 

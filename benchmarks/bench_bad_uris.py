@@ -2,7 +2,7 @@
 
     python benchmarks/bench_bad_uris.py
 
-For each case it times the start-up check alone (``rl_lab.tracking.check_uri``, in this
+For each case it times the start-up check alone (``rl_lab.mlflow_store.check_uri``, in this
 process) and the whole ``rl-lab`` command (imports included) until it exits, and prints a
 table: the case, both times, and the one line the command printed. The services the cases
 need run for real on loopback: a PostgreSQL cluster (Debian's ``postgresql``), an
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pandas as pd  # noqa: E402
 
 from rl_lab.config import ConfigError  # noqa: E402
-from rl_lab.tracking import check_uri  # noqa: E402
+from rl_lab.mlflow_store import check_uri  # noqa: E402
 from tests.conftest import rl_lab_cli  # noqa: E402
 from tests.postgres import PostgresCluster  # noqa: E402
 from tests.servers import MlflowServer, free_port  # noqa: E402

@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mlflow.tracking import MlflowClient  # noqa: E402
 
-from rl_lab.tracking import EPISODE_METRICS  # noqa: E402
+from rl_lab.mlflow_store import EPISODE_METRICS  # noqa: E402
 from tests.servers import MlflowServer  # noqa: E402
 from tests.test_outage import start_rl_lab, wait_for_first_points  # noqa: E402
 

@@ -12,6 +12,10 @@ defaults:
   - optional experiment: null   # named presets, conf/experiment/*.yaml
 
 hydra:
+  callbacks:
+    # an output folder that cannot be made or written: one line naming hydra.run.dir (or hydra.sweep.dir)
+    output_dir_check:
+      _target_: rl_lab.cli.OutputDirCheck
   job:
     name: rl-lab
     chdir: false

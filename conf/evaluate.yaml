@@ -11,6 +11,10 @@ defaults:
   - _self_
 
 hydra:
+  callbacks:
+    # an output folder that cannot be made or written: one line naming hydra.run.dir (or hydra.sweep.dir)
+    output_dir_check:
+      _target_: rl_lab.cli.OutputDirCheck
   job:
     name: rl-lab-evaluate
     chdir: false

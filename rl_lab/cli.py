@@ -11,9 +11,11 @@ import logging
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
+from hydra.experimental.callback import Callback as HydraCallback
 from hydra.types import RunMode
 from omegaconf import DictConfig, OmegaConf
 from threadpoolctl import threadpool_limits
@@ -22,20 +24,38 @@ from rl_lab.agents.base import DivergenceError
 from rl_lab.callbacks.pruning import Pruned
 from rl_lab.checkpoint import CheckpointError
 from rl_lab.runner import Interrupted
-from rl_lab.config import ConfigError, register_configs, to_object
+from rl_lab.config import ConfigError, apply_typed_budget, register_configs, to_object
 from rl_lab import registry
 from rl_lab.registry import PluginLoadError, RegistryError
 
 log = logging.getLogger("rl_lab")
 
-register_configs()
-try:  # hydra/sweeper=optuna. Hydra finds plugins by scanning the hydra_plugins namespace with pkgutil, which
-    # misses the packages of an editable install (`pip install -e .`): register its config and class by hand
-    from hydra_plugins.rl_lab_optuna_sweeper import ensure_registered as _register_optuna_sweeper
-except ImportError:
-    pass
-else:
-    _register_optuna_sweeper()
+register_configs()  # hydra/sweeper=optuna: Hydra finds it by scanning the hydra_plugins namespace
+
+
+class OutputDirCheck(HydraCallback):
+    """A Hydra callback (``hydra.callbacks`` in conf/config.yaml and conf/evaluate.yaml): the
+    output folder is made before Hydra makes it, so that one it cannot make or write is one
+    line naming the key, not Hydra's traceback from inside its job runner."""
+
+    def on_run_start(self, config: DictConfig, **kwargs: Any) -> None:
+        check_output_dir("hydra.run.dir", config.hydra.run.dir)
+
+    def on_multirun_start(self, config: DictConfig, **kwargs: Any) -> None:
+        check_output_dir("hydra.sweep.dir", config.hydra.sweep.dir)
+
+
+def check_output_dir(key: str, path: str) -> None:
+    """Make ``path`` (and its parents) and check it is writable; else exit 2 with one line."""
+    try:
+        Path(path).mkdir(parents=True, exist_ok=True)
+        problem = None if os.access(path, os.W_OK | os.X_OK) else "it is not writable"
+    except OSError as exc:
+        problem = f"it cannot be made: {exc.strerror or exc}"
+    if problem is not None:
+        print(f"{Path(sys.argv[0]).name}: error: {key}={path}: {problem}; choose a folder you can write "
+              f"(e.g. {key}=outputs/mine)", file=sys.stderr)
+        sys.exit(2)
 
 
 def job_threads(requested: int | None) -> int:
@@ -91,6 +111,7 @@ def format_summary(report, cfg) -> str:
         f"{s['final_return_ci_high']:.1f}], IQM {s['final_return_iqm']:.1f}",
         f"  wall time {s['wall_time_s']:.1f} s, {s['env_steps']:.0f} env steps ({s['env_steps_per_s']:.0f}/s)",
     ]
+    lines += [f"  {note}" for note in report.notes]
     if report.result.failed:
         lines.append(f"  {len(report.result.failed)} run(s) stopped, not averaged: " + "; ".join(report.result.failed.values()))
     if not getattr(registry.agents.load(cfg.agent.name), "uses_epsilon", True):
@@ -136,7 +157,8 @@ def format_summary(report, cfg) -> str:
 def mlflow_lines(tracking, report) -> list[str]:
     """Where the runs are, the UI link that opens their table, and any writes still to send."""
     from rl_lab.outbox import redact
-    from rl_lab.tracking import SERVER_SCHEMES, runs_table_url
+    from rl_lab.mlflow_store import SERVER_SCHEMES
+    from rl_lab.tracking import runs_table_url
 
     uri = redact(tracking.uri)  # a summary is pasted into chats and issues: no passwords
     lines = [f"  MLflow: experiment {tracking.experiment!r}, parent run {report.parent_run_id} ({uri})"]
@@ -201,8 +223,9 @@ def main(cfg: DictConfig) -> float:
     from rl_lab.experiment import run_experiment
 
     try:
-        cfg_obj = to_object(cfg)
         output_dir, overrides, tags, reporter = _hydra_context()
+        apply_typed_budget(cfg, overrides)
+        cfg_obj = to_object(cfg)
         cap = getattr(registry.agents.load(cfg_obj.agent.name), "max_threads", None)
         tags["rl_lab.threads"] = str(limit_threads(cfg_obj.runner.threads, cap))
         keep_freed_memory()

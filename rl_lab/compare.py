@@ -150,7 +150,7 @@ def pooled_curve(frames: Sequence[pd.DataFrame], x: str, confidence: float) -> t
 
 
 def compare(args: dict[str, Any]) -> dict[str, Any]:
-    from rl_lab.tracking import RetryingClient, prepare_uri
+    from rl_lab.mlflow_store import RetryingClient, prepare_uri
 
     client = RetryingClient(prepare_uri(args["tracking_uri"]))
     parents = find_parents(client, args["experiment"], args)

@@ -222,9 +222,36 @@ def gymnasium_spec(env_id: str) -> gymnasium.envs.registration.EnvSpec:
             raise ConfigError(f"env.id={env_id!r}: module {module!r} does not import ({exc})") from None
     if name in gymnasium.registry:
         return gymnasium.registry[name]
+    namespace = name.split("/")[0] if "/" in name else None
+    if namespace is not None and not any(spec.namespace == namespace for spec in gymnasium.registry.values()):
+        return _spec_from_namespace_package(env_id, name, namespace)
     close = difflib.get_close_matches(name, list(gymnasium.registry), n=5, cutoff=0.5)
     hint = f"closest: {', '.join(close)}" if close else "see gymnasium.pprint_registry()"
     raise ConfigError(f"env.id={env_id!r} is not a registered Gymnasium id; {hint}")
+
+
+# Gymnasium namespaces whose ids a package registers when it is imported: (module, install command)
+NAMESPACE_PACKAGES = {"ALE": ("ale_py", "pip install ale-py")}
+
+
+def _spec_from_namespace_package(env_id: str, name: str, namespace: str) -> gymnasium.envs.registration.EnvSpec:
+    """The spec of an id whose namespace no imported package registered yet: a known package's
+    (ALE: ale-py) is imported to register it, or named with its install command if missing."""
+    import importlib
+
+    if namespace not in NAMESPACE_PACKAGES:
+        raise ConfigError(f"env.id={env_id!r}: no installed package registers the {namespace}/ namespace; install the "
+                          f"one that provides it and import it through the id: env.id=<module>:{name}")
+    module, install = NAMESPACE_PACKAGES[namespace]
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        raise ConfigError(f"env.id={env_id!r} needs {module.replace('_', '-')}, which is not installed "
+                          f"(it registers the {namespace}/ ids): {install}") from None
+    if name not in gymnasium.registry:
+        raise ConfigError(f"env.id={env_id!r} is not among the {namespace}/ ids that {module} registers; see "
+                          f"gymnasium.pprint_registry()")
+    return gymnasium.registry[name]
 
 
 @dataclass
@@ -389,6 +416,10 @@ class DQNConfig(AgentConfig):
         if self.hidden is not None and "hidden" not in self.network:
             return [("hidden", f"is a shorthand for agent.network.hidden, but agent.network ({target}) has no "
                                "hidden; set that network's own arguments under agent.network")]
+        if self.batch_size > self.buffer_size:
+            return [("batch_size", f"{self.batch_size} is larger than agent.buffer_size={self.buffer_size}: minibatches "
+                                   "are drawn from a run's replay buffer, which would never hold one, so the agent would "
+                                   "never learn; use agent.batch_size <= agent.buffer_size")]
         return []
 
 
@@ -558,8 +589,8 @@ class RunnerConfig:
 
     def check(self) -> list[tuple[str, str]]:
         if (self.episodes is None) == (self.steps is None):
-            return [("steps", f"{self.steps} and runner.episodes={self.episodes}: give exactly one budget per run "
-                     "(runner.steps=N runner.episodes=null, or runner.episodes=E)")]
+            return [("steps", f"{self.steps} and runner.episodes={self.episodes}: give exactly one budget per run, "
+                     "runner.steps=N or runner.episodes=E (the one given on the command line replaces a preset's)")]
         if self.stop_learning_at is not None and self.eval_every == 0:
             return [("stop_learning_at", f"{self.stop_learning_at} needs periodic checks: set runner.eval_every > 0")]
         if self.eval_epsilon > 0 and self.eval_every == 0:
@@ -647,10 +678,26 @@ SCHEMAS: dict[str, dict[str, type]] = {
 }
 
 
+def share_config_store_in_copies(store_class: type) -> None:
+    """Deep copies of Hydra's ConfigStore singleton are the singleton itself.
+
+    Hydra 1.3's ``CachingConfigRepository`` deep-copies its repository, and the repository's
+    structured-config source holds the ConfigStore, so every copy copies every stored schema:
+    ``rl-lab --help`` made 111 such copies (hydra-ecosystem/hydra#1543; upstream's #2928 makes
+    the source fetch the singleton instead of holding it). The copy exists so that
+    ``initialize_sources`` cannot change the original's source list; no caller changes the
+    store through a copy (``ConfigStore.load`` hands out deep copies of its nodes), so sharing
+    it changes no composed config (tests/test_config.py: ``--cfg job`` with and without it, and
+    every stored node before and after composing).
+    """
+    store_class.__deepcopy__ = lambda self, memo: self  # type: ignore[attr-defined]
+
+
 def register_configs() -> None:
     """Store the root schema and every group schema in Hydra's ConfigStore."""
     from hydra.core.config_store import ConfigStore
 
+    share_config_store_in_copies(ConfigStore)
     cs = ConfigStore.instance()
     cs.store(name="rl_lab_schema", node=RLLabConfig)
     cs.store(name="rl_lab_evaluate_schema", node=EvaluateAppConfig)
@@ -672,6 +719,23 @@ def _reject_unknown_keys(node: Any, obj: Any, path: str = "") -> None:
                 f"({type(obj).__name__}); known: {', '.join(sorted(fields))}"
             )
         _reject_unknown_keys(node[key], getattr(obj, key), f"{path}{key}.")
+
+
+BUDGET_KEYS = ("runner.episodes", "runner.steps")
+
+
+def apply_typed_budget(cfg: DictConfig, overrides: list[str]) -> None:
+    """The budget typed on the command line wins: ``runner.steps=N`` alone sets the composed
+    ``runner.episodes`` (a default's or a preset's) to null, and ``runner.episodes=E`` alone the
+    composed ``runner.steps``. Both typed (neither null) stay for :meth:`RunnerConfig.check`
+    to refuse. ``overrides``: the job's override strings (``hydra.overrides.task``)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    typed = {o.key_or_group for o in OverridesParser.create().parse_overrides(overrides)
+             if o.key_or_group in BUDGET_KEYS and not o.is_delete() and o.value() is not None}
+    if len(typed) == 1 and "runner" in cfg:
+        other = next(k for k in BUDGET_KEYS if k not in typed).split(".")[1]
+        cfg.runner[other] = None
 
 
 def to_object(cfg: DictConfig) -> Any:

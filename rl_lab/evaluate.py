@@ -84,7 +84,7 @@ def resolve_source(source: str, tracking_uri: str, workdir: Path) -> Source:
         return Source(training_config(path / "config.yaml"), _agent_files(path / "agents"), run_id)
     from mlflow.exceptions import MlflowException
 
-    from rl_lab.tracking import RetryingClient, prepare_uri
+    from rl_lab.mlflow_store import RetryingClient, prepare_uri
 
     client = RetryingClient(prepare_uri(tracking_uri))
     try:
@@ -192,14 +192,13 @@ def run_evaluation(app: EvaluateAppConfig, *, output_dir: Path) -> dict[str, Any
 def _log(app, cfg, source, pooled, artifacts) -> None:
     from mlflow.entities import Metric
 
-    from rl_lab.tracking import MlflowTracker, RetryingClient, prepare_uri
+    from rl_lab.mlflow_store import RetryingClient, ensure_experiment, prepare_uri
 
     client = RetryingClient(prepare_uri(app.tracking.uri))
     run_id = source.run_id if source is not None else None
     finish = False
     if run_id is None:
-        tracker = MlflowTracker(app.tracking, 1)
-        run = client.create_run(tracker._experiment_id(), run_name=f"evaluate-{cfg.env.label()}-{cfg.agent.name}",
+        run = client.create_run(ensure_experiment(client, app.tracking), run_name=f"evaluate-{cfg.env.label()}-{cfg.agent.name}",
                                 tags={"rl_lab.mode": "evaluate", "rl_lab.env": cfg.env.name, "rl_lab.agent": cfg.agent.name})
         run_id, finish = run.info.run_id, True
     now = 0

@@ -19,14 +19,14 @@ import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional
+from typing import TYPE_CHECKING, Any, Optional
 
 import gymnasium
 import numpy as np
 import yaml
 
-from rl_lab import aggregate, registry
 from rl_lab import checkpoint as ckpt
+from rl_lab import registry
 from rl_lab.agents.base import Agent
 from rl_lab.callbacks.base import Callback, instantiate_callbacks
 from rl_lab.callbacks.checkpoint import CheckpointCallback
@@ -36,13 +36,16 @@ from rl_lab.callbacks.pruning import Pruned, PruningCallback
 from rl_lab.callbacks.tracking import TrackingCallback
 from rl_lab.config import ConfigError, RLLabConfig
 from rl_lab.resume import Resume, RunLock, find_resume
-from rl_lab.runner import Runner, RunResult, evaluate, sigterm_deferred, sigterm_interrupts, stop_on_signals
+from rl_lab.runner import (Runner, RunResult, ctrl_c_interrupts, evaluate, sigterm_deferred, sigterm_interrupts,
+                           stop_on_signals)
 from rl_lab.saving import save_agents
 from rl_lab.schedules import make_schedule
 from rl_lab.seeding import eval_seeds, run_seeds, run_streams, sub_env_seeds
 from rl_lab.shards import ShardedRunner, shard_count, sharded
-from rl_lab.summary import Summary
 from rl_lab.tracking import flatten, git_commit, make_tracker
+
+if TYPE_CHECKING:  # imported where it is used, after training (scipy, pandas)
+    from rl_lab.summary import Summary
 
 log = logging.getLogger(__name__)
 
@@ -154,12 +157,29 @@ def make_eval_agent(cfg: RLLabConfig, env, runs: int) -> Any:
     return make_agent(cfg, env, [np.random.default_rng(0) for _ in range(runs)])
 
 
+def check_memory(cfg: RLLabConfig, runs: int) -> None:
+    """Refuse an experiment whose arrays would not fit in free memory, before they are made
+    (:mod:`rl_lab.resources`); the spaces come from one probe sub-env."""
+    from rl_lab.resources import check_memory as check
+
+    agent_cls = registry.agents.load(cfg.agent.name)
+    probe = make_env(cfg.env, 1)
+    try:
+        space = probe.single_observation_space
+        check_action_space(cfg, agent_cls, probe.single_action_space)
+        check(dataclasses.replace(cfg, runner=dataclasses.replace(cfg.runner, runs=runs)), agent_cls, space,
+              probe.single_action_space, with_space_bounds(cfg.env, space))
+    finally:
+        probe.close()
+
+
 def build(cfg: RLLabConfig, *, runs: int | None = None) -> Built:
     """Env, agent and schedule for all runs; raises before anything is logged."""
     runs = cfg.runner.runs if runs is None else runs
     # load both factories first: an unknown name must fail before any construction
     registry.envs.load(cfg.env.name)
     registry.agents.load(cfg.agent.name)
+    check_memory(cfg, runs)
     schedule = make_schedule(cfg.schedule)
     seeds = run_seeds(cfg.runner.seed, runs)
     _, agent_rngs = run_streams(seeds)
@@ -194,13 +214,17 @@ class Setup:
     lock: RunLock
     user_callbacks: list[Callback]
     reporter: Any = None  # a search trial's intermediate values (rl_lab.callbacks.pruning), or None
+    checkpoints: Optional[CheckpointCallback] = None  # None: the env cannot snapshot itself
 
 
 def with_shard_count(cfg: RLLabConfig) -> RLLabConfig:
     """The config with ``runner.shards`` as a number (``null``: auto, see :func:`rl_lab.shards.shard_count`)."""
-    from rl_lab.agents.workers import job_cores  # torch, which the agent loads anyway
+    cores = None
+    if cfg.runner.shards is None:  # only auto needs the job's cores (torch's count outside the CLI)
+        from rl_lab.agents.workers import job_cores
 
-    shards, why = shard_count(cfg, job_cores())
+        cores = job_cores()
+    shards, why = shard_count(cfg, cores)
     if shards > 1 or cfg.runner.shards is None:
         log.info("runner.shards=%d (%s)", shards, why)
     return dataclasses.replace(cfg, runner=dataclasses.replace(cfg.runner, shards=shards))
@@ -210,19 +234,24 @@ def set_up(cfg: RLLabConfig, *, output_dir: Path, resolved: dict[str, Any], repo
     """Build everything and find the checkpoint to resume; takes the run lock."""
     cfg = with_shard_count(cfg)
     built = build(cfg)
+    tracker = None
     try:
         user_callbacks = instantiate_callbacks(cfg.runner.callbacks)
         tracker = make_tracker(cfg.tracking, cfg.runner.log_every)
         identity = ckpt.config_hash(resolved)
         resume = find_resume(cfg.runner.resume, resolved, identity, tracker, cfg.tracking.uri)
+        # a resumed experiment keeps its first home: outputs, checkpoints, MLflow runs
+        output_dir = resume.output_dir if resume else Path(output_dir)
+        output_dir.mkdir(parents=True, exist_ok=True)
+        lock = RunLock(output_dir)  # tells a later auto-resume that this experiment is running
     except Exception:
         built.env.close()
+        if tracker is not None:
+            tracker.close()  # its writer process, which created nothing yet
         raise
-    # a resumed experiment keeps its first home: outputs, checkpoints, MLflow runs
-    output_dir = resume.output_dir if resume else Path(output_dir)
-    output_dir.mkdir(parents=True, exist_ok=True)
-    lock = RunLock(output_dir)  # tells a later auto-resume that this experiment is running
-    return Setup(cfg, resolved, built, tracker, identity, resume, output_dir, lock, user_callbacks, reporter)
+    setup = Setup(cfg, resolved, built, tracker, identity, resume, output_dir, lock, user_callbacks, reporter)
+    setup.checkpoints = checkpoint_callback(setup)
+    return setup
 
 
 def experiment_tags(setup: Setup, overrides: list[str] | None, extra: dict[str, str] | None) -> dict[str, str]:
@@ -271,10 +300,10 @@ def make_callbacks(setup: Setup) -> tuple[list[Callback], Optional[EvalCallback]
 
     periodic = periodic_callback(cfg, built, on_check)
     if sharded(cfg):  # the checks run in the shards (rl_lab.shards); no user callbacks there yet
-        callbacks = [TrackingCallback(setup.tracker), pruning, progress_callback(rc.progress), checkpoint_callback(setup)]
+        callbacks = [TrackingCallback(setup.tracker), pruning, progress_callback(rc.progress), setup.checkpoints]
     else:
         callbacks = [TrackingCallback(setup.tracker), periodic, pruning, progress_callback(rc.progress),
-                     *setup.user_callbacks, checkpoint_callback(setup)]
+                     *setup.user_callbacks, setup.checkpoints]
     return [cb for cb in callbacks if cb is not None], periodic
 
 
@@ -325,8 +354,6 @@ def open_runs(setup: Setup, runner: Runner, tags: dict[str, str]) -> None:
         run_name = cfg.tracking.run_name or f"{env_label(cfg.env)}-{cfg.agent.name}-{cfg.schedule.name}"
         tracker.start(params=flatten(setup.resolved), tags=tags, run_name=run_name, seeds=setup.built.seeds,
                       result_arrays=runner, output_dir=setup.output_dir)
-    if tracker.parent_run_id:
-        (setup.output_dir / "mlflow_run_id").write_text(tracker.parent_run_id + "\n")
 
 
 def fit(setup: Setup, tags: dict[str, str]) -> Trained:
@@ -357,6 +384,8 @@ class Selected:
 def evaluate_and_select(setup: Setup, trained: Trained) -> Selected:
     """Greedy evaluation of the final agents and, with periodic checks, of each run's best
     one, on the same fresh seeds; picks the agents to save."""
+    from rl_lab.summary import Summary  # scipy and pandas: after training, not before its first step
+
     cfg, built, rc = setup.cfg, setup.built, setup.cfg.runner
     summary = Summary(trained.result, runner=rc, threshold=solved_return(cfg))
     limit = time_limit(cfg.env)
@@ -398,12 +427,14 @@ class Report:
     value_slice_path: Path | None = None
     experiment_id: str | None = None  # the MLflow experiment's id (for the UI link)
     tracking_pending: Path | None = None  # writes the tracking server never got (send: rl-lab-sync)
+    notes: list[str] = dataclasses.field(default_factory=list)  # defaults the agent chose (Agent.notes)
 
 
 def value_slice(cfg: RLLabConfig, built: Built, output_dir: Path) -> Path | None:
     """V(s) = max_a Q(s, a) along one observation component, the others at 0 (agents with Q values)."""
     if not cfg.runner.value_slice or type(built.agent).q_values is Agent.q_values:
         return None
+    from rl_lab import aggregate
     index = cfg.runner.value_slice_index
     if index is None:
         index = getattr(cfg.env, "angle_index", None) or 0
@@ -447,6 +478,8 @@ def saved_agent_files(setup: Setup, selected: Selected) -> tuple[list[Path], lis
 
 def report(setup: Setup, trained: Trained, selected: Selected) -> Report:
     """Agents, curves and plots on disk; summary, artifacts and final statuses in MLflow."""
+    from rl_lab import aggregate  # pandas, scipy, matplotlib: only once training is done
+
     cfg, out, summary = setup.cfg, setup.output_dir, selected.summary
     agent_paths, artifacts = saved_agent_files(setup, selected)
     curves_path = out / "curves.csv"
@@ -470,7 +503,7 @@ def report(setup: Setup, trained: Trained, selected: Selected) -> Report:
                   plot_path=plot_path, curves_path=curves_path, parent_run_id=setup.tracker.parent_run_id,
                   child_run_ids=list(setup.tracker.run_ids), eval_result=selected.eval_result,
                   agent_paths=agent_paths, value_slice_path=slice_path, experiment_id=setup.tracker.experiment_id,
-                  tracking_pending=setup.tracker.pending_path)
+                  tracking_pending=setup.tracker.pending_path, notes=list(setup.built.agent.notes))
 
 
 # ----------------------------------------------------------------- the experiment
@@ -502,12 +535,13 @@ def run_experiment(cfg: RLLabConfig, *, output_dir: str | Path, resolved: dict[s
     ``reporter``: a search trial's (``hydra.sweeper.pruner``), told intermediate values;
     when it prunes, :class:`~rl_lab.callbacks.pruning.Pruned` ends the experiment."""
     setup = set_up(cfg, output_dir=Path(output_dir), resolved=resolved, reporter=reporter)
-    saved = setup.output_dir / ckpt.NAME
+    latest = setup.checkpoints.latest if setup.checkpoints is not None else lambda: None
     with setup.lock, runs_marked_on_failure(setup.tracker), checkpoint_removed_when_pruned(setup.output_dir), \
-            sigterm_interrupts(lambda: str(saved) if saved.exists() else None):
-        trained = fit(setup, experiment_tags(setup, overrides, extra_tags))
-        selected = evaluate_and_select(setup, trained)
-        with sigterm_deferred("the report"):  # it writes the final statuses: finished beats half-written
-            result = report(setup, trained, selected)
+            sigterm_interrupts(latest):
+        with ctrl_c_interrupts(latest):  # after training, a re-run continues from its end
+            trained = fit(setup, experiment_tags(setup, overrides, extra_tags))
+            selected = evaluate_and_select(setup, trained)
+            with sigterm_deferred("the report"):  # it writes the final statuses: finished beats half-written
+                result = report(setup, trained, selected)
     ckpt.remove(setup.output_dir)  # finished: the saved agents are what stays
     return result

@@ -3,17 +3,14 @@
 The training thread never waits for a tracking server: every write after the
 runs are created (metric batches, tags, artifacts, final statuses) is an
 *operation* put into an :class:`Outbox`, and one sender thread sends them in
-order. (A local sqlite store is written from the training thread itself, in the
-same order: it has no outages to ride out, and a sender thread running
-SQLAlchemy would take Python's GIL from training.) While
-the server is away the sender keeps retrying the oldest operation with
-backoff and training goes on; the operations wait in memory (bounded by
-``tracking.queue_points`` metric points: a full queue makes training wait
-rather than drop points) and in every checkpoint
-(:meth:`Outbox.pending`). At the end the tracker waits up to
-``tracking.drain_timeout_s`` for the server; what is still unsent then is
-written to ``tracking_pending.json`` in the experiment's output dir, and
-``rl-lab-sync`` (:mod:`rl_lab.sync`) sends it later.
+order, to the MLflow writer process (:mod:`rl_lab.mlflow_writer`), which holds
+the client. While the server is away the sender keeps retrying the oldest
+operation with backoff and training goes on; the operations wait in memory
+(bounded by ``tracking.queue_points`` metric points: a full queue makes training
+wait rather than drop points) and in every checkpoint (:meth:`Outbox.pending`).
+At the end the tracker waits up to ``tracking.drain_timeout_s`` for the server;
+what is still unsent then is written to ``tracking_pending.json`` in the
+experiment's output dir, and ``rl-lab-sync`` (:mod:`rl_lab.sync`) sends it later.
 
 Sending twice is harmless, which is what makes replays after a crash safe:
 an operation carries its own timestamps, MLflow's SQL store ignores a metric
@@ -21,10 +18,14 @@ point equal to one it holds (key, step, timestamp, value), and tags, statuses
 and artifacts overwrite themselves. An operation is a plain list (JSON and
 checkpoint friendly):
 
-    ["metrics", run_id, [[key, value, timestamp_ms, step], ...]]   at most 1000 points
-    ["tag", run_id, key, value]
-    ["terminated", run_id, status, end_time_ms]
-    ["artifact", run_id, local_path, artifact_path_or_None]
+    ["metrics", run, [[key, value, timestamp_ms, step], ...]]   at most 1000 points
+    ["tag", run, key, value]
+    ["terminated", run, status, end_time_ms]
+    ["artifact", run, local_path, artifact_path_or_None]
+
+``run`` is an MLflow run id, or, while the runs are still being created, a
+reference to one: ``-1`` the parent, ``k`` child run k (:func:`resolve_runs`).
+What is saved (:meth:`Outbox.pending`) always names run ids.
 """
 
 from __future__ import annotations
@@ -36,11 +37,12 @@ import os
 import threading
 import time
 from pathlib import Path
-from typing import Any, Iterable, Optional
+from typing import Any, Callable, Iterable, Optional
 
 log = logging.getLogger(__name__)
 
 PENDING_NAME = "tracking_pending.json"
+PARENT_REF = -1  # an operation's run reference to the parent run (k >= 0: child run k)
 FIRST_BACKOFF_S, MAX_BACKOFF_S = 0.5, 5.0  # a server that is back is noticed within MAX_BACKOFF_S
 
 
@@ -49,8 +51,34 @@ def points(op: list) -> int:
     return len(op[2]) if op[0] == "metrics" else 1
 
 
+class StoreOutage(ConnectionError):
+    """The store did not answer (the writer process's reply, or the process is gone): retry later."""
+
+
+class WriteRefused(ValueError):
+    """The store answered that the operation cannot succeed: retrying would fail the same way."""
+
+
+def resolve_runs(op: list, parent: Optional[str], children: list[str]) -> list:
+    """``op`` naming its run by id: a reference (``PARENT_REF``, or child index k) replaced.
+
+    >>> resolve_runs(["tag", 1, "k", "v"], "p", ["c0", "c1"])
+    ['tag', 'c1', 'k', 'v']
+    >>> resolve_runs(["tag", "c0", "k", "v"], "p", ["c0"])
+    ['tag', 'c0', 'k', 'v']
+    """
+    ref = op[1]
+    if not isinstance(ref, int):
+        return op
+    return [op[0], parent if ref == PARENT_REF else children[ref], *op[2:]]
+
+
 def send(client: Any, op: list) -> None:
-    """Perform one operation through an ``MlflowClient``-like ``client``."""
+    """Perform one operation through an ``MlflowClient``-like ``client``, or through the
+    writer process (:class:`rl_lab.mlflow_writer.WriterProcess`: its ``send_op``)."""
+    if hasattr(client, "send_op"):
+        client.send_op(op)
+        return
     kind, run_id = op[0], op[1]
     if kind == "metrics":
         from mlflow.entities import Metric
@@ -71,6 +99,8 @@ def is_permanent(exc: BaseException) -> bool:
     timeout (MLflow's "API request to ... failed"), a server answering 5xx or 429, a database
     that does not connect or is locked. Anything else (HTTP 4xx, a missing artifact file, an
     artifact store this client cannot write) would fail again; it is dropped, loudly."""
+    if isinstance(exc, (StoreOutage, WriteRefused)):  # the writer process classified it already
+        return isinstance(exc, WriteRefused)
     from mlflow.exceptions import MlflowException, RestException
 
     if isinstance(exc, RestException):  # the server answered
@@ -125,11 +155,13 @@ def first_line(exc: BaseException) -> str:
 class Outbox:
     """A FIFO of tracking operations and the thread that sends them (see the module)."""
 
-    def __init__(self, client: Any, *, uri: str, max_points: int = 1_000_000, background: bool = True):
+    def __init__(self, client: Any, *, uri: str, max_points: int = 1_000_000, background: bool = True,
+                 resolve: Callable[[list], list] = lambda op: op):
         self.client, self.uri, self.max_points = client, redact(uri), max_points  # uri: for messages
-        # False: each put() sends at once from the caller's thread (a local store: nothing to wait for, and a
-        # sender thread would take Python's GIL from training while it runs SQLAlchemy); what fails stays queued
+        # False: each put() sends at once from the caller's thread (rl-lab-sync, a resume's held-back writes);
+        # what fails stays queued
         self.background = background
+        self.resolve = resolve  # run references -> ids, for what is saved (pending)
         self._ops: collections.deque[list] = collections.deque()
         self._points = 0
         self._cond = threading.Condition()
@@ -166,9 +198,10 @@ class Outbox:
         return True
 
     def pending(self) -> list[list]:
-        """Every operation not yet acknowledged, oldest first (the checkpoint keeps these)."""
+        """Every operation not yet acknowledged, oldest first, naming runs by id (the checkpoint keeps these)."""
         with self._cond:
-            return [list(op) for op in self._ops]
+            ops = [list(op) for op in self._ops]
+        return [self.resolve(op) for op in ops]
 
     def pending_points(self) -> int:
         with self._cond:

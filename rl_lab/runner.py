@@ -480,6 +480,16 @@ def sigterm_interrupts(checkpoint: Callable[[], Optional[str]] = lambda: None):
     return _on_sigterm(handler)
 
 
+@contextlib.contextmanager
+def ctrl_c_interrupts(checkpoint: Callable[[], Optional[str]] = lambda: None):
+    """Ctrl-C (KeyboardInterrupt) inside the block is :class:`Interrupted` too, naming
+    ``checkpoint()``'s file, as SIGTERM is under :func:`sigterm_interrupts`."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        raise Interrupted(signal.SIGINT, checkpoint()) from None
+
+
 def sigterm_deferred(what: str):
     """SIGTERM waits until ``what`` is done (logged, not acted on): for the last writes of an
     experiment, which a stop half-way through would leave neither finished nor resumable."""
@@ -509,3 +519,7 @@ def stop_on_signals(runner: Runner):
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+    # a signal after the loop's last look at stop_requested (its last step, the callbacks' on_end) goes to
+    # the handler back in place now, so that the stop is not lost
+    if runner.stop_requested is not None:
+        signal.raise_signal(runner.stop_requested)

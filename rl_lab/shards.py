@@ -426,11 +426,12 @@ def sharded(cfg: Any) -> bool:
     return cfg.runner.shards is not None and cfg.runner.shards > 1
 
 
-def shard_count(cfg: Any, cores: int) -> tuple[int, str]:
+def shard_count(cfg: Any, cores: int | None) -> tuple[int, str]:
     """``runner.shards`` as a number, and why (for the log): a given number as it is; ``null``
     (auto) one shard per core of the job, at most ``runs // 2``, and 1 where shards would
     change something: a GPU agent, ``runner.callbacks`` (they expect the runner that steps),
-    ``runner.stop_learning_at`` (its check timing depends on the batch)."""
+    ``runner.stop_learning_at`` (its check timing depends on the batch). ``cores`` is read only
+    by auto."""
     from rl_lab.config import ConfigError
 
     rc = cfg.runner

@@ -39,7 +39,8 @@ def unfinished_experiments(directories: Sequence[Path]) -> list[Path]:
 
 def sync_file(path: Path, *, uri: Optional[str], timeout: float) -> tuple[int, int, Counter]:
     """Send one pending file; returns (operations sent, operations left, final statuses sent)."""
-    from rl_lab.tracking import RetryingClient, prepare_uri, quick_http_requests
+    from rl_lab.mlflow_store import RetryingClient, prepare_uri
+    from rl_lab.tracking import quick_http_requests
 
     file_uri, ops = read_pending(path)
     uri = uri or file_uri

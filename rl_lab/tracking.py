@@ -13,11 +13,13 @@ Metrics go through ``log_batch`` in chunks, flushed every ``runner.log_every``
 episodes, so a crash keeps what was logged before it; a failed experiment's
 runs end FAILED (KILLED on Ctrl-C) rather than staying RUNNING.
 
-Only the runs are created synchronously (the URI is checked first, so a dead
-store is refused before training). Every later write goes through an
-:class:`~rl_lab.outbox.Outbox`: a sender thread, so a slow or absent server
-never stalls training, with the unsent writes in each checkpoint and, if the
-server is still away at the end, in ``tracking_pending.json`` for ``rl-lab-sync``.
+The MLflow client works in a process of its own (:mod:`rl_lab.mlflow_writer`), so
+neither importing mlflow, nor creating the store, nor MLflow's writes take time from
+training. Only the URI is checked before training (a dead store is refused there, in
+one line); the runs are created while the first steps run. Every write goes through
+an :class:`~rl_lab.outbox.Outbox`: a sender thread, so a slow or absent server never
+stalls training, with the unsent writes in each checkpoint and, if the server is
+still away at the end, in ``tracking_pending.json`` for ``rl-lab-sync``.
 """
 
 from __future__ import annotations
@@ -27,24 +29,22 @@ import logging
 import os
 import subprocess
 import time
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from rl_lab.config import TrackingConfig
-from rl_lab.outbox import PENDING_NAME, Outbox, read_pending, redact, write_pending
 from rl_lab.callbacks.pruning import Pruned
+from rl_lab.config import ConfigError, TrackingConfig
+from rl_lab.mlflow_store import SERVER_SCHEMES, check_uri, prepare_uri, sqlite_path
+from rl_lab.outbox import (PARENT_REF, PENDING_NAME, Outbox, StoreOutage, WriteRefused, read_pending, redact,
+                           resolve_runs, write_pending)
 from rl_lab.runner import Interrupted
 
 log = logging.getLogger(__name__)
 
-PARENT_TAG = "mlflow.parentRunId"
-# the MLflow UI opens a training experiment on its runs table, not on the GenAI traces page
-EXPERIMENT_KIND = ("mlflow.experimentKind", "custom_model_development")
-SOURCE_TAGS = {"mlflow.source.name": "rl-lab", "mlflow.source.type": "LOCAL"}  # the runs table's Source column
 MAX_METRICS_PER_BATCH = 1000  # MLflow's log_batch limit
-MAX_PARAMS_PER_BATCH = 100
 MAX_PARAM_LENGTH = 6000
 
 
@@ -76,179 +76,6 @@ def git_commit(*paths: Path) -> str | None:
             return out.stdout.strip()
     return None
 
-
-def prepare_uri(uri: str) -> str:
-    """Create the folder of a local sqlite store (sqlite does not)."""
-    if uri.startswith("sqlite:///"):
-        Path(uri[len("sqlite:///") :]).expanduser().parent.mkdir(parents=True, exist_ok=True)
-    return uri
-
-
-# Parallel Hydra jobs (joblib, submitit_local) may share one sqlite store.
-# sqlite serialises writers: a writer that waits past the busy timeout gets
-# "database is locked", and two processes creating a new store race on its
-# tables. Both are transient: the transaction was rolled back, so retrying is safe.
-TRANSIENT_ERRORS = ("database is locked", "already exists", "database table is locked")
-
-
-def is_transient(exc: BaseException) -> bool:
-    text = str(exc)
-    return any(t in text for t in TRANSIENT_ERRORS)
-
-
-def with_retries(fn: Any, *args: Any, attempts: int = 12, first_wait: float = 0.05, **kwargs: Any) -> Any:
-    """Call ``fn``, retrying transient sqlite errors with exponential backoff (~60 s in all)."""
-    wait = first_wait
-    for attempt in range(attempts):
-        try:
-            return fn(*args, **kwargs)
-        except Exception as exc:
-            if attempt == attempts - 1 or not is_transient(exc):
-                raise
-            log.debug("transient MLflow store error (%s), retrying in %.2fs", exc, wait)
-            time.sleep(wait)
-            wait = min(wait * 2, 10.0)
-
-
-@contextlib.contextmanager
-def _store_lock(uri: str):
-    if not uri.startswith("sqlite:///"):
-        yield
-        return
-    import fcntl
-
-    lock_path = Path(uri[len("sqlite:///") :]).expanduser().with_suffix(".lock")
-    with open(lock_path, "a") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
-
-
-# URI schemes MLflow's tracking stores accept (SQLAlchemy databases, servers, Databricks)
-DATABASE_SCHEMES = ("sqlite", "postgresql", "mysql", "mssql")
-SERVER_SCHEMES = ("http", "https")
-OTHER_SCHEMES = ("databricks", "file")
-CHECK_TIMEOUT_S = 5.0  # a dead store is refused within this (plus start-up), not after MLflow's minutes of retries
-
-
-def check_uri(uri: str) -> None:
-    """Refuse an unusable ``tracking.uri`` in one line before anything is logged: an unknown
-    scheme, no server answering, a server refusing the credentials, a missing database driver,
-    or a database that does not connect (:class:`~rl_lab.config.ConfigError` names the key)."""
-    from urllib.parse import urlsplit
-
-    from rl_lab.config import ConfigError
-
-    scheme = urlsplit(uri).scheme.split("+")[0].lower()
-    shown = redact(uri)  # messages never carry a password
-    if scheme in SERVER_SCHEMES:
-        _check_server(uri)
-    elif scheme in DATABASE_SCHEMES and scheme != "sqlite":
-        _check_database(uri, scheme)
-    elif scheme not in DATABASE_SCHEMES + OTHER_SCHEMES:
-        raise ConfigError(f"tracking.uri={shown!r}: unknown scheme {scheme or '(none)'!r}; use sqlite:///path/mlflow.db, "
-                          "http(s)://host:port (an mlflow server) or postgresql://user:password@host/db")
-
-
-def _check_server(uri: str) -> None:
-    import urllib.error
-    import urllib.request
-
-    from rl_lab.config import ConfigError
-
-    request = urllib.request.Request(uri.rstrip("/") + "/api/2.0/mlflow/experiments/search?max_results=1",
-                                     headers=_auth_headers())
-    uri = redact(uri)
-    try:
-        with urllib.request.urlopen(request, timeout=CHECK_TIMEOUT_S):
-            return
-    except urllib.error.HTTPError as exc:
-        body = exc.read(2000).decode(errors="replace")
-        if exc.code == 403 and "Invalid Host header" in body:  # MLflow's DNS-rebinding guard, not credentials
-            host = urlsplit_netloc(uri)
-            raise ConfigError(f"tracking.uri={uri}: the server refuses requests addressed to {host} (HTTP 403 Invalid "
-                              f"Host header); start it with --allowed-hosts {host} (the list replaces the default: "
-                              "name every host the jobs and the UI use)") from None
-        if exc.code in (401, 403):
-            raise ConfigError(f"tracking.uri={uri}: the server refused the credentials (HTTP {exc.code}); set "
-                              "MLFLOW_TRACKING_USERNAME and MLFLOW_TRACKING_PASSWORD (or MLFLOW_TRACKING_TOKEN)") from None
-        if exc.code >= 500 or exc.code == 404:
-            raise ConfigError(f"tracking.uri={uri}: the server answers HTTP {exc.code}, not as an MLflow tracking "
-                              "server") from None
-    except (urllib.error.URLError, OSError) as exc:
-        reason = getattr(exc, "reason", exc)
-        raise ConfigError(f"tracking.uri={uri}: no MLflow server answers there ({reason}); start one "
-                          "(mlflow server --host 127.0.0.1 --port <port>) or use tracking.uri=sqlite:///outputs/mlflow.db") from None
-
-
-def _auth_headers() -> dict[str, str]:
-    """The credentials MLflow's client sends (its environment variables), so the check sees what
-    the runs will see: basic auth from MLFLOW_TRACKING_USERNAME/_PASSWORD, or a bearer token."""
-    import base64
-
-    user, password = os.environ.get("MLFLOW_TRACKING_USERNAME"), os.environ.get("MLFLOW_TRACKING_PASSWORD")
-    if user and password:
-        return {"Authorization": "Basic " + base64.b64encode(f"{user}:{password}".encode()).decode()}
-    token = os.environ.get("MLFLOW_TRACKING_TOKEN")
-    return {"Authorization": f"Bearer {token}"} if token else {}
-
-
-def urlsplit_netloc(uri: str) -> str:
-    from urllib.parse import urlsplit
-
-    return urlsplit(uri).netloc.rsplit("@", 1)[-1]
-
-
-def _check_database(uri: str, scheme: str) -> None:
-    from rl_lab.config import ConfigError
-
-    try:
-        import sqlalchemy
-    except ImportError:  # pragma: no cover - mlflow depends on it
-        raise ConfigError("tracking.uri: SQLAlchemy is not installed") from None
-    try:
-        engine = sqlalchemy.create_engine(uri, connect_args={"connect_timeout": int(CHECK_TIMEOUT_S)}
-                                          if scheme in ("postgresql", "mysql") else {})
-    except ModuleNotFoundError as exc:
-        hint = {"postgresql": "pip install 'psycopg[binary]'", "mysql": "pip install mysqlclient, or pymysql with "
-                "mysql+pymysql://", "mssql": "pip install pyodbc"}[scheme]
-        raise ConfigError(f"tracking.uri: the {scheme} database driver is not installed ({exc}); {hint}") from None
-    except Exception as exc:  # noqa: BLE001 - a malformed URL: say what SQLAlchemy said
-        raise ConfigError(f"tracking.uri: {' '.join(str(exc).split())}") from None
-    try:
-        with engine.connect():
-            pass
-    except Exception as exc:  # noqa: BLE001 - refused, unknown host, bad credentials: the driver's first line
-        first = " ".join(str(getattr(exc, "orig", exc)).split("\n")[0].split())
-        raise ConfigError(f"tracking.uri: cannot connect to the {scheme} database ({first})") from None
-    finally:
-        engine.dispose()
-
-
-class RetryingClient:
-    """An ``MlflowClient`` whose every call retries transient sqlite errors."""
-
-    def __init__(self, uri: str):
-        from mlflow.tracking import MlflowClient
-
-        check_uri(uri)
-
-        # MLflow creates and migrates a new sqlite store on first use; two
-        # processes doing it at once corrupt the migration ("duplicate
-        # column"), so the first use of a local store runs under a file lock
-        with _store_lock(uri):
-            self._client = MlflowClient(tracking_uri=uri)
-            with_retries(self._client.search_experiments, max_results=1)
-
-    def __getattr__(self, name: str) -> Any:
-        attr = getattr(self._client, name)
-        if not callable(attr):
-            return attr
-        return lambda *a, **k: with_retries(attr, *a, **k)
-
-
 class NullTracker:
     """Tracking disabled (``tracking.enabled=false``): every call is a no-op."""
 
@@ -264,6 +91,7 @@ class NullTracker:
     def resume(self, **_: Any) -> None: ...
     def unfinished_output_dirs(self, identity: str) -> list[str]:
         return []
+    def close(self) -> None: ...
     def output_dir_of(self, run_id: str) -> None:
         return None
     def log_episodes(self, *_: Any) -> None: ...
@@ -272,9 +100,6 @@ class NullTracker:
     def flush(self) -> None: ...
     def finish(self, **_: Any) -> None: ...
     def fail(self, exc: BaseException) -> None: ...
-
-
-EPISODE_METRICS = ("episode_return", "episode_length", "epsilon", "episode_env_steps")
 
 
 def quick_http_requests(uri: str) -> None:
@@ -294,54 +119,116 @@ def runs_table_url(ui: str, experiment_id: str) -> str:
     return f"{ui.rstrip('/')}/#/experiments/{experiment_id}/runs?workflowType=machine_learning"
 
 
+# ----------------------------------------------------------------- a local store, read directly
+# The resume lookup runs before the first step; for a local sqlite store it reads the file
+# with Python's sqlite3 (read-only) instead of importing mlflow: the same answers as
+# rl_lab.mlflow_store's unfinished_output_dirs and output_dir_of (tests/test_tracking.py), in milliseconds. A store these queries do not fit
+# (another MLflow schema) makes them return None, and the writer process asks MLflow instead.
+_UNFINISHED_SQL = """
+SELECT d.value FROM runs r
+  JOIN experiments e ON e.experiment_id = r.experiment_id
+  JOIN tags h ON h.run_uuid = r.run_uuid AND h.key = 'rl_lab.config_hash'
+  JOIN tags d ON d.run_uuid = r.run_uuid AND d.key = 'rl_lab.output_dir'
+ WHERE e.name = ? AND h.value = ? AND r.lifecycle_stage = 'active' AND r.status != 'FINISHED'
+   AND NOT EXISTS (SELECT 1 FROM tags p WHERE p.run_uuid = r.run_uuid AND p.key = 'mlflow.parentRunId')
+ ORDER BY r.start_time DESC LIMIT 100"""
+_OUTPUT_DIR_SQL = "SELECT value FROM tags WHERE run_uuid = ? AND key = 'rl_lab.output_dir'"
+
+
+def read_sqlite_store(path: Path, query: str, params: Sequence[Any]) -> list[tuple] | None:
+    """The rows of a read-only query on an MLflow sqlite store; None where it cannot answer."""
+    import sqlite3
+
+    try:
+        with contextlib.closing(sqlite3.connect(f"{path.resolve().as_uri()}?mode=ro", uri=True, timeout=60)) as db:
+            return db.execute(query, tuple(params)).fetchall()
+    except sqlite3.Error:
+        return None
+
+
+class TrackingError(ConfigError):
+    """The MLflow store did not create or reopen the experiment's runs; the message names ``tracking.uri``."""
+
+
+# ----------------------------------------------------------------- the training process's side
 class MlflowTracker:
-    """Writes one experiment (parent + R children) into an MLflow store."""
+    """Writes one experiment (parent + R children) into an MLflow store.
+
+    The MLflow client lives in the writer process (:mod:`rl_lab.mlflow_writer`), started
+    here: it imports mlflow and opens (or creates) the store on another core while this
+    process builds and trains. :meth:`start` asks it for the runs without waiting; until
+    they exist, operations name them by reference (:func:`rl_lab.outbox.resolve_runs`),
+    and ``parent_run_id``, ``run_ids`` and ``experiment_id`` wait for them when read.
+    """
 
     def __init__(self, config: TrackingConfig, log_every: int):
+        from rl_lab.mlflow_writer import WriterProcess
+
         self.config = config
         self.log_every = log_every
-        quick_http_requests(config.uri)
-        self.client = RetryingClient(prepare_uri(config.uri))
-        # a local sqlite file has no outages to ride out, and a sender thread would compete with training
-        # for the GIL (the default experiment's training loop took 2x as long): it is written from this thread
-        self.outbox = Outbox(self.client, uri=config.uri, max_points=config.queue_points,
-                             background=not config.uri.startswith("sqlite"))
+        quick_http_requests(config.uri)  # before the writer starts: it reads them from its environment
+        self.uri = prepare_uri(config.uri)
+        check_uri(self.uri)  # a dead server or database is refused here, before anything is built
+        path = sqlite_path(self.uri)
+        self._new_store = path is not None and not path.exists()  # nothing to resume in it
+        self.writer = WriterProcess(self.uri)
+        self.outbox = Outbox(self.writer, uri=config.uri, max_points=config.queue_points, resolve=self._resolve)
         self.output_dir: Path | None = None  # where tracking_pending.json goes if the server stays away
         self.pending_path: Path | None = None  # written at the end: operations rl-lab-sync must still send
-        self.experiment_id: str | None = None
-        self.parent_run_id: str | None = None
-        self.run_ids: list[str] = []
+        self._runs: Future | None = None  # the writer's answer: experiment_id, parent, children
+        self._num_runs = 0
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_count = 0
         self._result: Any = None
         # per metric, episodes already in MLflow per run (resume); each metric's
         # logged steps are a prefix 0..n-1 because a log_batch is one transaction
         self._logged: dict[str, np.ndarray] | None = None
-        self._last_check: dict[str, int] = {}  # run id -> last periodic check already in MLflow (resume)
+        self._last_check: dict[int, int] = {}  # run reference -> last periodic check already in MLflow (resume)
+
+    # ------------------------------------------------------------ the runs
+    def _ids(self, timeout: float | None = None) -> dict[str, Any]:
+        """The writer's answer to :meth:`start` (or :meth:`resume`), waiting up to ``timeout``
+        (default ``tracking.drain_timeout_s``) for it."""
+        timeout = self.config.drain_timeout_s if timeout is None else timeout
+        try:
+            return self._runs.result(timeout)
+        except TimeoutError:
+            raise TrackingError(f"tracking.uri={redact(self.uri)}: MLflow did not create the runs within "
+                                f"tracking.drain_timeout_s={timeout:g}") from None
+        except (StoreOutage, WriteRefused, ConfigError) as exc:
+            raise TrackingError(f"tracking.uri={redact(self.uri)}: MLflow did not create the runs: {exc}") from None
+
+    @property
+    def parent_run_id(self) -> str | None:
+        return None if self._runs is None else self._ids()["parent"]
+
+    @property
+    def run_ids(self) -> list[str]:
+        return [] if self._runs is None else list(self._ids()["children"])
+
+    @property
+    def experiment_id(self) -> str | None:
+        return None if self._runs is None else self._ids()["experiment_id"]
+
+    def _resolve(self, op: list) -> list:
+        if not isinstance(op[1], int):
+            return op
+        ids = self._ids()
+        return resolve_runs(op, ids["parent"], ids["children"])
+
+    def _call(self, name: str, *args: Any) -> Any:
+        """A request to the writer, waited for; a store that does not answer is a :class:`TrackingError`."""
+        try:
+            return self.writer.call(name, *args)
+        except (StoreOutage, WriteRefused) as exc:
+            raise TrackingError(f"tracking.uri={redact(self.uri)}: {exc}") from None
+
+    def _record_parent(self, runs: Future) -> None:
+        """``<output dir>/mlflow_run_id``, once the parent exists (``rl-lab-evaluate`` reads it)."""
+        if runs.exception() is None and self.output_dir is not None:
+            (Path(self.output_dir) / "mlflow_run_id").write_text(runs.result()["parent"] + "\n")
 
     # ------------------------------------------------------------ set-up
-    def _experiment_id(self) -> str:
-        exp = self.client.get_experiment_by_name(self.config.experiment)
-        if exp is None:
-            self._create_experiment()
-            exp = self.client.get_experiment_by_name(self.config.experiment)
-        if exp.tags.get(EXPERIMENT_KIND[0]) is None:
-            self.client.set_experiment_tag(exp.experiment_id, *EXPERIMENT_KIND)
-        self.experiment_id = exp.experiment_id
-        return exp.experiment_id
-
-    def _create_experiment(self) -> None:
-        location = self.config.artifact_location
-        if location is None and not self.config.uri.startswith(SERVER_SCHEMES):
-            location = "outputs/mlartifacts"  # a local store's artifacts beside it; a server keeps its own
-        uri = Path(location).expanduser().resolve().as_uri() if location else None
-        try:
-            self.client._client.create_experiment(self.config.experiment, artifact_location=uri)
-        except Exception:
-            # another job of a parallel sweep created it between our two calls
-            if self.client.get_experiment_by_name(self.config.experiment) is None:
-                raise
-
     def start(
         self,
         *,
@@ -352,53 +239,35 @@ class MlflowTracker:
         result_arrays: Any,
         output_dir: Path | None = None,
     ) -> None:
-        """Create the parent and one child per seed, log params and tags."""
-        from mlflow.entities import Param, RunTag
-
-        self._result = result_arrays
-        self.output_dir = output_dir
-        experiment_id = self._experiment_id()
-        tags = {**SOURCE_TAGS, **tags}
-        parent = self.client.create_run(experiment_id, run_name=run_name, tags=dict(tags))
-        self.parent_run_id = parent.info.run_id
-        items = [Param(k, _param_value(v)) for k, v in params.items()]
-        for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
-            self.client.log_batch(self.parent_run_id, params=items[i : i + MAX_PARAMS_PER_BATCH])
-        for k, seed in enumerate(seeds):
-            child = self.client.create_run(
-                experiment_id,
-                run_name=f"{run_name}/run-{k}",
-                tags={**tags, PARENT_TAG: self.parent_run_id, "rl_lab.run_index": str(k)},
-            )
-            self.client.log_batch(
-                child.info.run_id,
-                params=[Param("run_index", str(k)), Param("seed", str(int(seed)))],
-                tags=[RunTag("rl_lab.seed", str(int(seed)))],
-            )
-            self.run_ids.append(child.info.run_id)
+        """Ask for the parent with params and tags and one child per seed; returns at once."""
+        self._result, self.output_dir, self._num_runs = result_arrays, output_dir, len(seeds)
+        spec = {"run_name": run_name, "tags": dict(tags), "params": {k: _param_value(v) for k, v in params.items()},
+                "seeds": [int(s) for s in seeds]}
+        self._runs = self.writer.submit("create_runs", self.config, spec)
+        self._runs.add_done_callback(self._record_parent)
         self.outbox.start()
+
+    def close(self) -> None:
+        """Stop the writer process without sending what is queued (set-up failed: nothing was created)."""
+        self.writer.close()
 
     # ------------------------------------------------------------ resume
     def unfinished_output_dirs(self, identity: str) -> list[str]:
         """Output dirs of unfinished parent runs with this config identity, newest first."""
-        exp = self.client.get_experiment_by_name(self.config.experiment)
-        if exp is None:
-            return []
-        runs = self.client.search_runs(
-            [exp.experiment_id], filter_string=f"tags.rl_lab.config_hash = '{identity}'",
-            order_by=["attributes.start_time DESC"], max_results=100,
-        )
-        return [
-            r.data.tags["rl_lab.output_dir"]
-            for r in runs
-            if PARENT_TAG not in r.data.tags and r.info.status != "FINISHED" and "rl_lab.output_dir" in r.data.tags
-        ]
+        path = sqlite_path(self.uri)
+        if path is not None:
+            rows = [] if self._new_store else read_sqlite_store(path, _UNFINISHED_SQL, (self.config.experiment, identity))
+            if rows is not None:
+                return [value for (value,) in rows]
+        return self._call("unfinished_output_dirs", self.config.experiment, identity)
 
     def output_dir_of(self, run_id: str) -> str | None:
-        try:
-            return self.client.get_run(run_id).data.tags.get("rl_lab.output_dir")
-        except Exception:
-            return None
+        path = sqlite_path(self.uri)
+        if path is not None:
+            rows = [] if self._new_store else read_sqlite_store(path, _OUTPUT_DIR_SQL, (run_id,))
+            if rows is not None:
+                return rows[0][0] if rows else None
+        return self._call("output_dir_of", run_id)
 
     def resume(self, *, parent_run_id: str, run_ids: Sequence[str], result_arrays: Any,
                pending: Sequence[list] = (), output_dir: Path | None = None) -> None:
@@ -413,30 +282,22 @@ class MlflowTracker:
         twice. Episodes inside the checkpoint that had not been flushed yet are
         logged here, from the restored arrays.
         """
-        self._result = result_arrays
-        self.output_dir = output_dir
-        self.parent_run_id = parent_run_id
-        self.run_ids = list(run_ids)
-        self.experiment_id = self.client.get_run(parent_run_id).info.experiment_id  # the summary's UI link
+        self._result, self.output_dir, self._num_runs = result_arrays, output_dir, len(run_ids)
         left_file = Path(output_dir) / PENDING_NAME if output_dir is not None else None
         if left_file is not None and left_file.exists():  # an interrupted run's last writes, before the new ones
             self._send_now(read_pending(left_file)[1], f"the writes left in {left_file}")
             left_file.unlink()
         self._send_now(pending, "the checkpoint's unsent tracking operations")
-        self._logged = {
-            name: np.array([len(self.client.get_metric_history(r, name)) for r in self.run_ids], dtype=np.int64)
-            for name in EPISODE_METRICS
-        }
-        for run_id in [*self.run_ids, parent_run_id]:
-            self.client.update_run(run_id, status="RUNNING")
-        for run_id, name in [*((r, "periodic_eval_return") for r in self.run_ids), (parent_run_id, "periodic_eval_mean")]:
-            steps = [m.step for m in self.client.get_metric_history(run_id, name)]
-            if steps:
-                self._last_check[run_id] = max(steps)
-        first_R = np.minimum.reduce(list(self._logged.values()))
-        self.client.set_tag(parent_run_id, "rl_lab.resumed", str(int(first_R.min())))
+        held = self._call("reopen_runs", parent_run_id, list(run_ids))
+        self._runs = Future()
+        self._runs.set_result({"experiment_id": held["experiment_id"], "parent": parent_run_id,
+                               "children": list(run_ids)})
+        self._record_parent(self._runs)
+        self._logged = {name: np.array(counts, dtype=np.int64) for name, counts in held["logged"].items()}
+        self._last_check = {int(ref): int(step) for ref, step in held["last_check"].items()}
         # Episodes the checkpoint holds that were still pending when the process
         # died: the replay starts after the checkpoint, so they are logged now.
+        first_R = np.minimum.reduce(list(self._logged.values()))
         done_R = np.asarray(result_arrays.episodes_R)
         for k, (first, done) in enumerate(zip(first_R, done_R)):
             if done > first:
@@ -445,13 +306,12 @@ class MlflowTracker:
         self.flush()
 
     def _send_now(self, ops: Sequence[list], what: str) -> None:
-        from rl_lab.config import ConfigError
         from rl_lab.outbox import send_all
 
-        left = send_all(self.client, ops, uri=self.config.uri, timeout=self.config.drain_timeout_s) if ops else []
+        left = send_all(self.writer, ops, uri=self.config.uri, timeout=self.config.drain_timeout_s) if ops else []
         if left:
-            raise ConfigError(f"tracking.uri={redact(self.config.uri)}: could not send {what} ({len(left)} left) within "
-                              f"tracking.drain_timeout_s={self.config.drain_timeout_s:g}")
+            raise TrackingError(f"tracking.uri={redact(self.config.uri)}: could not send {what} ({len(left)} left) within "
+                                f"tracking.drain_timeout_s={self.config.drain_timeout_s:g}")
 
     def pending_ops(self) -> list[list]:
         """Operations queued but not yet in MLflow (each checkpoint keeps them; episodes not yet
@@ -463,10 +323,13 @@ class MlflowTracker:
         """Runner callback: these (run, episode) pairs just finished."""
         self._pending.append((runs.copy(), episodes.copy()))
         self._pending_count += runs.size
-        if self._pending_count >= self.log_every * len(self.run_ids):
+        if self._pending_count >= self.log_every * self._num_runs:
             self.flush()
 
     def flush(self) -> None:
+        """Queue the per-episode points of the episodes that finished since the last flush."""
+        if self._runs is not None and self._runs.done():
+            self._ids()  # the store refused the runs: stop the experiment now, not at its end
         if not self._pending:
             return
         runs = np.concatenate([r for r, _ in self._pending])
@@ -480,37 +343,35 @@ class MlflowTracker:
             "epsilon": res.epsilon_RE,
             "episode_env_steps": res.env_steps_RE,  # the run's transitions when the episode ended
         }
-        for k in np.unique(runs):
-            eps = episodes[runs == k]
-            metrics = [
-                [name, float(values[k, e]), now, int(e)]
-                for e in eps
-                for name, values in series.items()
-                if self._logged is None or e >= self._logged[name][k]
-            ]
+        for k in np.unique(runs).tolist():
+            eps_all = episodes[runs == k]
+            metrics = []
+            for name, values in series.items():
+                eps = eps_all if self._logged is None else eps_all[eps_all >= self._logged[name][k]]
+                metrics += [[name, v, now, e] for v, e in zip(values[k, eps].astype(float).tolist(), eps.tolist())]
             if metrics:
-                self._log_metrics(self.run_ids[k], metrics)
+                self._log_metrics(k, metrics)
 
     def log_check(self, count: int, returns_RM: np.ndarray) -> None:
         """Periodic greedy evaluation at episode ``count``: per run, and the mean over runs."""
         now = int(time.time() * 1000)
         mean_R = returns_RM.mean(axis=1)
-        for k, run_id in enumerate(self.run_ids):
-            if np.isfinite(mean_R[k]) and count > self._last_check.get(run_id, -1):
-                self._log_metrics(run_id, [["periodic_eval_return", float(mean_R[k]), now, int(count)]])
+        for k in range(self._num_runs):
+            if np.isfinite(mean_R[k]) and count > self._last_check.get(k, -1):
+                self._log_metrics(k, [["periodic_eval_return", float(mean_R[k]), now, int(count)]])
         finite = mean_R[np.isfinite(mean_R)]
-        if finite.size and count > self._last_check.get(self.parent_run_id, -1):
-            self._log_metrics(self.parent_run_id, [["periodic_eval_mean", float(finite.mean()), now, int(count)]])
+        if finite.size and count > self._last_check.get(PARENT_REF, -1):
+            self._log_metrics(PARENT_REF, [["periodic_eval_mean", float(finite.mean()), now, int(count)]])
 
     def log_metrics(self, metrics: Mapping[str, float], step: int) -> None:
         """A callback's own metrics (``Runner.log_metrics``), on the parent run at ``step``."""
         now = int(time.time() * 1000)
-        self._log_metrics(self.parent_run_id, [[k, float(v), now, int(step)] for k, v in metrics.items()])
+        self._log_metrics(PARENT_REF, [[k, float(v), now, int(step)] for k, v in metrics.items()])
 
-    def _log_metrics(self, run_id: str, metrics: list[list]) -> None:
+    def _log_metrics(self, run: int | str, metrics: list[list]) -> None:
         """Queue ``[key, value, timestamp_ms, step]`` points in ``log_batch``-sized operations."""
         for i in range(0, len(metrics), MAX_METRICS_PER_BATCH):
-            self.outbox.put(["metrics", run_id, metrics[i : i + MAX_METRICS_PER_BATCH]])
+            self.outbox.put(["metrics", run, metrics[i : i + MAX_METRICS_PER_BATCH]])
 
     # ------------------------------------------------------------ the end
     def finish(
@@ -528,61 +389,71 @@ class MlflowTracker:
         now = int(time.time() * 1000)
         columns = ["return_mean", "return_std", "return_ci_low", "return_ci_high", "return_iqm"]
         metrics = [
-            [col, float(row[col]), now, int(row["episode"])]
-            for row in curve[["episode", *columns]].to_dict("records")
-            for col in columns
+            [col, value, now, step]
+            for step, row in zip(curve["episode"].astype(int).tolist(), curve[columns].astype(float).values.tolist())
+            for col, value in zip(columns, row)
         ]
         # the same statistics on a common env-step grid (step = env steps per run), comparable
         # across experiments whatever their budget or episode lengths
         metrics += [
-            [f"{col}_by_step", float(row[col]), now, int(row["env_step"])]
-            for row in curve_by_step[["env_step", *columns]].to_dict("records")
-            for col in columns
+            [f"{col}_by_step", value, now, step]
+            for step, row in zip(curve_by_step["env_step"].astype(int).tolist(),
+                                 curve_by_step[columns].astype(float).values.tolist())
+            for col, value in zip(columns, row)
         ]
         metrics += [[k, float(v), now, 0] for k, v in summary.items()]
-        self._log_metrics(self.parent_run_id, metrics)
-        for run_id, child in zip(self.run_ids, child_summaries, strict=True):
-            self._log_metrics(run_id, [[k, float(v), now, 0] for k, v in child.items()])
+        self._log_metrics(PARENT_REF, metrics)
+        for k, child in zip(range(self._num_runs), child_summaries, strict=True):
+            self._log_metrics(k, [[name, float(v), now, 0] for name, v in child.items()])
         for path in artifacts:
             # keep sub-folders (agents/run-0.npz) as they are on disk
             rel = path.parent.relative_to(output_dir) if output_dir and path.parent != output_dir else None
-            self.outbox.put(["artifact", self.parent_run_id, str(Path(path).resolve()), str(rel) if rel else None])
+            self.outbox.put(["artifact", PARENT_REF, str(Path(path).resolve()), str(rel) if rel else None])
         failed = dict(failed or {})
-        for k, run_id in enumerate(self.run_ids):
+        for k in range(self._num_runs):
             if k in failed:  # a diverged run: FAILED, its history kept, the reason on it
-                self.outbox.put(["tag", run_id, "rl_lab.error", failed[k]])
-            self.outbox.put(["terminated", run_id, "FAILED" if k in failed else "FINISHED", now])
+                self.outbox.put(["tag", k, "rl_lab.error", failed[k]])
+            self.outbox.put(["terminated", k, "FAILED" if k in failed else "FINISHED", now])
         if failed:
-            self.outbox.put(["tag", self.parent_run_id, "rl_lab.failed_runs", ",".join(str(k) for k in sorted(failed))])
-        self.outbox.put(["terminated", self.parent_run_id, "FINISHED", now])
+            self.outbox.put(["tag", PARENT_REF, "rl_lab.failed_runs", ",".join(str(k) for k in sorted(failed))])
+        self.outbox.put(["terminated", PARENT_REF, "FINISHED", now])
         self._close(output_dir or self.output_dir)
 
     def fail(self, exc: BaseException) -> None:
         """Keep what was logged, record the error, end every run FAILED/KILLED."""
-        if self.parent_run_id is None:
-            return
         # a pruned trial was stopped on purpose, like a signal: KILLED, not FAILED
         status = "KILLED" if isinstance(exc, (KeyboardInterrupt, Interrupted, Pruned)) else "FAILED"
+        # who pressed Ctrl-C does not want to wait minutes for an absent server
+        timeout = min(self.config.drain_timeout_s, 10.0) if status == "KILLED" else None
+        try:
+            created = self._runs is not None and self._ids(timeout) is not None
+        except TrackingError:  # the runs never came to be: nothing to mark
+            created = False
+        if not created:
+            self.close()
+            return
         try:
             self.flush()
         except Exception:  # a half-built result; still mark the runs
             log.exception("could not flush metrics of the failed experiment")
         now = int(time.time() * 1000)
-        self.outbox.put(["tag", self.parent_run_id, "rl_lab.error", f"{type(exc).__name__}: {exc}"[:5000]])
-        for run_id in [*self.run_ids, self.parent_run_id]:
+        self.outbox.put(["tag", PARENT_REF, "rl_lab.error", f"{type(exc).__name__}: {exc}"[:5000]])
+        for ref in [*range(self._num_runs), PARENT_REF]:
             if isinstance(exc, Pruned):  # filter the UI with tags.rl_lab.pruned = 'true'
-                self.outbox.put(["tag", run_id, "rl_lab.pruned", "true"])
-                self.outbox.put(["tag", run_id, "rl_lab.pruned_at", str(exc.step)])
-            self.outbox.put(["terminated", run_id, status, now])
-        # who pressed Ctrl-C does not want to wait minutes for an absent server
-        self._close(self.output_dir, timeout=min(self.config.drain_timeout_s, 10.0) if status == "KILLED" else None)
+                self.outbox.put(["tag", ref, "rl_lab.pruned", "true"])
+                self.outbox.put(["tag", ref, "rl_lab.pruned_at", str(exc.step)])
+            self.outbox.put(["terminated", ref, status, now])
+        self._close(self.output_dir, timeout=timeout)
 
     def _close(self, output_dir: Path | None, timeout: float | None = None) -> None:
         """Send what is queued, waiting up to ``tracking.drain_timeout_s`` for an absent server;
         what is still unsent then goes to ``tracking_pending.json`` for ``rl-lab-sync`` (or for
         the resumed experiment, which sends it first)."""
         timeout = self.config.drain_timeout_s if timeout is None else timeout
-        left = self.outbox.close(timeout)
+        try:
+            left = self.outbox.close(timeout)
+        finally:
+            self.writer.close()
         if not left:
             return
         directory = Path(output_dir) if output_dir is not None else Path.cwd()

@@ -13,7 +13,7 @@ from hydra import compose, initialize_config_module
 import rl_lab  # noqa: F401  (registers envs and agents)
 from rl_lab import checkpoint as ckpt
 from rl_lab.callbacks.checkpoint import CheckpointCallback
-from rl_lab.config import RLLabConfig, register_configs, to_object
+from rl_lab.config import RLLabConfig, apply_typed_budget, register_configs, to_object
 
 register_configs()
 
@@ -21,9 +21,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def compose_cfg(*overrides: str):
-    """The DictConfig `rl-lab <overrides>` would run."""
+    """The DictConfig `rl-lab <overrides>` would run (the budget typed wins, as in rl_lab.cli)."""
     with initialize_config_module("rl_lab.conf", version_base="1.3"):
-        return compose("config", overrides=list(overrides))
+        cfg = compose("config", overrides=list(overrides))
+    apply_typed_budget(cfg, list(overrides))
+    return cfg
 
 
 def make_cfg(*overrides: str) -> RLLabConfig:

@@ -47,9 +47,14 @@ def test_a_run_alone_equals_the_same_run_in_a_batch_under_a_step_budget():
     np.testing.assert_array_equal(batch.agent.q_RSA[2], alone.agent.q_RSA[0])
 
 
-def test_exactly_one_budget():
-    with pytest.raises(ConfigError, match=r"runner\.steps: 100 and runner\.episodes=1000: give exactly one budget"):
-        make_cfg("runner.steps=100")
+def test_exactly_one_budget_and_the_one_typed_replaces_the_composed_one():
+    # typed alone, a budget replaces the default's (runner.episodes: 1000) or a preset's
+    assert (make_cfg("runner.steps=100").runner.episodes, make_cfg("runner.steps=100").runner.steps) == (None, 100)
+    ppo = make_cfg("experiment=cartpole_ppo", "runner.episodes=50").runner
+    assert (ppo.episodes, ppo.steps) == (50, None)
+    assert make_cfg("experiment=cartpole_ppo").runner.steps == 100_000  # the preset's, untyped
+    with pytest.raises(ConfigError, match=r"runner\.steps: 100 and runner\.episodes=5: give exactly one budget"):
+        make_cfg("runner.steps=100", "runner.episodes=5")
     with pytest.raises(ConfigError, match=r"runner\.steps: None and runner\.episodes=None: give exactly one budget"):
         make_cfg("runner.episodes=null")
 

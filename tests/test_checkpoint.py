@@ -229,29 +229,39 @@ def test_a_checkpoint_from_before_the_callbacks_is_refused_in_one_line(tmp_path)
     assert "checkpoint version 1" in lines[0] and "runner.resume=never" in lines[0], lines[0]
 
 
-def test_sigterm_during_the_final_evaluation_resumes_there_without_training_again(tmp_path):
-    """Training writes a last checkpoint when it finishes; SIGTERM in the evaluation after it
+def test_sigterm_after_training_writes_its_end_state_and_resumes_there_without_training_again(tmp_path):
+    """Training keeps its last state in memory and writes no checkpoint of its own (a short
+    experiment pays for none); SIGTERM after it, in the final evaluation, writes that state,
     ends the runs KILLED (Python's default would leave them RUNNING), and the same command
-    resumes from that checkpoint: no episode is trained twice, the numbers are an
-    uninterrupted run's."""
-    args = ["runner.runs=2", "runner.episodes=150", "runner.checkpoint_every=0", "runner.checkpoint_interval_s=0",
-            *ARGS[3:5], "runner.eval_episodes=300", "runner.progress=none", "runner.log_every=100",
+    resumes from it: no episode is trained twice, the numbers are an uninterrupted run's.
+    linear_q: its greedy episodes are played one after another, so the evaluation lasts."""
+    args = ["agent=linear_q", "runner.runs=2", "runner.episodes=150", "runner.checkpoint_every=0",
+            "runner.checkpoint_interval_s=0", *ARGS[3:5], "runner.eval_episodes=300", "runner.log_every=100",
             "runner.save_agents=false"]
     ref_dir = tmp_path / "ref"
     ref_dir.mkdir()
-    ref = subprocess.run([EXE, *args, f"tracking.uri={store(ref_dir)}"], cwd=ref_dir, capture_output=True, text=True,
-                         timeout=600)
+    ref = subprocess.run([EXE, *args, "runner.progress=none", f"tracking.uri={store(ref_dir)}"], cwd=ref_dir,
+                         capture_output=True, text=True, timeout=600)
     assert ref.returncode == 0, ref.stderr[-3000:]
-    cmd, proc = start_until_checkpoint(tmp_path, args)  # the only checkpoint: training has finished
+    cmd = [EXE, *args, "runner.progress=log", f"tracking.uri={store(tmp_path)}"]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    seen = []
+    for line in proc.stdout:  # the progress log's last line: training has finished
+        seen.append(line)
+        if "episodes 300/300 (100%)" in line:
+            break
+    assert proc.poll() is None, "".join(seen)[-3000:]
+    assert not checkpoints_under(tmp_path)
     proc.send_signal(signal.SIGTERM)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 128 + signal.SIGTERM, err[-3000:]
-    assert "stopped by signal 15; checkpoint at" in err and "Re-run the same command to resume" in err
+    out = "".join(seen) + proc.communicate(timeout=60)[0]
+    assert proc.returncode == 128 + signal.SIGTERM, out[-3000:]
+    assert "stopped by signal 15; checkpoint at" in out and "Re-run the same command to resume" in out
     client = MlflowClient(store(tmp_path))
     experiment_id = client.get_experiment_by_name("rl-lab").experiment_id
     assert {r.info.status for r in client.search_runs([experiment_id])} == {"KILLED"}
     assert ckpt.load_latest(checkpoints_under(tmp_path)[0].parent)["runner"]["episodes_R"].tolist() == [150, 150]
-    again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=600)
+    again = subprocess.run([*cmd[:-2], "runner.progress=none", cmd[-1]], cwd=tmp_path, capture_output=True, text=True,
+                           timeout=600)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "from its checkpoint at episode 150 of the slowest run" in again.stdout + again.stderr  # none to train
     pd.testing.assert_frame_equal(pd.read_csv(next(tmp_path.rglob("curves.csv"))), pd.read_csv(next(ref_dir.rglob("curves.csv"))))
@@ -284,3 +294,20 @@ def test_sigterm_outside_the_loop_interrupts_or_waits_for_the_report(caplog):
         done = True
     assert done and "signal 15 during the report: finishing it first" in caplog.text
     assert signal.getsignal(signal.SIGTERM) == before  # both handlers put back
+
+
+def test_a_signal_after_the_loops_last_step_is_handed_on_not_lost():
+    """SIGTERM while the loop's handler is still in place but the loop has taken its last step
+    (its callbacks' on_end): the stop goes to the handler outside, which interrupts."""
+    import os
+    from types import SimpleNamespace
+
+    from rl_lab.runner import Interrupted, sigterm_interrupts, stop_on_signals
+
+    loop = SimpleNamespace(stop_requested=None)
+    with pytest.raises(Interrupted, match="stopped by signal 15; checkpoint at /x/end.pt"):
+        with sigterm_interrupts(lambda: "/x/end.pt"):
+            with stop_on_signals(loop):
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.2)  # the loop's handler only records it: nothing here looks any more
+                assert loop.stop_requested == signal.SIGTERM

@@ -70,6 +70,13 @@ def test_cfg_job_introspection_trains_nothing(tmp_path):
          "tracking.uri: cannot connect to the postgresql database"),
         ("env=gym env.id=MountainCar-v0 +env.kwargs.gravity=0.1",
          "env.kwargs={'gravity': 0.1} do not fit env.id='MountainCar-v0'"),
+        ("env=gym env.id=ALE/Pong-v5",
+         "env.id='ALE/Pong-v5' needs ale-py, which is not installed (it registers the ALE/ ids): pip install ale-py"),
+        ("agent=dqn agent.batch_size=100000 agent.buffer_size=10",
+         "agent.batch_size: 100000 is larger than agent.buffer_size=10"),
+        ("hydra.run.dir=/proc/nope", "rl-lab: error: hydra.run.dir=/proc/nope: it cannot be made"),
+        ("runner.runs=10000000", "runner.runs=10000000: the experiment's arrays would take about"),
+        ("runner.steps=100 runner.episodes=5", "give exactly one budget per run, runner.steps=N or runner.episodes=E"),
     ],
 )
 def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, expected):
@@ -80,7 +87,7 @@ def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, 
     proc = rl_lab_cli(*override.split(), *store, cwd=tmp_path, timeout=120)
     assert proc.returncode != 0
     assert expected in proc.stderr, proc.stderr
-    if override.startswith(("env=gym", "tracking.uri")):
+    if override.startswith(("env=gym", "tracking.uri", "agent=dqn", "hydra.", "runner.")):
         assert proc.stderr.strip().count("\n") == 0, proc.stderr  # one line
     assert "Traceback" not in proc.stderr
     assert not (tmp_path / "m.db").exists() or all_runs(uri) == []
@@ -95,3 +102,19 @@ def test_multirun_groups_jobs_by_sweep(tmp_path):
     assert len({p.data.tags["rl_lab.sweep_dir"] for p in parents}) == 1
     assert {p.data.tags["rl_lab.job_num"] for p in parents} == {"0", "1"}
     assert {p.data.params["runner.seed"] for p in parents} == {"0", "1"}
+
+
+def test_a_budget_typed_alone_replaces_the_composed_one_and_a_bounded_env_gets_a_default_grid(tmp_path):
+    """`runner.steps=N` alone is a step budget (runner.episodes has a default); tabular Q on an env
+    whose observation space is bounded, without bins, gets 10 per dimension, and the summary says so."""
+    proc = rl_lab_cli("env=gym", "env.id=MountainCar-v0", "agent=tabular_q", "runner.runs=2", "runner.steps=300",
+                      "runner.eval_episodes=0", "tracking.enabled=false", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "2 runs x 300 env steps" in proc.stdout
+    assert "a grid of 10 bins per dimension (100 states)" in proc.stdout
+    assert " 600 env steps (" in proc.stdout  # exactly the budget: 2 runs x 300
+    # MountainCar-v0's episodes are cut at 200 steps: each run finished one, and the second was cut at 300
+    import pandas as pd
+
+    curves = pd.read_csv(next((tmp_path / "outputs" / "runs").rglob("curves.csv")))
+    assert curves["run"].tolist() == [0, 1] and curves["env_steps"].tolist() == [200, 200]

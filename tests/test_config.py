@@ -173,3 +173,46 @@ def test_contradictory_or_unknown_settings_fail_at_build_naming_the_key(override
     with pytest.raises((ConfigError, RegistryError)) as info:
         build(make_cfg(*overrides))
     assert message in str(info.value)
+
+
+def test_copies_of_the_config_store_are_the_store_and_composing_leaves_it_as_it_was():
+    """rl_lab.config.share_config_store_in_copies: Hydra's deep copies of its repository share
+    the ConfigStore, and composing (with overrides that change stored schemas' values) leaves
+    every stored node as it was."""
+    import copy
+
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf
+
+    store = ConfigStore.instance()
+    assert copy.deepcopy(store) is store
+
+    def snapshot(tree, prefix=""):
+        out = {}
+        for key, value in tree.items():
+            if isinstance(value, dict):
+                out |= snapshot(value, f"{prefix}{key}/")
+            else:
+                out[prefix + key] = OmegaConf.to_yaml(value.node)
+        return out
+
+    make_cfg()  # the first composition registers the plugins' configs (launchers, sweepers, plugin agents)
+    before = snapshot(store.repo)
+    make_cfg("experiment=cartpole_dqn", "agent.lr=0.123", "runner.runs=3", "env.max_episode_steps=7")
+    make_cfg("env=dpoac", "agent=linear_q", "agent.order=2", "schedule=constant", "schedule.value=0.3")
+    assert snapshot(store.repo) == before
+
+
+def test_the_composed_config_is_hydras_own_without_the_shared_store(tmp_path):
+    """`rl-lab --cfg job` prints the same config with Hydra's deep copies of the store as with
+    the shared store."""
+    import subprocess
+    import sys
+
+    args = ["--cfg", "job", "experiment=cartpole_ppo", "agent.lr=0.01", "env=dpoac"]
+    script = ("import sys, rl_lab.config as c; c.share_config_store_in_copies = lambda cls: None; "
+              "from rl_lab.cli import main; sys.argv = ['rl-lab', *sys.argv[1:]]; main()")
+    unshared = subprocess.run([sys.executable, "-c", script, *args], cwd=tmp_path, capture_output=True, text=True)
+    shared = subprocess.run([sys.executable, "-m", "rl_lab.cli", *args], cwd=tmp_path, capture_output=True, text=True)
+    assert unshared.returncode == shared.returncode == 0, unshared.stderr + shared.stderr
+    assert "lr: 0.01" in shared.stdout and shared.stdout == unshared.stdout

@@ -29,7 +29,7 @@ from mlflow.tracking import MlflowClient
 
 from rl_lab import checkpoint as ckpt
 from rl_lab.outbox import PENDING_NAME
-from rl_lab.tracking import EPISODE_METRICS
+from rl_lab.mlflow_store import EPISODE_METRICS
 from tests.servers import MlflowServer
 
 TINY = ("env.max_episode_steps=60", "runner.eval_episodes=5", "runner.progress=none", "runner.log_every=5")

@@ -188,7 +188,7 @@ def test_tracker_left_without_a_server_writes_the_rest_for_rl_lab_sync(tmp_path,
     tracker.start(params={"a": 1}, tags={}, run_name="t", seeds=[0, 1], result_arrays=arrays, output_dir=tmp_path)
     tracker.log_episodes(np.array([0, 1, 0, 1]), np.array([0, 0, 1, 1]))  # flushed: 4 >= 2 x 2
     assert tracker.outbox.drain(30)
-    outage = Outage(tracker.client)
+    outage = Outage(tracker.writer)
     outage.down.set()
     tracker.outbox.client = outage  # the store goes away
     tracker.log_episodes(np.repeat([0, 1], 4), np.tile(np.arange(2, 6), 2))
@@ -219,8 +219,8 @@ def test_tracker_left_without_a_server_writes_the_rest_for_rl_lab_sync(tmp_path,
 
 
 def test_without_a_thread_each_write_goes_at_once_and_an_outage_keeps_it_queued(store):
-    """A local sqlite store: no sender thread (it would take the GIL from training); a failed
-    write stays queued and goes with the next one, in order."""
+    """No sender thread (rl-lab-sync, a resume's held-back writes): each put sends at once; a
+    failed write stays queued and goes with the next one, in order."""
     client, run = store
     outage = Outage(client)
     box = Outbox(outage, uri="test", background=False)

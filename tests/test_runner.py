@@ -189,3 +189,30 @@ def test_sub_env_seeds_extend_the_runs_env_seed():
     assert sub_env_seeds(seeds, 1) == env_seeds and four[::4] == env_seeds
     assert len(set(four)) == 12
     assert sub_env_seeds(np.array([2]), 4) == four[8:]  # run 2's envs do not depend on the other runs
+
+
+def test_vector_cartpole_steps_as_gymnasiums_vector_env_bit_for_bit():
+    """The same starts, the same actions: every observation, reward and flag equal to
+    Gymnasium's CartPoleVectorEnv, through terminations, truncations and resets."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    ours = PerRunCartPoleVectorEnv(num_envs=6, max_episode_steps=40)
+    theirs = CartPoleVectorEnv(num_envs=6, max_episode_steps=40)
+    ours.reset(seed=list(range(6)))
+    theirs.reset(seed=0)
+    theirs.state = ours.state.copy()
+    rng = np.random.default_rng(0)
+    resets = 0
+    for _ in range(2000):
+        a = rng.integers(2, size=6)
+        resetting = theirs.prev_done.copy()
+        np.testing.assert_array_equal(ours.prev_done, resetting)
+        (obs, r, term, trunc, _), (obs2, r2, term2, trunc2, _) = ours.step(a), theirs.step(a)
+        theirs.state[:, resetting] = ours.state[:, resetting]  # a reset start is each sub-env's own draw
+        np.testing.assert_array_equal(obs[~resetting], obs2[~resetting])
+        for got, want in ((r, r2), (term, term2), (trunc, trunc2)):
+            np.testing.assert_array_equal(got, want)
+            assert got.dtype == want.dtype
+        np.testing.assert_array_equal(ours.state, theirs.state)
+        resets += int(resetting.sum())
+    assert resets > 100  # the check went through many episode ends, both kinds

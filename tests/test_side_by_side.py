@@ -111,5 +111,14 @@ def test_side_by_side_is_not_used_where_it_would_change_numbers():
     assert not side_by_side_applies(built.agent, PerRunCartPoleVectorEnv(num_envs=4), 10, 0.0)
     generic = dqn(2, 2, "agent.backprop=autograd")[0].agent  # vmap rounds a batch of rows as a batch
     assert not side_by_side_applies(generic, env, 10, 0.0)
-    tabular = build(make_cfg("env=cartpole", "agent=tabular_q", "runner.runs=2")).agent
-    assert not side_by_side_applies(tabular, env, 10, 0.0)
+    linear = build(make_cfg("env=cartpole", "agent=linear_q", "runner.runs=2")).agent  # a matrix product per batch
+    assert not side_by_side_applies(linear, env, 10, 0.0)
+
+
+@pytest.mark.parametrize("env", ["cartpole", "dpoac"])
+def test_side_by_side_evaluation_equals_episodes_in_a_row_for_a_trained_tabular_q(env):
+    cfg = make_cfg(f"env={env}", "agent=tabular_q", "runner.runs=3", "runner.episodes=200",
+                   *(["env.max_steps=60"] if env == "dpoac" else []))
+    built = build(cfg)
+    train(built, 200)
+    assert_side_by_side_equals_in_a_row(built, cfg, episodes=20)

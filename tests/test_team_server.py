@@ -49,7 +49,7 @@ def assert_refused_in_one_line(uri: str, cwd: Path, expect: str) -> str:
     """The command says it in one line, with no traceback, the same line check_uri raises.
     Both times are printed (tests do not assert on time; benchmarks/bench_bad_uris.py tables them)."""
     from rl_lab.config import ConfigError
-    from rl_lab.tracking import check_uri
+    from rl_lab.mlflow_store import check_uri
 
     start = time.perf_counter()
     with pytest.raises(ConfigError) as refused:

@@ -140,11 +140,14 @@ def test_resume_logs_the_unflushed_checkpoint_episodes_and_skips_the_flushed_rep
     first.log_episodes(np.array([0, 1]), np.array([2, 1]))  # pending, then the checkpoint, then the crash
     # a metric chunk split mid-episode: run 1 has episode_return up to 4 but length/epsilon up to 3
     from mlflow.entities import Metric
-    first.client.log_batch(first.run_ids[1], metrics=[
+    run_ids = first.run_ids
+    client = MlflowClient(sqlite_uri)  # the store exists: the writer created first.run_ids
+    client.log_batch(run_ids[1], metrics=[
         Metric(n, 0.0, 0, e) for e in (1, 2, 3) for n in ("episode_return", "episode_length", "epsilon")
     ] + [Metric("episode_return", float(arrays.returns_RE[1, 4]), 0, 4)])
     first.log_check(2, np.array([[1.0], [2.0]]))
     assert first.outbox.drain(30)  # sent by the sender thread before the "crash"
+    first.close()
 
     restored = Arrays(2, arrays.returns_RE.shape[1])
     restored.episodes_R = np.array([3, 2])  # the checkpoint: run 0 had finished 3 episodes, run 1 two
@@ -160,9 +163,9 @@ def test_resume_logs_the_unflushed_checkpoint_episodes_and_skips_the_flushed_rep
     assert second.outbox.drain(30)
     for k, run_id in enumerate(first.run_ids):
         for name in ("episode_return", "episode_length", "epsilon"):
-            steps = sorted(m.step for m in second.client.get_metric_history(run_id, name))
+            steps = sorted(m.step for m in client.get_metric_history(run_id, name))
             assert steps == list(range(5 + later.size)), (k, name)  # every episode once
-        checks = second.client.get_metric_history(run_id, "periodic_eval_return")
+        checks = client.get_metric_history(run_id, "periodic_eval_return")
         assert sorted((m.step, m.value) for m in checks) == [(2, 1.0 + k), (4, 3.0 + k)]
-    parent_checks = second.client.get_metric_history(first.parent_run_id, "periodic_eval_mean")
+    parent_checks = client.get_metric_history(first.parent_run_id, "periodic_eval_mean")
     assert sorted(m.step for m in parent_checks) == [2, 4]

@@ -8,16 +8,3 @@ imported when a sweep starts (``pip install -c constraints.txt -e ".[tune]"``).
 from hydra_plugins.rl_lab_optuna_sweeper.config import OptunaSweeperConf  # noqa: F401  (registers)
 
 __all__ = ["OptunaSweeperConf"]
-
-
-def ensure_registered() -> None:
-    """Register the sweeper with Hydra by hand.
-
-    Hydra scans the ``hydra_plugins`` namespace with pkgutil, which does not see the
-    packages of an editable install (``pip install -e .``); `rl-lab` calls this at import.
-    """
-    from hydra.core.plugins import Plugins
-
-    from hydra_plugins.rl_lab_optuna_sweeper.sweeper import OptunaSweeper
-
-    Plugins.instance().register(OptunaSweeper)

@@ -45,8 +45,9 @@ from omegaconf.errors import OmegaConfBaseException
 
 log = logging.getLogger(__name__)
 
+from hydra_plugins.rl_lab_optuna_sweeper import trial
 from hydra_plugins.rl_lab_optuna_sweeper.trial import (PRUNER_ENV, RERUN_ENV, STORAGE_ENV, STUDY_ENV, TRIAL_ENV,
-                                                       TRIAL_ID_ENV, PrunerError, make_pruner)
+                                                       TRIAL_ID_ENV, make_pruner)
 
 RESULTS_FILE = "optimization_results.yaml"
 DIRECTIONS = ("maximize", "minimize")
@@ -187,7 +188,9 @@ class OptunaSweeper(Sweeper):
     def sweep(self, arguments: List[str]) -> Any:
         try:
             return self._sweep(arguments)
-        except (SearchSpaceError, PrunerError) as exc:  # bad input: one line, as `rl-lab` reports its own
+        # trial.PrunerError looked up now: Hydra's plugin scan executes each module of hydra_plugins.* again
+        # (hydra.core.plugins._scan_all_plugins), so the class a name imported earlier holds may be a stale one
+        except (SearchSpaceError, trial.PrunerError) as exc:  # bad input: one line, as `rl-lab` reports its own
             print(f"rl-lab: error: hydra.sweeper: {exc}", file=sys.stderr)
             sys.exit(2)
 

@@ -87,7 +87,9 @@ class UniformStreams:
     numbers depend only on ``rngs[k]``.
     """
 
-    def __init__(self, rngs: Sequence[np.random.Generator], per_step: int, block: int = 4096):
+    BLOCK = 4096  # steps drawn per refill, by default
+
+    def __init__(self, rngs: Sequence[np.random.Generator], per_step: int, block: int = BLOCK):
         self.rngs = list(rngs)
         self.per_step = per_step
         self.block = block
@@ -135,6 +137,8 @@ class NormalStreams(UniformStreams):
 class Agent:
     """Base class documenting the interface; subclasses override the calls."""
 
+    notes: Sequence[str] = ()  # lines for the experiment's summary: defaults the agent chose for the user
+
     # the Gymnasium action-space kinds the agent can act in ("discrete": ``spaces.Discrete``,
     # "box": ``spaces.Box``), for error messages and ``rl-lab-info`` before anything is built
     action_spaces: tuple[str, ...] = ("discrete",)
@@ -157,6 +161,14 @@ class Agent:
         self.num_runs = num_runs
         self.rngs = list(rngs)
         self.env_config = env_config
+
+    @classmethod
+    def memory_bytes(cls, *, config: Any, observation_space: gymnasium.Space, action_space: gymnasium.Space,
+                     num_runs: int, envs_per_run: int, env_config: Any) -> int:
+        """Bytes the agent's arrays take for ``num_runs`` runs, estimated before it is built
+        (:mod:`rl_lab.resources` refuses an experiment that would not fit in memory); an agent
+        with per-run arrays of any size (a table, a replay buffer) says so here."""
+        return 0
 
     def act(self, obs_RO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -240,6 +252,15 @@ def per_dimension(key: str, own: Any, env_config: Any, n_dims: int, *, broadcast
             f"agent.{key} has {len(value)} entries but the observation has {n_dims} dimensions; {one}"
         )
     return value
+
+
+def mlp_parameters(spec: dict[str, Any], n_inputs: int, n_outputs: int) -> int:
+    """Weights and biases of the network ``spec`` (a Hydra ``_target_`` mapping) if it is rl-lab's
+    MLP, counted from its widths; another module's count is unknown before it is built: 0."""
+    if spec.get("_target_") != "rl_lab.agents.networks.MLP":
+        return 0
+    widths = [n_inputs, *spec.get("hidden", []), n_outputs]
+    return sum((a + 1) * b for a, b in zip(widths[:-1], widths[1:]))
 
 
 def require_discrete(action_space: gymnasium.Space, agent: str) -> int:

@@ -83,13 +83,13 @@ import torch
 
 from torch import nn
 
-from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, require_discrete
+from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, mlp_parameters, require_discrete
 from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, network_target
 from rl_lab.agents.replay import PrioritizedReplay, annealed_beta
 from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stack_module
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.agents.workers import UpdatePool, update_workers
-from rl_lab.config import ConfigError, DQNConfig
+from rl_lab.config import DQNConfig
 
 COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
 SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
@@ -307,6 +307,16 @@ class Learner:
 class DQN(ValueBasedAgent):
     """DQN (article defaults), R runs trained together; see the module docstring."""
 
+    @classmethod
+    def memory_bytes(cls, *, config: DQNConfig, observation_space: Any, action_space: Any, num_runs: int,
+                     **kwargs: Any) -> int:
+        n_obs, n_actions = int(np.prod(observation_space.shape)), int(getattr(action_space, "n", 1))
+        replay = config.buffer_size * (2 * n_obs + 3) * 4  # float32 rows [s, a, r, s', terminated]
+        sampling = SAMPLE_BLOCK * config.batch_size * 8  # the replay-index uniforms
+        # online, target, Adam's two moments and the gradient, float32
+        weights = 5 * 4 * mlp_parameters(config.network_spec(), n_obs, n_actions)
+        return super().memory_bytes(num_runs=num_runs) + num_runs * (replay + sampling + weights)
+
     def __init__(self, *, config: DQNConfig, observation_space, action_space, num_runs, rngs, env_config=None):
         # three independent child streams per run: weights, exploration, replay sampling, and with
         # agent.prioritized a fourth, its stratified draws (the first three are the same either way;
@@ -320,10 +330,7 @@ class DQN(ValueBasedAgent):
         self.n_actions = require_discrete(action_space, "dqn")
         self.n_obs = int(np.prod(observation_space.shape))
         self.cfg = config
-        R, C, O = num_runs, config.buffer_size, self.n_obs
-        if R * C * (2 * O + 3) > 500_000_000:
-            raise ConfigError(f"agent.buffer_size={C} over {R} runs needs {R * C * (2 * O + 3) * 4 / 1e9:.1f} GB "
-                              "of replay; lower agent.buffer_size")
+        R, C, O = num_runs, config.buffer_size, self.n_obs  # memory: checked before (memory_bytes)
         module = q_module(config, O, self.n_actions)
         try:
             self.net = stack_module(module, num_runs=R, device=self.device, backprop=config.backprop)

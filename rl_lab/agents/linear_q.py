@@ -90,6 +90,13 @@ class LinearQ(ValueBasedAgent):
 
     observations = "Box; bounded, or env.bounds, for features=fourier"  # rl-lab-info's column
 
+    @classmethod
+    def memory_bytes(cls, *, config: LinearQConfig, observation_space: Any, action_space: Any, num_runs: int,
+                     env_config: Any, **kwargs: Any) -> int:
+        n_dims = int(np.prod(observation_space.shape))
+        features = fourier_size(n_dims, config.order, config.max_coupling) if config.features == "fourier" else n_dims + 1
+        return super().memory_bytes(num_runs=num_runs) + num_runs * int(action_space.n) * features * 8
+
     def __init__(self, *, config: LinearQConfig, observation_space, action_space, num_runs, rngs, env_config=None):
         super().__init__(
             config=config,

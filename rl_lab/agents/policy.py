@@ -67,7 +67,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, require_discrete
+from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, mlp_parameters, require_discrete
 from rl_lab.agents.networks import MLP, QNetwork, build_network
 from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stacked_call,
                                    sub_params)
@@ -341,6 +341,17 @@ class PolicyAgent(Agent):
     # one torch thread unless runner.threads says otherwise: these ops are too small for a second
     # OpenMP thread to pay, and with the other core busy one step took 35x longer on 2 threads
     max_threads = 1
+
+    @classmethod
+    def memory_bytes(cls, *, config: Any, observation_space: Any, action_space: Any, num_runs: int,
+                     envs_per_run: int, **kwargs: Any) -> int:
+        n_obs = int(np.prod(observation_space.shape))
+        n_out = int(getattr(action_space, "n", 0) or np.prod(action_space.shape))
+        cells = config.n_steps * envs_per_run
+        rollout = cells * (2 * n_obs * 4 + 8 * n_out + 8 + 3)  # obs, next_obs, action, reward, three flags
+        streams = 4096 * 8 * n_out + 64 * cells * 8  # the action draws and the epochs' shuffling uniforms
+        params = mlp_parameters(config.network, n_obs, n_out) + mlp_parameters(config.network, n_obs, 1)
+        return num_runs * (rollout + streams + 4 * 4 * params)  # params, gradients, Adam's moments: float32
 
     def __init__(self, *, envs_per_run: int = 1, **kwargs: Any):
         super().__init__(**kwargs)

@@ -23,6 +23,9 @@ from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.config import ConfigError, TabularQConfig
 
 
+DEFAULT_BINS = 10  # per dimension, where neither agent.bins nor env.bins is given
+
+
 class Discretizer:
     """Maps (..., D) observations to flat cell indices of a ``bins`` grid.
 
@@ -41,10 +44,14 @@ class Discretizer:
 
     @classmethod
     def for_agent(cls, config: Any, env_config: Any, observation_space) -> "Discretizer":
-        """From an agent config's ``bins``/``bounds`` (null: the env's), checked against the observation."""
+        """From an agent config's ``bins``/``bounds`` (null: the env's; bins neither gives:
+        ``DEFAULT_BINS`` per dimension), checked against the observation."""
         n_dims = int(np.prod(observation_space.shape))
-        bins = per_dimension("bins", config.bins, env_config, n_dims, broadcast=True)
         low, high = zip(*per_dimension("bounds", config.bounds, env_config, n_dims, space=observation_space))
+        if config.bins is None and getattr(env_config, "bins", None) is None:
+            bins = [DEFAULT_BINS] * n_dims
+        else:
+            bins = per_dimension("bins", config.bins, env_config, n_dims, broadcast=True)
         return cls(bins=bins, low=list(low), high=list(high))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -70,15 +77,31 @@ class TabularQ(ValueBasedAgent):
                 f"agent.bins={self.discretize.bins.tolist()} makes a table of {n_cells:,} entries over "
                 f"{self.num_runs} runs; use fewer bins"
             )
+        if config.bins is None and getattr(self.env_config, "bins", None) is None:  # the summary says so
+            self.notes = [f"agent.bins: neither agent.bins nor env.bins is set, so a grid of {DEFAULT_BINS} bins per "
+                          f"dimension ({self.discretize.n_states:,} states) over env.bounds; set agent.bins to change it"]
         self.alpha, self.gamma = config.alpha, config.gamma
         self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
         self._run_R = np.arange(self.num_runs)
+
+    @classmethod
+    def memory_bytes(cls, *, config: Any, observation_space: Any, action_space: Any, num_runs: int,
+                     env_config: Any, **kwargs: Any) -> int:
+        cells = Discretizer.for_agent(config, env_config, observation_space).n_states * int(action_space.n)
+        return super().memory_bytes(num_runs=num_runs) + num_runs * cells * 8
 
     def action_values(self, obs_RO: np.ndarray) -> np.ndarray:
         return self.q_RSA[self._run_R, self.discretize(obs_RO)]
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self.q_RSA[self._run_R[:, None], self.discretize(obs_RNO)]
+
+    # a greedy action is a table lookup and an argmax per observation: no float arithmetic that a
+    # batch of rows could round differently, so greedy evaluation plays its episodes side by side
+    greedy_rows_exact = True
+
+    def greedy_rows(self, obs_RMO: np.ndarray, live_RM: np.ndarray) -> np.ndarray:
+        return np.where(live_RM, self.q_values(obs_RMO).argmax(axis=-1), 0)
 
     def learn(self, batch: Transitions) -> None:
         run = np.flatnonzero(batch.mask_R)

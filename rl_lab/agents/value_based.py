@@ -105,6 +105,10 @@ class ValueBasedAgent(Agent):
         # two uniforms per run per act: explore-or-not, then the action (see epsilon_greedy)
         self._explore = UniformStreams(rngs, per_step=2)
 
+    @classmethod
+    def memory_bytes(cls, *, num_runs: int, **kwargs: Any) -> int:
+        return num_runs * UniformStreams.BLOCK * 2 * 8  # the exploration stream's block of uniforms
+
     def action_values(self, obs_RO: np.ndarray) -> Any:
         """``(R, A)`` action values of every run at its own observation: a numpy
         array, or a torch tensor (the greedy action is then its torch argmax)."""

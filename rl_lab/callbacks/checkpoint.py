@@ -21,8 +21,10 @@ class CheckpointCallback(Callback):
     Put it last in the callback list, so the state it saves includes what the other
     callbacks did at the same episode end.
 
-    ``at_end``: also write one when training has finished, so that an experiment stopped
-    during its final evaluation or report resumes from there without training again.
+    ``at_end``: keep the state at the end of training, so that an experiment stopped during
+    its final evaluation resumes from there without training again. It is kept in memory and
+    written only when it is needed (:meth:`latest`, from the stop's signal handler): a short
+    experiment pays for no checkpoint, and its process never imports torch to write one.
     """
 
     def __init__(self, directory: str | Path, *, every: int = 0, interval_s: float = 0.0,
@@ -31,10 +33,24 @@ class CheckpointCallback(Callback):
         self.at_end = at_end
         self.next_at: Optional[int] = None
         self.last_time = 0.0
+        self.final: Optional[dict] = None  # at_end: the runner's state when training finished, not yet written
 
     def save(self, runner) -> str:
         """Write a checkpoint now; returns its path."""
-        return str(ckpt.save(self.directory, {**self.metadata(), "runner": runner.checkpoint_state()}))
+        return self.write(runner.checkpoint_state())
+
+    def write(self, runner_state: dict) -> str:
+        """Write ``runner_state`` with the metadata as it is now; returns the path."""
+        return str(ckpt.save(self.directory, {**self.metadata(), "runner": runner_state}))
+
+    def latest(self) -> Optional[str]:
+        """The checkpoint a re-run would continue from, now: the end of training's (written
+        now, if kept and not written yet), else the last one written, else None."""
+        if self.final is not None:
+            state, self.final = self.final, None
+            return self.write(state)
+        path = self.directory / ckpt.NAME
+        return str(path) if path.exists() else None
 
     def on_start(self, runner) -> None:
         slowest = int(runner.episodes_R.min())
@@ -59,4 +75,4 @@ class CheckpointCallback(Callback):
 
     def on_end(self, runner) -> None:
         if self.at_end and not runner.live_R.any():  # finished (not stopped by an exception mid-way)
-            self.save(runner)
+            self.final = runner.checkpoint_state()  # before the env closes

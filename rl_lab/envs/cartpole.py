@@ -68,14 +68,43 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         return self.state.T.astype(np.float32), {}
 
     def step(self, action: np.ndarray):
+        """Gymnasium's ``CartPoleVectorEnv.step``, expression for expression (the same numbers,
+        tested bit for bit), with the resets drawn from each sub-env's own generator. It leaves
+        out what costs a vector step most at few sub-envs: checking the actions against the
+        action space, and the shared generator's reset draws that the per-sub-env ones replace."""
+        x, x_dot, theta, theta_dot = self.state
+        force = np.sign(action - 0.5) * self.force_mag
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
+        thetaacc = (self.gravity * sintheta - costheta * temp) / (
+            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass))
+        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
+        if self.kinematics_integrator == "euler":
+            x = x + self.tau * x_dot
+            x_dot = x_dot + self.tau * xacc
+            theta = theta + self.tau * theta_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+        else:  # semi-implicit euler
+            x_dot = x_dot + self.tau * xacc
+            x = x + self.tau * x_dot
+            theta_dot = theta_dot + self.tau * thetaacc
+            theta = theta + self.tau * theta_dot
+        self.state = np.stack((x, x_dot, theta, theta_dot))
+        terminated = ((x < -self.x_threshold) | (x > self.x_threshold)
+                      | (theta < -self.theta_threshold_radians) | (theta > self.theta_threshold_radians))
+        self.steps += 1
+        truncated = self.steps >= self.max_episode_steps
+        reward = -terminated.astype(np.float32) if self._sutton_barto_reward else np.ones(self.num_envs, np.float32)
         resetting = np.flatnonzero(self.prev_done)
-        obs, reward, terminated, truncated, info = super().step(action)
-        if resetting.size:
-            # Gymnasium drew these starts from its shared RNG; redraw per sub-env.
+        if resetting.size:  # next-step autoreset: these sub-envs start a new episode instead
             self.state[:, resetting] = self._draw_starts(resetting)
-            obs = self.state.T.astype(np.float32)
-        return obs, reward, terminated, truncated, info
-
+            self.steps[resetting] = 0
+            reward[resetting] = 0.0
+            terminated[resetting] = False
+            truncated[resetting] = False
+        self.prev_done = terminated | truncated
+        return self.state.T.astype(np.float32), reward, terminated, truncated, {}
 
     def side_by_side(self, seeds: Sequence[int], episodes: int) -> tuple["PerRunCartPoleVectorEnv", np.ndarray]:
         """A new env of ``len(seeds) * episodes`` sub-envs, sub-env ``k * episodes + m`` at the

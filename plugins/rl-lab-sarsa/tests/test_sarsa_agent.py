@@ -78,8 +78,8 @@ def test_masked_rows_are_not_learned():
 def test_default_bins_follow_the_env_and_mismatch_is_a_config_error():
     assert build(make_cfg("runner.runs=1")).agent.q_RSA.shape == (1, 3 * 3 * 8 * 10, 2)
     assert build(make_cfg("env=dpoac", "runner.runs=1")).agent.q_RSA.shape == (1, 3 * 6**4 * 3, 2)
-    with pytest.raises(ConfigError, match=r"agent.bins and env.bins are null \(cartpole gives no default bins\)"):
-        build(make_cfg("env.bins=null"))
+    # neither the agent nor the env gives bins: rl-lab's default grid, 10 per dimension
+    assert build(make_cfg("env.bins=null", "runner.runs=1")).agent.q_RSA.shape == (1, 10**4, 2)
     with pytest.raises(ConfigError, match="agent.bins has 2 entries but the observation has 4"):
         build(make_cfg("agent.bins=[3,3]"))
     with pytest.raises(ConfigError, match=r"agent.alpha=0.0 is out of range"):

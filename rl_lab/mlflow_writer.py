@@ -1,0 +1,243 @@
+"""The MLflow writer: a process of its own that holds an experiment's MLflow client.
+
+Why a process: importing mlflow and creating a new store take seconds, and MLflow's
+client (SQLAlchemy under it) holds Python's GIL for all its work, about 0.1 s for a
+sqlite ``log_batch`` of 1000 points. In a thread those seconds would be taken from
+training; in this process they run on another core while training steps, and the
+training process never imports mlflow at all when its store is a local sqlite file
+(:class:`rl_lab.tracking.MlflowTracker` reads that file directly for the resume
+lookup).
+
+The protocol is small. The training process sends requests ``(seq, name, args)`` over
+a socket pair and gets one reply ``(seq, kind, value)`` per request, in order. ``name``
+is a method of :class:`Store`, and ``kind`` is one of:
+
+* ``"ok"``: ``value`` is the result;
+* ``"outage"``: the store did not answer, so a retry may succeed (:class:`StoreOutage`);
+* ``"refused"``: the store answered no, and a retry would fail too (:class:`WriteRefused`);
+* ``"config"``: a one-line bad-input message (:class:`~rl_lab.config.ConfigError`).
+
+Requests are pipelined: :meth:`WriterProcess.submit` returns a future at once, so
+the runs are created while training already steps. Run references in operations (an
+``int``: ``-1`` the parent, ``k`` child run k; see :func:`rl_lab.outbox.resolve_runs`)
+are resolved here, with the ids this process created.
+
+The process ignores SIGINT and SIGTERM, which a terminal or a scheduler sends to the
+whole process group: it keeps writing until the training process has sent its last
+statuses, and it exits when that process closes the socket or dies.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import weakref
+from concurrent.futures import Future
+from multiprocessing.connection import Connection
+from typing import Any, Optional
+
+from rl_lab.outbox import StoreOutage, WriteRefused
+
+log = logging.getLogger(__name__)
+
+EXIT_WAIT_S = 10.0  # after the socket closes, how long the process may take to finish its last write
+
+
+class WriterProcess:
+    """The training process's end: starts the writer process and talks to it (module docstring).
+
+    ``send_op(op)`` is what :class:`~rl_lab.outbox.Outbox` calls to perform an operation;
+    :meth:`call` and :meth:`submit` run any :class:`Store` method."""
+
+    def __init__(self, uri: str):
+        ours, theirs = socket.socketpair()
+        with theirs:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", f"from rl_lab.mlflow_writer import serve; serve({theirs.fileno()})"],
+                pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL,
+                stdout=sys.__stderr__.fileno() if sys.__stderr__ is not None else subprocess.DEVNULL,
+                start_new_session=True)  # no SIGINT from the terminal: Ctrl-C must not cut the last writes
+        # the socket is kept to shut it down: closing an fd that the reply reader is blocked on
+        # would not end the connection, so the writer would never see its end
+        self._sock = ours
+        self._conn = Connection(os.dup(ours.fileno()))
+        self._send_lock = threading.Lock()  # one request at a time on the socket, in seq order
+        self._lock = threading.Lock()  # the unanswered futures (the reply reader never waits on a send)
+        self._futures: dict[int, Future] = {}
+        self._seq = 0
+        self._gone: Optional[str] = None  # why the process can no longer answer
+        self._reader = threading.Thread(target=self._read_replies, name="rl-lab-mlflow-replies", daemon=True)
+        self._reader.start()
+        # a process that outlives its tracker (a test, a notebook) is stopped with the interpreter
+        self._finalizer = weakref.finalize(self, _stop, self.proc, self._sock)
+        self.submit("open", uri)  # the store opens (or is created) at once, on the other core
+
+    def submit(self, name: str, *args: Any) -> Future:
+        """Send one request; the future holds its reply (or the error it became)."""
+        future: Future = Future()
+        with self._send_lock:
+            with self._lock:
+                if self._gone is not None:
+                    future.set_exception(StoreOutage(self._gone))
+                    return future
+                self._seq += 1
+                seq = self._seq
+                self._futures[seq] = future
+            try:
+                self._conn.send((seq, name, args))
+            except OSError as exc:
+                with self._lock:
+                    self._fail_all(f"the MLflow writer process is gone ({exc})")
+        return future
+
+    def call(self, name: str, *args: Any, timeout: Optional[float] = None) -> Any:
+        """:meth:`submit`, then wait for the reply (raises what the writer raised)."""
+        return self.submit(name, *args).result(timeout)
+
+    def send_op(self, op: list) -> None:
+        """Perform one tracking operation (:func:`rl_lab.outbox.send` in the writer process)."""
+        self.call("send", op)
+
+    def _read_replies(self) -> None:
+        while True:
+            try:
+                seq, kind, value = self._conn.recv()
+            except (EOFError, OSError):
+                code = self.proc.poll()
+                with self._lock:
+                    self._fail_all("the MLflow writer process exited" + (f" (code {code})" if code is not None else ""))
+                with self._send_lock:
+                    self._conn.close()
+                return
+            with self._lock:
+                future = self._futures.pop(seq)
+            if kind == "ok":
+                future.set_result(value)
+            else:
+                future.set_exception(_REPLY_ERRORS[kind](value))
+
+    def _fail_all(self, why: str) -> None:
+        """Under the lock: every unanswered request, and every later one, fails with ``why``."""
+        self._gone = self._gone or why
+        for future in self._futures.values():
+            future.set_exception(StoreOutage(self._gone))
+        self._futures.clear()
+
+    def close(self) -> None:
+        """Close the socket; the process finishes its current write and exits."""
+        self._finalizer()
+
+
+def _stop(proc: subprocess.Popen, sock: socket.socket) -> None:
+    try:
+        sock.shutdown(socket.SHUT_WR)  # the writer reads the end, finishes, and closes its side
+    except OSError:
+        pass
+    try:
+        proc.wait(EXIT_WAIT_S)
+    except subprocess.TimeoutExpired:  # a write hung on a server: its operation is still pending in the outbox
+        proc.kill()
+        proc.wait()
+    sock.close()
+
+
+def _reply_errors() -> dict[str, type]:
+    from rl_lab.config import ConfigError
+
+    return {"outage": StoreOutage, "refused": WriteRefused, "config": ConfigError}
+
+
+_REPLY_ERRORS = _reply_errors()
+
+
+# ---------------------------------------------------------------------- the writer process
+class Store:
+    """What the writer process does for its requests: one MLflow client, opened on the first
+    request, and the ids of the runs it created (or took over on resume)."""
+
+    def __init__(self) -> None:
+        self.uri: Optional[str] = None
+        self._client: Any = None
+        self.parent: Optional[str] = None
+        self.children: list[str] = []
+
+    @property
+    def client(self) -> Any:
+        if self._client is None:  # after an outage at open, the next request tries again
+            from rl_lab.mlflow_store import RetryingClient, prepare_uri
+
+            self._client = RetryingClient(prepare_uri(self.uri))
+        return self._client
+
+    def open(self, uri: str) -> None:
+        self.uri = uri
+        self.client  # noqa: B018 - imports mlflow, creates or migrates the store now
+
+    def create_runs(self, config: Any, spec: dict[str, Any]) -> dict[str, Any]:
+        from rl_lab.mlflow_store import create_runs
+
+        ids = create_runs(self.client, config, **spec)
+        self.parent, self.children = ids["parent"], ids["children"]
+        return ids
+
+    def reopen_runs(self, parent: str, children: list[str]) -> dict[str, Any]:
+        from rl_lab.mlflow_store import reopen_runs
+
+        self.parent, self.children = parent, list(children)
+        return reopen_runs(self.client, parent, self.children)
+
+    def send(self, op: list) -> None:
+        from rl_lab.outbox import resolve_runs, send
+
+        if isinstance(op[1], int) and self.parent is None:
+            raise WriteRefused("the MLflow runs were never created")
+        send(self.client, resolve_runs(op, self.parent, self.children))
+
+    def unfinished_output_dirs(self, experiment: str, identity: str) -> list[str]:
+        from rl_lab.mlflow_store import unfinished_output_dirs
+
+        return unfinished_output_dirs(self.client, experiment, identity)
+
+    def output_dir_of(self, run_id: str) -> Optional[str]:
+        from rl_lab.mlflow_store import output_dir_of
+
+        return output_dir_of(self.client, run_id)
+
+
+def classify(exc: BaseException) -> tuple[str, str]:
+    """A reply's kind and message for an exception raised by a :class:`Store` method."""
+    from rl_lab.config import ConfigError
+    from rl_lab.outbox import first_line, is_permanent
+
+    if isinstance(exc, ConfigError):
+        return "config", str(exc)
+    return ("refused" if is_permanent(exc) else "outage"), first_line(exc)
+
+
+def serve(fd: int) -> None:
+    """The writer process's loop: answer requests on socket ``fd`` until it closes."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
+                        format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
+    conn = Connection(fd)
+    store = Store()
+    while True:
+        try:
+            seq, name, args = conn.recv()
+        except (EOFError, OSError):
+            return
+        try:
+            reply = (seq, "ok", getattr(store, name)(*args))
+        except Exception as exc:  # noqa: BLE001 - every error goes back as a reply
+            reply = (seq, *classify(exc))
+        try:
+            conn.send(reply)
+        except OSError:  # the training process is gone
+            return
+

@@ -1,0 +1,124 @@
+"""The MLflow writer process (rl_lab.mlflow_writer) and the training process's side of it: real
+stores, real processes, real signals."""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+from mlflow.tracking import MlflowClient
+
+from rl_lab.config import TrackingConfig
+from rl_lab.mlflow_store import unfinished_output_dirs
+from rl_lab.mlflow_writer import WriterProcess
+from rl_lab.outbox import StoreOutage
+from rl_lab.tracking import MlflowTracker
+from tests.conftest import rl_lab_cli
+
+
+def test_the_training_process_imports_neither_mlflow_nor_torch_and_everything_lands(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    proc = rl_lab_cli("runner.runs=3", "runner.episodes=30", "runner.log_every=5", "runner.progress=none",
+                      "runner.callbacks=[{_target_: tests.probes.ImportProbe}]", f"tracking.uri={uri}",
+                      cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "PROBE mlflow=False torch=False" in proc.stdout
+    client = MlflowClient(uri)
+    runs = client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id])
+    assert len(runs) == 4 and {r.info.status for r in runs} == {"FINISHED"}
+    for child in (r for r in runs if "mlflow.parentRunId" in r.data.tags):
+        assert sorted(m.step for m in client.get_metric_history(child.info.run_id, "episode_return")) == list(range(30))
+
+
+def test_the_direct_sqlite_lookup_answers_as_mlflow_does(tmp_path):
+    """The resume lookup reads a local store with sqlite3; on a store holding every kind of run
+    (finished, unfinished, children, another config, another experiment, deleted) it gives
+    MLflow's own answer."""
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    client = MlflowClient(uri)
+    exp, other = client.create_experiment("rl-lab"), client.create_experiment("elsewhere")
+    expected = []
+    for k, (experiment, identity, status, deleted) in enumerate([
+            (exp, "abc", "RUNNING", False), (exp, "abc", "FINISHED", False), (exp, "abc", "KILLED", False),
+            (exp, "abc", "FAILED", True), (exp, "xyz", "RUNNING", False), (other, "abc", "RUNNING", False)]):
+        tags = {"rl_lab.config_hash": identity, "rl_lab.output_dir": f"/out/{k}"}
+        parent = client.create_run(experiment, tags=tags, start_time=1000 + k).info.run_id
+        client.create_run(experiment, tags={**tags, "mlflow.parentRunId": parent}, start_time=1000 + k)
+        client.set_terminated(parent, status)
+        if deleted:
+            client.delete_run(parent)
+    tracker = MlflowTracker(TrackingConfig(uri=uri), log_every=10)
+    try:
+        mine = tracker.unfinished_output_dirs("abc")
+        assert mine == unfinished_output_dirs(client, "rl-lab", "abc") == ["/out/2", "/out/0"]  # newest first
+        assert tracker.unfinished_output_dirs("nothing") == []
+        run = client.search_runs([exp], max_results=1)[0].info.run_id
+        assert tracker.output_dir_of(run) == client.get_run(run).data.tags["rl_lab.output_dir"]
+        assert tracker.output_dir_of("no-such-run") is None
+    finally:
+        tracker.close()
+
+
+def test_a_new_store_has_nothing_to_resume_and_is_created_by_the_writer(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'new' / 'm.db'}"
+    tracker = MlflowTracker(TrackingConfig(uri=uri, artifact_location=str(tmp_path / "art")), log_every=10)
+    assert tracker.unfinished_output_dirs("abc") == []  # answered without waiting for the store
+    tracker.start(params={"a": 1}, tags={"t": "v"}, run_name="new", seeds=[7, 8], result_arrays=None)
+    assert len(tracker.run_ids) == 2  # waits for the writer
+    tracker.close()
+    run = MlflowClient(uri).get_run(tracker.parent_run_id)
+    assert run.data.params == {"a": "1"} and run.data.tags["t"] == "v"
+
+
+def test_the_writer_ignores_ctrl_c_and_ends_with_its_socket(tmp_path):
+    """Ctrl-C reaches a terminal's whole process group; the writer must outlive it, to send the
+    KILLED statuses, and end when the training process closes its end (or dies)."""
+    writer = WriterProcess(f"sqlite:///{tmp_path / 'm.db'}")
+    config = TrackingConfig(uri=f"sqlite:///{tmp_path / 'm.db'}", artifact_location=str(tmp_path / "art"))
+    ids = writer.call("create_runs", config, {"run_name": "w", "tags": {}, "params": {}, "seeds": [0]}, timeout=120)
+    os.kill(writer.proc.pid, signal.SIGINT)
+    os.kill(writer.proc.pid, signal.SIGTERM)
+    time.sleep(0.5)
+    writer.send_op(["tag", 0, "still", "here"])  # a reference to child 0, resolved by the writer
+    assert MlflowClient(config.uri).get_run(ids["children"][0]).data.tags["still"] == "here"
+    writer.close()
+    assert writer.proc.poll() is not None
+    with pytest.raises(StoreOutage, match="exited"):
+        writer.call("output_dir_of", "x", timeout=10)
+
+
+def test_a_write_the_store_refuses_comes_back_refused_and_the_rest_goes_on(tmp_path):
+    from rl_lab.outbox import WriteRefused
+
+    writer = WriterProcess(f"sqlite:///{tmp_path / 'm.db'}")
+    try:
+        with pytest.raises(WriteRefused, match="never created"):  # a reference before any runs exist
+            writer.send_op(["tag", 0, "k", "v"])
+        with pytest.raises(WriteRefused):
+            writer.send_op(["metrics", "no-such-run", [["x", 1.0, 0, 0]]])
+        assert writer.call("output_dir_of", "no-such-run") is None
+    finally:
+        writer.close()
+
+
+def test_episodes_flushed_mid_training_are_in_mlflow_before_the_end(tmp_path):
+    """The writer sends while training goes on: points flushed early are in the store before
+    finish (the outbox does not wait for the end)."""
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    tracker = MlflowTracker(TrackingConfig(uri=uri, artifact_location=str(tmp_path / "art")), log_every=1)
+
+    class Arrays:
+        returns_RE = np.arange(6.0).reshape(2, 3)
+        lengths_RE = np.ones((2, 3), dtype=np.int64)
+        epsilon_RE = np.zeros((2, 3))
+        env_steps_RE = np.cumsum(lengths_RE, axis=1)
+
+    tracker.start(params={}, tags={}, run_name="f", seeds=[0, 1], result_arrays=Arrays)
+    tracker.log_episodes(np.array([0, 1]), np.array([0, 0]))  # 2 >= log_every x 2 runs: flushed
+    assert tracker.outbox.drain(60)
+    client = MlflowClient(uri)
+    assert [m.value for m in client.get_metric_history(tracker.run_ids[1], "episode_return")] == [3.0]
+    tracker.close()
