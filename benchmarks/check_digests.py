@@ -9,7 +9,8 @@ the ``env_steps`` column, which ``curves.csv`` gained after they were stored
 (it is the running sum of ``length``, so it carries no number of its own).
 
 Float rounding is the CPU's: torch picks its kernels by the instruction set
-(``torch.backends.cpu.get_cpu_capability()``: AVX512, AVX2, ...), and a DQN's
+(``torch.backends.cpu.get_cpu_capability()``: AVX512, AVX2, ...; on an AMD processor MKL's
+products round as on AVX2 whatever it reports, see :func:`cpu_capability`), and a DQN's
 matrix products sum in another order on another one, so the DQN curves
 differ between such machines (the tabular and linear ones do not). The top
 level of ``digests.json`` holds the digests of the machine they were first
@@ -87,9 +88,24 @@ def expected_digest(stored: dict, name: str, capability: str) -> str | None:
 
 
 def cpu_capability() -> str:
+    """torch's CPU capability, as its float rounding goes. An AMD EPYC that has AVX-512 rounds a
+    DQN's products as the AVX2 machine did (its digests, from 632c012 as from later commits, on
+    2026-12-20): MKL, which does torch's float matrix products on x86, picks its kernels by the
+    processor's vendor as well as by its instruction set."""
     import torch
 
-    return torch.backends.cpu.get_cpu_capability()
+    capability = torch.backends.cpu.get_cpu_capability()
+    if capability.startswith("AVX512") and cpu_vendor() == "AuthenticAMD":
+        return "AVX2"
+    return capability
+
+
+def cpu_vendor() -> str:
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown"
+    return next((line.split(":", 1)[1].strip() for line in text.splitlines() if line.startswith("vendor_id")), "unknown")
 
 
 def main() -> None:
