@@ -111,11 +111,20 @@ class Training:
         # a policy agent explores through its policy: no schedule, no epsilon recorded (NaN)
         self.uses_epsilon = getattr(agent, "uses_epsilon", True)
         self.no_epsilon_R = np.full(getattr(agent, "num_runs", 1), np.nan)
+        # a schedule with ``settled_from``: once every run's n has reached it, epsilon no longer
+        # changes, and the last array serves every step after (counts only grow)
+        self._settled_from = getattr(schedule, "settled_from", None)
+        self._settled_R: Optional[np.ndarray] = None
 
     def __call__(self, obs_RO: np.ndarray, runner: "Runner") -> tuple[np.ndarray, np.ndarray]:
         if not self.uses_epsilon:
             return self.agent.act(obs_RO, self.no_epsilon_R), self.no_epsilon_R
-        epsilon_R = self.schedule(runner.episodes_R if self.by_episode else runner.steps_R)
+        epsilon_R = self._settled_R
+        if epsilon_R is None:
+            n_R = runner.episodes_R if self.by_episode else runner.steps_R
+            epsilon_R = self.schedule(n_R)
+            if self._settled_from is not None and np.minimum.reduce(n_R) >= self._settled_from:
+                self._settled_R = epsilon_R
         return self.agent.act(obs_RO, epsilon_R), epsilon_R
 
     def all_envs(self, obs_REO: np.ndarray, runner: "Runner") -> tuple[np.ndarray, np.ndarray] | None:
@@ -191,7 +200,9 @@ class Runner:
                              "give each run the same number of sub-envs, each its own seed")
         # sub-env n belongs to run n // E: a run's E envs are neighbours (run-major)
         self.envs_per_run = n_envs // runs
-        # the sub-envs of env group e (env e of every run), one index array per group
+        # the sub-envs of env group e (env e of every run): a slice of the sub-env axis (views on the
+        # hot path), and as index arrays (an episode's end)
+        self._group_slices = [slice(e, None, self.envs_per_run) for e in range(self.envs_per_run)]
         self._group_N = [np.arange(runs) * self.envs_per_run + e for e in range(self.envs_per_run)]
         # an agent that takes every env of a run at once gets one act and one learn call per step
         self._whole_step = bool(getattr(agent, "steps_all_envs", False))
@@ -223,7 +234,7 @@ class Runner:
         self._start = time.perf_counter()
         self.callbacks.on_start(self)
         try:
-            while self.live_R.any():
+            while np.count_nonzero(self.live_R):  # ndarray.any() costs 3x as much per step
                 if self.stop_requested is not None:
                     raise Interrupted(self.stop_requested, self.callbacks.on_interrupt(self))
                 self._step()
@@ -245,32 +256,41 @@ class Runner:
         call after the counting, its masks the same as group by group. Box actions
         (``(R, E, *shape)``) step the env clipped to the Box's bounds, and ``learn`` gets
         them as the agent chose them, unclipped (Stable-Baselines3's ``collect_rollouts``:
-        a Gaussian policy's log-probability is that of its own sample)."""
-        obs_REO = self._by_run(self.obs_NO)
-        whole = self.acting.all_envs(obs_REO, self) if self._whole_step else None
+        a Gaussian policy's log-probability is that of its own sample).
+
+        A group's rows are basic slices of the sub-env axis (``slice(e, None, E)``: views, no
+        copies), which is what keeps the step's own Python small next to the agent's and the env's."""
+        E = self.envs_per_run
+        obs_NO = self.obs_NO
+        obs_G = self._groups(obs_NO)  # each group's observations: the same arrays for acting and learning
+        whole = self.acting.all_envs(self._by_run(obs_NO), self) if self._whole_step else None
         if whole is not None:
-            action_RE, epsilons = whole[0], [whole[1]] * self.envs_per_run
+            action_RE, epsilons = whole[0], [whole[1]] * E
         else:
-            acted = [self.acting(obs_REO[:, e], self) for e in range(self.envs_per_run)]
-            action_RE, epsilons = np.stack([a for a, _ in acted], axis=1), [eps for _, eps in acted]
+            acted = [self.acting(obs_RO, self) for obs_RO in obs_G]
+            action_RE = acted[0][0][:, None] if E == 1 else np.stack([a for a, _ in acted], axis=1)
+            epsilons = [eps for _, eps in acted]
         next_obs_NO, reward_N, term_N, trunc_N, _ = self.env.step(self._env_actions(action_RE))
         self.vector_steps += 1
-        was_reset_RE = self._by_run(self.autoreset_N)
+        fresh_N = ~self.autoreset_N  # the step after an episode's end only resets that sub-env
         self.autoreset_N = term_N | trunc_N
         self.obs_NO = next_obs_NO
-        step = (obs_REO, action_RE, self._by_run(reward_N), self._by_run(next_obs_NO), self._by_run(term_N),
-                self._by_run(trunc_N))
         learn_each = self.acting.learns and not self._whole_step
         ended: list[tuple[np.ndarray, np.ndarray]] = []
-        mask_RE = np.zeros(action_RE.shape[:2], dtype=bool)
-        for e, epsilon_R in enumerate(epsilons):
-            mask_RE[:, e], done = self._group(e, *(x[:, e] for x in step), ~was_reset_RE[:, e], epsilon_R, learn_each)
-            ended += done
+        masks = [self._group(e, obs_G[e], action_RE[:, e], *parts, epsilons[e], learn_each, ended)
+                 for e, parts in enumerate(zip(*map(self._groups, (reward_N, next_obs_NO, term_N, trunc_N, fresh_N))))]
         if self.acting.learns and self._whole_step:
-            self._learn(Transitions(*step, mask_RE & self.learning_R[:, None]))
+            by_run = self._by_run
+            self._learn(Transitions(by_run(obs_NO), action_RE, by_run(reward_N), by_run(next_obs_NO), by_run(term_N),
+                                    by_run(trunc_N), np.stack(masks, axis=1) & self.learning_R[:, None]))
         if ended:
             self.callbacks.on_episodes(self, *(np.concatenate(parts) for parts in zip(*ended)))
-        self.callbacks.on_step(self)
+        if self.callbacks.per_step:
+            self.callbacks.on_step(self)
+
+    def _groups(self, x_N: np.ndarray) -> list[np.ndarray]:
+        """Each env group's rows of ``x_N``: views (``slice(e, None, E)``), the array itself for E = 1."""
+        return [x_N] if self.envs_per_run == 1 else [x_N[group] for group in self._group_slices]
 
     def _env_actions(self, action_RE: np.ndarray) -> np.ndarray:
         """``(R, E, ...)`` actions as the vector env's ``(N, ...)`` batch; a Box's clipped to its bounds."""
@@ -278,22 +298,25 @@ class Runner:
             return action_RE.reshape(-1)
         return np.clip(action_RE.reshape(-1, *self._box.shape), self._box.low, self._box.high)
 
-    def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R, epsilon_R,
-               learn: bool = True):
-        """Env e of every run: learn (if ``learn``), count, end episodes; returns the mask of
-        its transitions and the (runs, episodes) that ended."""
+    def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R,
+               epsilon_R, learn: bool, ended: list) -> np.ndarray:
+        """Env e of every run: learn (if ``learn``), count, end episodes (appended to ``ended``
+        as (runs, episodes)); returns the mask of its transitions."""
         mask_R = self.live_R & fresh_R  # an autoreset step or a run past its budget is no transition
         if learn:
             self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R))
-        n = self._group_N[e]
-        self.ep_return_N[n] += np.where(mask_R, reward_R, 0.0)
-        self.ep_length_N[n] += mask_R
+        group = self._group_slices[e]
+        ep_return_R = self.ep_return_N[group]  # views: updated in place
+        np.add(ep_return_R, np.where(mask_R, reward_R, 0.0), out=ep_return_R)
+        ep_length_R = self.ep_length_N[group]
+        np.add(ep_length_R, mask_R, out=ep_length_R)
         self.steps_R += mask_R
         done_R = (term_R | trunc_R) & mask_R
-        ended = [self._end_episodes(done_R, epsilon_R, n)] if done_R.any() else []
+        if np.count_nonzero(done_R):
+            ended.append(self._end_episodes(done_R, epsilon_R, self._group_N[e]))
         if self.steps is not None:  # a run's N-th transition ends its budget (after its episode's end, if it was one)
             self.live_R &= self.steps_R < self.steps
-        return mask_R, ended
+        return mask_R
 
     def _grow(self) -> None:
         """Doubles the per-episode arrays (step budgets only; at most ``steps`` episodes)."""
@@ -441,7 +464,7 @@ def evaluate_side_by_side(agent: Agent, env, *, episodes: int, env_seeds: list[i
     return_N, length_N = np.zeros(R * M), np.zeros(R * M, dtype=np.int64)
     vector_steps = 0
     try:
-        while live_N.any():
+        while np.count_nonzero(live_N):
             action_RM = agent.greedy_rows(obs_NO.reshape(R, M, *obs_NO.shape[1:]), live_N.reshape(R, M))
             obs_NO, reward_N, term_N, trunc_N, _ = wide.step(action_RM.reshape(-1))
             vector_steps += 1

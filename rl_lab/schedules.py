@@ -25,6 +25,7 @@ class LinearSchedule:
 
     def __init__(self, *, start: float, end: float, horizon: int, unit: str = "steps"):
         self.start, self.end, self.horizon, self.unit = start, end, horizon, unit
+        self.settled_from = horizon  # from this n on, epsilon is ``end`` (the runner reuses it)
 
     def __call__(self, n_R: np.ndarray) -> np.ndarray:
         r_R = np.maximum((self.horizon - n_R) / self.horizon, 0.0)
@@ -39,6 +40,7 @@ class ConstantSchedule:
     """The same epsilon at every step (the CartPole article's DQN: 0.1)."""
 
     unit = "steps"
+    settled_from = 0  # never changes (the runner reuses one array)
 
     def __init__(self, *, value: float):
         self.value = value

@@ -157,3 +157,16 @@ def test_each_agent_explores_from_its_own_stream_with_the_shared_rule(name):
         np.testing.assert_array_equal(agent.act(obs, eps), expected)
         np.testing.assert_array_equal(agent.greedy(obs), q_RA.argmax(axis=1))
     assert "explore" in agent.state_dict()
+
+
+def test_the_two_action_greedy_picks_what_the_general_tie_breaking_picks():
+    """Every kind of pair: a strict order either way, ties (zeros, infinities), NaNs; every u."""
+    from rl_lab.agents.value_based import tie_broken_greedy, two_action_greedy
+
+    rng = np.random.default_rng(0)
+    values = np.array([0.0, -0.0, 1.0, -1.0, 2.5, np.inf, -np.inf, np.nan])
+    q = np.array([[a, b] for a in values for b in values] * 50)
+    q[: len(values) ** 2 * 25] = rng.integers(-2, 3, size=(len(values) ** 2 * 25, 2))  # small ints: many ties
+    u = np.concatenate([[0.0, 0.4999999999, 0.5, 0.9999999999], rng.random(len(q) - 4)])
+    np.testing.assert_array_equal(two_action_greedy(q, u), tie_broken_greedy(q, u))
+    assert (q[:, 0] == q[:, 1]).sum() > 100 and np.isnan(q).any(axis=1).sum() > 100  # both kinds were there

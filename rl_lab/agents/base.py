@@ -47,9 +47,10 @@ import numpy as np
 from rl_lab.config import ConfigError
 
 
-@dataclass(frozen=True)
+@dataclass
 class Transitions:
-    """One step of all R runs (index 0 is the run)."""
+    """One step of all R runs (index 0 is the run). Agents read it and never change it (it is
+    not frozen only because a frozen dataclass costs a microsecond more per step to make)."""
 
     obs_RO: np.ndarray  # observation the action was chosen in
     action_R: np.ndarray  # the action taken: int64 indices, or a Box's float actions as the agent gave them (unclipped)

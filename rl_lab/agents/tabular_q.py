@@ -41,6 +41,12 @@ class Discretizer:
         # row-major strides: the last dimension varies fastest
         self.strides = np.concatenate([np.cumprod(self.bins[::-1])[::-1][1:], [1]])
         self.n_states = int(np.prod(self.bins))
+        # the cell arithmetic in floats, which hold these whole numbers exactly (one dot product
+        # instead of an integer matrix product); the floats' product stays below 2**53
+        self._bins_f, self._last_f, self._strides_f = (self.bins.astype(np.float64), (self.bins - 1).astype(np.float64),
+                                                      self.strides.astype(np.float64))
+        if self.n_states >= 2**53:
+            raise ValueError(f"a grid of {self.n_states} cells cannot be indexed")
 
     @classmethod
     def for_agent(cls, config: Any, env_config: Any, observation_space) -> "Discretizer":
@@ -55,8 +61,8 @@ class Discretizer:
         return cls(bins=bins, low=list(low), high=list(high))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        cell = np.floor((obs - self.low) / self.width * self.bins).astype(np.int64)
-        return np.clip(cell, 0, self.bins - 1) @ self.strides
+        cell = np.floor((obs - self.low) / self.width * self._bins_f)  # as the int64 cells, in floats
+        return np.minimum(np.maximum(cell, 0.0), self._last_f).dot(self._strides_f).astype(np.int64)
 
 
 class TabularQ(ValueBasedAgent):
@@ -83,6 +89,10 @@ class TabularQ(ValueBasedAgent):
         self.alpha, self.gamma = config.alpha, config.gamma
         self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
         self._run_R = np.arange(self.num_runs)
+        # the cells act found for the observations it was given, for the learn that follows it in
+        # the same step: the runner hands learn the very array it acted on (and makes a new one
+        # each step), so the same object is the same observations; used once, then forgotten
+        self._acted: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def memory_bytes(cls, *, config: Any, observation_space: Any, action_space: Any, num_runs: int,
@@ -91,7 +101,14 @@ class TabularQ(ValueBasedAgent):
         return super().memory_bytes(num_runs=num_runs) + num_runs * cells * 8
 
     def action_values(self, obs_RO: np.ndarray) -> np.ndarray:
-        return self.q_RSA[self._run_R, self.discretize(obs_RO)]
+        s_R = self.discretize(obs_RO)
+        self._acted = (obs_RO, s_R)
+        return self.q_RSA[self._run_R, s_R]
+
+    def _cells(self, obs_RO: np.ndarray) -> np.ndarray:
+        """``discretize(obs_RO)``: act's, if it was act's own array."""
+        acted, self._acted = self._acted, None
+        return acted[1] if acted is not None and acted[0] is obs_RO else self.discretize(obs_RO)
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self.q_RSA[self._run_R[:, None], self.discretize(obs_RNO)]
@@ -104,14 +121,19 @@ class TabularQ(ValueBasedAgent):
         return np.where(live_RM, self.q_values(obs_RMO).argmax(axis=-1), 0)
 
     def learn(self, batch: Transitions) -> None:
-        run = np.flatnonzero(batch.mask_R)
-        if run.size == 0:
+        learning = np.count_nonzero(batch.mask_R)
+        if learning == 0:
             return
-        s = self.discretize(batch.obs_RO[run])
-        s_next = self.discretize(batch.next_obs_RO[run])
-        a = batch.action_R[run]
-        bootstrap = ~batch.terminated_R[run]
-        target = batch.reward_R[run] + self.gamma * bootstrap * self.q_RSA[run, s_next].max(axis=1)
+        if learning == self.num_runs:  # every run has a transition: no rows to pick out
+            run, obs, next_obs, a, term, reward = (self._run_R, batch.obs_RO, batch.next_obs_RO, batch.action_R,
+                                                   batch.terminated_R, batch.reward_R)
+        else:
+            run = batch.mask_R.nonzero()[0]
+            obs, next_obs, a, term, reward = (batch.obs_RO[run], batch.next_obs_RO[run], batch.action_R[run],
+                                              batch.terminated_R[run], batch.reward_R[run])
+        s, s_next = self._cells(obs), self.discretize(next_obs)
+        bootstrap = ~term
+        target = reward + self.gamma * bootstrap * np.maximum.reduce(self.q_RSA[run, s_next], axis=1)
         # one transition per run, so (run, s, a) never repeats within a step
         self.q_RSA[run, s, a] = (1.0 - self.alpha) * self.q_RSA[run, s, a] + self.alpha * target
 

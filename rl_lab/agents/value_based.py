@@ -49,13 +49,37 @@ def epsilon_greedy(q_RA: np.ndarray, epsilon_R: np.ndarray, u_R2: np.ndarray) ->
     >>> epsilon_greedy(q, np.ones(2), np.array([[0.5, 0.1], [0.5, 0.9]])).tolist()
     [0, 2]
     """
-    n_runs, n_actions = q_RA.shape
-    ties_RA = q_RA == q_RA.max(axis=1, keepdims=True)
-    n_ties_R = ties_RA.sum(axis=1)
-    pick_R = np.minimum((u_R2[:, 1] * n_ties_R).astype(np.int64), n_ties_R - 1)
+    n_actions = q_RA.shape[1]
+    greedy = two_action_greedy if n_actions == 2 else tie_broken_greedy
+    return explore(greedy(q_RA, u_R2[:, 1]), epsilon_R, u_R2, n_actions)
+
+
+def tie_broken_greedy(q_RA: np.ndarray, u_R: np.ndarray) -> np.ndarray:
+    """Each row's maximiser; among tied ones, the ``int(u n_ties)``-th (uniform for u ~ U[0, 1)).
+
+    >>> tie_broken_greedy(np.array([[1.0, 3.0, 3.0], [5.0, 0.0, 0.0]]), np.array([0.9, 0.1])).tolist()
+    [2, 0]
+    """
+    ties_RA = q_RA == np.maximum.reduce(q_RA, axis=1, keepdims=True)
+    count_RA = np.cumsum(ties_RA, axis=1)  # the last column counts the ties
+    n_ties_R = count_RA[:, -1]
+    pick_R = np.minimum((u_R * n_ties_R).astype(np.int64), n_ties_R - 1)
     # index of the pick_R-th True in each row
-    greedy_R = np.argmax(np.cumsum(ties_RA, axis=1) > pick_R[:, None], axis=1)
-    return explore(greedy_R, epsilon_R, u_R2, n_actions)
+    return np.argmax(count_RA > pick_R[:, None], axis=1)
+
+
+def two_action_greedy(q_R2: np.ndarray, u_R: np.ndarray) -> np.ndarray:
+    """:func:`tie_broken_greedy` for two actions in fewer array operations (the hot path of
+    CartPole's tabular agents), the same action for every input, NaN included
+    (tests/test_value_based.py): the larger value's action; on a tie the one ``u`` picks, the
+    first with ``u < 0.5``; with a NaN, neither compares larger, so action 0.
+
+    >>> two_action_greedy(np.array([[1.0, 3.0], [2.0, 2.0], [2.0, 2.0], [np.nan, 1.0]]), np.array([0.9, 0.2, 0.7, 0.5])).tolist()
+    [1, 0, 1, 0]
+    """
+    q0, q1 = q_R2[:, 0], q_R2[:, 1]
+    # a tie: pick = min(int(u * 2), 1), the pick-th maximiser, which is action pick itself
+    return np.where(q0 == q1, u_R >= 0.5, q1 > q0).astype(np.int64)
 
 
 def _torch_tensor(q_RA: Any) -> bool:

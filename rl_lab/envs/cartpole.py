@@ -40,6 +40,7 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
     def __init__(self, num_envs: int = 1, **kwargs: Any):
         super().__init__(num_envs=num_envs, **kwargs)  # Gymnasium's arguments and defaults
         self._kwargs = kwargs  # for side_by_side, a sibling with more sub-envs
+        self._ones = np.ones(num_envs, np.float32)  # the reward of a step, copied (cheaper than made)
         self.sub_rngs: list[np.random.Generator] = [
             seeding.np_random(None)[0] for _ in range(num_envs)
         ]
@@ -90,13 +91,15 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
             x = x + self.tau * x_dot
             theta_dot = theta_dot + self.tau * thetaacc
             theta = theta + self.tau * theta_dot
-        self.state = np.stack((x, x_dot, theta, theta_dot))
-        terminated = ((x < -self.x_threshold) | (x > self.x_threshold)
-                      | (theta < -self.theta_threshold_radians) | (theta > self.theta_threshold_radians))
+        state = np.empty((4, self.num_envs))  # np.stack of the four rows, without its checks
+        state[0], state[1], state[2], state[3] = x, x_dot, theta, theta_dot
+        self.state = state
+        # |x| > threshold is (x < -threshold) | (x > threshold), NaN included (both false)
+        terminated = (np.abs(x) > self.x_threshold) | (np.abs(theta) > self.theta_threshold_radians)
         self.steps += 1
         truncated = self.steps >= self.max_episode_steps
-        reward = -terminated.astype(np.float32) if self._sutton_barto_reward else np.ones(self.num_envs, np.float32)
-        resetting = np.flatnonzero(self.prev_done)
+        reward = -terminated.astype(np.float32) if self._sutton_barto_reward else self._ones.copy()
+        resetting = self.prev_done.nonzero()[0]
         if resetting.size:  # next-step autoreset: these sub-envs start a new episode instead
             self.state[:, resetting] = self._draw_starts(resetting)
             self.steps[resetting] = 0
