@@ -620,6 +620,9 @@ class TrackingConfig:
     run_name: Optional[str] = None  # parent run name; null: "<env>-<agent>-<schedule>"
     # metric points held in memory while the server is away; a full queue makes training wait
     queue_points: int = field(1_000_000, ge=1000)
+    # per-episode points also go out at least this often (seconds), besides every runner.log_every
+    # episodes: the UI stays current and little is left to send at the end; 0: by episodes only
+    flush_interval_s: float = field(2.0, ge=0.0)
     # at the end, how long to wait for an unreachable server before leaving the unsent writes in
     # <output dir>/tracking_pending.json for `rl-lab-sync`
     drain_timeout_s: float = field(120.0, ge=0)

@@ -45,9 +45,6 @@ from rl_lab.outbox import StoreOutage, WriteRefused
 
 log = logging.getLogger(__name__)
 
-EXIT_WAIT_S = 10.0  # after the socket closes, how long the process may take to finish its last write
-
-
 class WriterProcess:
     """The training process's end: starts the writer process and talks to it (module docstring).
 
@@ -134,15 +131,14 @@ class WriterProcess:
 
 
 def _stop(proc: subprocess.Popen, sock: socket.socket) -> None:
+    """End the connection; the writer reads the end, finishes the write it may be in, and exits
+    on its own. Nothing waits for that: what it acknowledged is in the store, and what it did not
+    is still pending on this side (a write it finishes anyway is harmless to repeat). Popen
+    reaps the exited process at the next subprocess start."""
     try:
-        sock.shutdown(socket.SHUT_WR)  # the writer reads the end, finishes, and closes its side
+        sock.shutdown(socket.SHUT_RDWR)
     except OSError:
         pass
-    try:
-        proc.wait(EXIT_WAIT_S)
-    except subprocess.TimeoutExpired:  # a write hung on a server: its operation is still pending in the outbox
-        proc.kill()
-        proc.wait()
     sock.close()
 
 

@@ -21,7 +21,7 @@ checkpoint friendly):
     ["metrics", run, [[key, value, timestamp_ms, step], ...]]   at most 1000 points
     ["tag", run, key, value]
     ["terminated", run, status, end_time_ms]
-    ["artifact", run, local_path, artifact_path_or_None]
+    ["artifact", run, local_path, artifact_path_or_None]          a file, or a folder's files
 
 ``run`` is an MLflow run id, or, while the runs are still being created, a
 reference to one: ``-1`` the parent, ``k`` child run k (:func:`resolve_runs`).
@@ -89,7 +89,10 @@ def send(client: Any, op: list) -> None:
     elif kind == "terminated":
         client.set_terminated(run_id, op[2], end_time=int(op[3]))
     elif kind == "artifact":
-        client.log_artifact(run_id, op[2], artifact_path=op[3])
+        if Path(op[2]).is_dir():  # a folder: its files in one call
+            client.log_artifacts(run_id, op[2], artifact_path=op[3])
+        else:
+            client.log_artifact(run_id, op[2], artifact_path=op[3])
     else:
         raise ValueError(f"unknown tracking operation {kind!r}")
 

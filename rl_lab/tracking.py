@@ -179,6 +179,7 @@ class MlflowTracker:
         self._num_runs = 0
         self._pending: list[tuple[np.ndarray, np.ndarray]] = []
         self._pending_count = 0
+        self._flushed_at = time.monotonic()
         self._result: Any = None
         # per metric, episodes already in MLflow per run (resume); each metric's
         # logged steps are a prefix 0..n-1 because a log_batch is one transaction
@@ -323,13 +324,16 @@ class MlflowTracker:
         """Runner callback: these (run, episode) pairs just finished."""
         self._pending.append((runs.copy(), episodes.copy()))
         self._pending_count += runs.size
-        if self._pending_count >= self.log_every * self._num_runs:
+        interval = self.config.flush_interval_s
+        if (self._pending_count >= self.log_every * self._num_runs
+                or (interval > 0 and time.monotonic() - self._flushed_at >= interval)):
             self.flush()
 
     def flush(self) -> None:
         """Queue the per-episode points of the episodes that finished since the last flush."""
         if self._runs is not None and self._runs.done():
             self._ids()  # the store refused the runs: stop the experiment now, not at its end
+        self._flushed_at = time.monotonic()
         if not self._pending:
             return
         runs = np.concatenate([r for r, _ in self._pending])
@@ -405,10 +409,8 @@ class MlflowTracker:
         self._log_metrics(PARENT_REF, metrics)
         for k, child in zip(range(self._num_runs), child_summaries, strict=True):
             self._log_metrics(k, [[name, float(v), now, 0] for name, v in child.items()])
-        for path in artifacts:
-            # keep sub-folders (agents/run-0.npz) as they are on disk
-            rel = path.parent.relative_to(output_dir) if output_dir and path.parent != output_dir else None
-            self.outbox.put(["artifact", PARENT_REF, str(Path(path).resolve()), str(rel) if rel else None])
+        for path, rel in artifact_ops(artifacts, output_dir):
+            self.outbox.put(["artifact", PARENT_REF, str(path), rel])
         failed = dict(failed or {})
         for k in range(self._num_runs):
             if k in failed:  # a diverged run: FAILED, its history kept, the reason on it
@@ -461,6 +463,24 @@ class MlflowTracker:
         log.warning("MLflow at %s did not answer within %g s (tracking.drain_timeout_s): %d operations are saved in %s; "
                     "send them with: rl-lab-sync %s", redact(self.config.uri), timeout, len(left),
                     self.pending_path, directory)
+
+
+def artifact_ops(paths: Iterable[Path], output_dir: Path | None) -> list[tuple[Path, str | None]]:
+    """(local path, artifact folder) to log for ``paths``, sub-folders kept as on disk
+    (agents/run-0.npz goes to agents/); a sub-folder whose files are all among ``paths`` goes
+    as one folder (one store call instead of one per run)."""
+    by_folder: dict[Path, list[Path]] = {}
+    for path in paths:
+        by_folder.setdefault(Path(path).resolve().parent, []).append(Path(path).resolve())
+    out: list[tuple[Path, str | None]] = []
+    root = Path(output_dir).resolve() if output_dir is not None else None
+    for folder, files in by_folder.items():
+        rel = str(folder.relative_to(root)) if root is not None and folder != root else None
+        if rel is not None and set(files) == {p for p in folder.iterdir() if p.is_file()}:
+            out.append((folder, rel))
+        else:
+            out += [(f, rel) for f in files]
+    return out
 
 
 def _param_value(value: Any) -> str:

@@ -85,7 +85,7 @@ def test_the_writer_ignores_ctrl_c_and_ends_with_its_socket(tmp_path):
     writer.send_op(["tag", 0, "still", "here"])  # a reference to child 0, resolved by the writer
     assert MlflowClient(config.uri).get_run(ids["children"][0]).data.tags["still"] == "here"
     writer.close()
-    assert writer.proc.poll() is not None
+    assert writer.proc.wait(30) == 0  # it ends by itself once the socket is closed
     with pytest.raises(StoreOutage, match="exited"):
         writer.call("output_dir_of", "x", timeout=10)
 

@@ -131,7 +131,7 @@ def test_resume_logs_the_unflushed_checkpoint_episodes_and_skips_the_flushed_rep
     from rl_lab.config import TrackingConfig
     from rl_lab.tracking import MAX_METRICS_PER_BATCH, MlflowTracker
 
-    config = TrackingConfig(uri=sqlite_uri, artifact_location=str(tmp_path / "art"))
+    config = TrackingConfig(uri=sqlite_uri, artifact_location=str(tmp_path / "art"), flush_interval_s=0)  # by episodes only
     first = MlflowTracker(config, log_every=10**6)  # flush only when told to
     arrays = Arrays(2, 5 + MAX_METRICS_PER_BATCH // 2)
     first.start(params={}, tags={}, run_name="t", seeds=[0, 1], result_arrays=arrays)
@@ -169,3 +169,26 @@ def test_resume_logs_the_unflushed_checkpoint_episodes_and_skips_the_flushed_rep
         assert sorted((m.step, m.value) for m in checks) == [(2, 1.0 + k), (4, 3.0 + k)]
     parent_checks = client.get_metric_history(first.parent_run_id, "periodic_eval_mean")
     assert sorted(m.step for m in parent_checks) == [2, 4]
+
+
+def test_points_go_out_every_flush_interval_as_well_as_every_log_every_episodes(tmp_path, sqlite_uri):
+    """tracking.flush_interval_s: episodes that finished are queued once that long has passed
+    since the last flush, even far below runner.log_every."""
+    import time
+
+    from rl_lab.config import TrackingConfig
+    from rl_lab.tracking import MlflowTracker
+
+    tracker = MlflowTracker(TrackingConfig(uri=sqlite_uri, artifact_location=str(tmp_path / "art"), flush_interval_s=0.3),
+                            log_every=10**6)
+    arrays = Arrays(2, 4)
+    tracker.start(params={}, tags={}, run_name="t", seeds=[0, 1], result_arrays=arrays)
+    tracker.log_episodes(np.array([0]), np.array([0]))
+    assert tracker.outbox.pending_points() == 0 and len(tracker._pending) == 1  # held: too soon and too few
+    time.sleep(0.35)
+    tracker.log_episodes(np.array([1]), np.array([0]))
+    assert tracker._pending == []  # both queued (4 metrics each)
+    assert tracker.outbox.drain(60)
+    client = MlflowClient(sqlite_uri)
+    assert [len(client.get_metric_history(r, "episode_return")) for r in tracker.run_ids] == [1, 1]
+    tracker.close()
