@@ -30,11 +30,12 @@ run: $(STAMP)
 
 # -n auto: one pytest worker per core (pytest-xdist); the tests share no state but their tmp dirs
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -n auto -m "not e2e" $(ARGS)
+	$(BIN)/python -m pytest -n auto -m "not e2e and not slow" $(ARGS)
 
-# the slow end-to-end tests against real services (needs Debian's postgresql and chromium; .ci/run installs them)
+# the end-to-end tests against real services (needs Debian's postgresql, chromium, slurm-wlm and munge; .ci/run
+# installs them) and the long multi-process runs (marked slow)
 e2e: $(TEST_STAMP)
-	$(BIN)/python -m pytest -n auto -m e2e $(ARGS)
+	$(BIN)/python -m pytest -n auto -m "e2e or slow" $(ARGS)
 
 bench: $(TEST_STAMP)
 	$(BIN)/python benchmarks/bench_foundation.py

@@ -22,6 +22,13 @@ the runs are created while training already steps. Run references in operations 
 ``int``: ``-1`` the parent, ``k`` child run k; see :func:`rl_lab.outbox.resolve_runs`)
 are resolved here, with the ids this process created.
 
+One writer serves a training process's experiments one after another (a multirun's jobs
+under Hydra's basic launcher, an Optuna study's trials, a notebook's, a test session's):
+each tracker opens a :class:`Session`, whose requests carry its number, so the writer keeps
+each experiment's store and run ids apart, and mlflow is imported once. A writer still
+busy when its session ends (a server that stopped answering) is not lent again: it is
+closed, and the next experiment gets a new one.
+
 The process ignores SIGINT and SIGTERM, which a terminal or a scheduler sends to the
 whole process group: it keeps writing until the training process has sent its last
 statuses, and it exits when that process closes the socket or dies.
@@ -29,6 +36,7 @@ statuses, and it exits when that process closes the socket or dies.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import signal
@@ -46,12 +54,10 @@ from rl_lab.outbox import StoreOutage, WriteRefused
 log = logging.getLogger(__name__)
 
 class WriterProcess:
-    """The training process's end: starts the writer process and talks to it (module docstring).
+    """The training process's end of one writer process: starts it and talks to it (module
+    docstring); trackers reach it through a :class:`Session`."""
 
-    ``send_op(op)`` is what :class:`~rl_lab.outbox.Outbox` calls to perform an operation;
-    :meth:`call` and :meth:`submit` run any :class:`Store` method."""
-
-    def __init__(self, uri: str):
+    def __init__(self) -> None:
         ours, theirs = socket.socketpair()
         with theirs:
             self.proc = subprocess.Popen(
@@ -70,9 +76,9 @@ class WriterProcess:
         self._gone: Optional[str] = None  # why the process can no longer answer
         self._reader = threading.Thread(target=self._read_replies, name="rl-lab-mlflow-replies", daemon=True)
         self._reader.start()
+        self.owner = os.getpid()  # a forked child (a shard) must not talk on its parent's socket
         # a process that outlives its tracker (a test, a notebook) is stopped with the interpreter
         self._finalizer = weakref.finalize(self, _stop, self.proc, self._sock)
-        self.submit("open", uri)  # the store opens (or is created) at once, on the other core
 
     def submit(self, name: str, *args: Any) -> Future:
         """Send one request; the future holds its reply (or the error it became)."""
@@ -92,13 +98,23 @@ class WriterProcess:
                     self._fail_all(f"the MLflow writer process is gone ({exc})")
         return future
 
-    def call(self, name: str, *args: Any, timeout: Optional[float] = None) -> Any:
-        """:meth:`submit`, then wait for the reply (raises what the writer raised)."""
-        return self.submit(name, *args).result(timeout)
+    def notify(self, name: str, *args: Any) -> None:
+        """Send one request that gets no reply (seq 0)."""
+        with self._send_lock:
+            if self._gone is None:
+                try:
+                    self._conn.send((0, name, args))
+                except OSError:
+                    pass
 
-    def send_op(self, op: list) -> None:
-        """Perform one tracking operation (:func:`rl_lab.outbox.send` in the writer process)."""
-        self.call("send", op)
+    @property
+    def gone(self) -> bool:
+        return self._gone is not None
+
+    def busy(self) -> bool:
+        """Whether a request is still unanswered."""
+        with self._lock:
+            return bool(self._futures)
 
     def _read_replies(self) -> None:
         while True:
@@ -130,6 +146,63 @@ class WriterProcess:
         self._finalizer()
 
 
+class Session:
+    """One tracker's share of this process's writer (module docstring): ``submit``, ``call``
+    and ``send_op`` (what :class:`~rl_lab.outbox.Outbox` calls) for its store ``uri``, which
+    the writer opens (or creates) at once, while the experiment is built and starts."""
+
+    _numbers = itertools.count(1)
+
+    def __init__(self, uri: str):
+        self.writer = _lease()
+        self.number = next(self._numbers)
+        self.submit("open", uri)
+
+    def submit(self, name: str, *args: Any) -> Future:
+        return self.writer.submit(name, self.number, *args)
+
+    def call(self, name: str, *args: Any, timeout: Optional[float] = None) -> Any:
+        """:meth:`submit`, then wait for the reply (raises what the writer raised)."""
+        return self.submit(name, *args).result(timeout)
+
+    def send_op(self, op: list) -> None:
+        """Perform one tracking operation (:func:`rl_lab.outbox.send` in the writer process)."""
+        self.call("send", op)
+
+    def close(self) -> None:
+        """End the session; the writer goes back to be lent again if it has answered everything."""
+        if self.writer is None:
+            return
+        writer, self.writer = self.writer, None
+        if writer.gone or writer.busy():
+            writer.close()
+            return
+        writer.notify("end", self.number)
+        _give_back(writer)
+
+
+_pool_lock = threading.Lock()
+_idle: list[WriterProcess] = []  # at most one: the writer no session holds now
+
+
+def _lease() -> WriterProcess:
+    """This process's idle writer, else a new one."""
+    with _pool_lock:
+        while _idle:
+            writer = _idle.pop()
+            if not writer.gone and writer.owner == os.getpid():
+                return writer
+    return WriterProcess()
+
+
+def _give_back(writer: WriterProcess) -> None:
+    with _pool_lock:
+        if not _idle and writer.owner == os.getpid():
+            _idle.append(writer)
+            return
+    writer.close()
+
+
 def _stop(proc: subprocess.Popen, sock: socket.socket) -> None:
     """End the connection; the writer reads the end, finishes the write it may be in, and exits
     on its own. Nothing waits for that: what it acknowledged is in the store, and what it did not
@@ -153,25 +226,24 @@ _REPLY_ERRORS = _reply_errors()
 
 # ---------------------------------------------------------------------- the writer process
 class Store:
-    """What the writer process does for its requests: one MLflow client, opened on the first
-    request, and the ids of the runs it created (or took over on resume)."""
+    """What the writer process does for one session's requests: its store's MLflow client
+    (shared with the other sessions on the same URI, opened on the first request) and the ids of
+    the runs it created (or took over on resume)."""
 
-    def __init__(self) -> None:
-        self.uri: Optional[str] = None
-        self._client: Any = None
+    def __init__(self, uri: str, clients: dict[str, Any]):
+        self.uri, self._clients = uri, clients
         self.parent: Optional[str] = None
         self.children: list[str] = []
 
     @property
     def client(self) -> Any:
-        if self._client is None:  # after an outage at open, the next request tries again
+        if self.uri not in self._clients:  # after an outage at open, the next request tries again
             from rl_lab.mlflow_store import RetryingClient, prepare_uri
 
-            self._client = RetryingClient(prepare_uri(self.uri))
-        return self._client
+            self._clients[self.uri] = RetryingClient(prepare_uri(self.uri))
+        return self._clients[self.uri]
 
-    def open(self, uri: str) -> None:
-        self.uri = uri
+    def open(self) -> None:
         self.client  # noqa: B018 - imports mlflow, creates or migrates the store now
 
     def create_runs(self, config: Any, spec: dict[str, Any]) -> dict[str, Any]:
@@ -205,6 +277,23 @@ class Store:
         return output_dir_of(self.client, run_id)
 
 
+class Sessions:
+    """The writer process's sessions, by number, and the clients they share by URI."""
+
+    def __init__(self) -> None:
+        self.clients: dict[str, Any] = {}
+        self.stores: dict[int, Store] = {}
+
+    def handle(self, name: str, session: int, *args: Any) -> Any:
+        if name == "open":
+            self.stores[session] = Store(args[0], self.clients)
+            return self.stores[session].open()
+        if name == "end":
+            self.stores.pop(session, None)
+            return None
+        return getattr(self.stores[session], name)(*args)
+
+
 def classify(exc: BaseException) -> tuple[str, str]:
     """A reply's kind and message for an exception raised by a :class:`Store` method."""
     from rl_lab.config import ConfigError
@@ -222,16 +311,18 @@ def serve(fd: int) -> None:
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr,
                         format="[%(asctime)s][%(name)s][%(levelname)s] - %(message)s")
     conn = Connection(fd)
-    store = Store()
+    sessions = Sessions()
     while True:
         try:
             seq, name, args = conn.recv()
         except (EOFError, OSError):
             return
         try:
-            reply = (seq, "ok", getattr(store, name)(*args))
+            reply = (seq, "ok", sessions.handle(name, *args))
         except Exception as exc:  # noqa: BLE001 - every error goes back as a reply
             reply = (seq, *classify(exc))
+        if seq == 0:  # a notification: no one waits for its reply
+            continue
         try:
             conn.send(reply)
         except OSError:  # the training process is gone

@@ -154,15 +154,15 @@ class TrackingError(ConfigError):
 class MlflowTracker:
     """Writes one experiment (parent + R children) into an MLflow store.
 
-    The MLflow client lives in the writer process (:mod:`rl_lab.mlflow_writer`), started
-    here: it imports mlflow and opens (or creates) the store on another core while this
-    process builds and trains. :meth:`start` asks it for the runs without waiting; until
+    The MLflow client lives in this process's writer (:mod:`rl_lab.mlflow_writer`, started
+    with its first experiment): it imports mlflow and opens (or creates) the store on another
+    core while this process builds and trains. :meth:`start` asks it for the runs without waiting; until
     they exist, operations name them by reference (:func:`rl_lab.outbox.resolve_runs`),
     and ``parent_run_id``, ``run_ids`` and ``experiment_id`` wait for them when read.
     """
 
     def __init__(self, config: TrackingConfig, log_every: int):
-        from rl_lab.mlflow_writer import WriterProcess
+        from rl_lab.mlflow_writer import Session
 
         self.config = config
         self.log_every = log_every
@@ -171,7 +171,7 @@ class MlflowTracker:
         check_uri(self.uri)  # a dead server or database is refused here, before anything is built
         path = sqlite_path(self.uri)
         self._new_store = path is not None and not path.exists()  # nothing to resume in it
-        self.writer = WriterProcess(self.uri)
+        self.writer = Session(self.uri)  # this process's writer opens (or creates) the store now
         self.outbox = Outbox(self.writer, uri=config.uri, max_points=config.queue_points, resolve=self._resolve)
         self.output_dir: Path | None = None  # where tracking_pending.json goes if the server stays away
         self.pending_path: Path | None = None  # written at the end: operations rl-lab-sync must still send
@@ -249,7 +249,7 @@ class MlflowTracker:
         self.outbox.start()
 
     def close(self) -> None:
-        """Stop the writer process without sending what is queued (set-up failed: nothing was created)."""
+        """End the writer session without sending what is queued (set-up failed: nothing was created)."""
         self.writer.close()
 
     # ------------------------------------------------------------ resume

@@ -13,7 +13,7 @@ from rl_lab.compare import compare, parse_args
 from rl_lab.config import ConfigError
 from rl_lab.experiment import build, run_experiment
 from rl_lab.runner import Runner, RunResult
-from tests.conftest import make_cfg
+from tests.conftest import copied_store, make_cfg
 
 STEPS = ["runner.steps=1500", "runner.episodes=null", "schedule.horizon=1000"]
 
@@ -89,7 +89,7 @@ def test_values_on_the_env_step_grid_against_hand_computed_ones():
 
 
 def test_a_step_budget_experiment_in_mlflow_and_compared_by_steps(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    uri = copied_store(tmp_path / "m.db")
     reports = []
     for seed in (0, 10):
         cfg = make_cfg("runner.runs=2", *STEPS, f"runner.seed={seed}", "runner.eval_episodes=0",

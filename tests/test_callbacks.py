@@ -17,7 +17,7 @@ from rl_lab.callbacks import Callback
 from rl_lab.callbacks.base import instantiate_callbacks
 from rl_lab.config import ConfigError
 from rl_lab.experiment import build, train
-from tests.conftest import REPO, make_cfg
+from tests.conftest import REPO, copied_store, make_cfg
 
 
 class Recorder(Callback):
@@ -104,7 +104,7 @@ def readme_callback() -> str:
 
 def test_the_readmes_callback_logs_to_the_mlflow_parent(tmp_path):
     (tmp_path / "my_callbacks.py").write_text(readme_callback())
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = copied_store(tmp_path / "mlflow.db")
     env = {**os.environ, "PYTHONPATH": str(tmp_path)}
     out = tmp_path / "run"
     proc = subprocess.run(

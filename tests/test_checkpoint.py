@@ -18,7 +18,7 @@ from rl_lab import checkpoint as ckpt
 from rl_lab.config import ConfigError
 from rl_lab.experiment import build
 from rl_lab.runner import Runner
-from tests.conftest import RecordedCheckpoints, make_cfg
+from tests.conftest import RecordedCheckpoints, copied_store, make_cfg
 
 EXE = str(Path(sys.executable).with_name("rl-lab"))
 
@@ -99,7 +99,9 @@ ARGS = ["runner.runs=2", "runner.episodes=400", "runner.checkpoint_every=10", "s
 
 
 def store(tmp_path):
-    return f"sqlite:///{tmp_path / 'm.db'}"
+    """The experiment's store in ``tmp_path``: a copy of an empty one on first use."""
+    path = tmp_path / "m.db"
+    return copied_store(path) if not path.exists() else f"sqlite:///{path}"
 
 
 def uninterrupted(tmp_path_factory):
@@ -129,6 +131,7 @@ def start_until_checkpoint(tmp_path, args=ARGS):
     return cmd, proc
 
 
+@pytest.mark.slow  # rl-lab processes killed and run again: make e2e
 def test_sigkill_then_same_command_resumes_to_identical_results(tmp_path, reference):
     cmd, proc = start_until_checkpoint(tmp_path)
     time.sleep(0.5)  # let it run on past the checkpoint: those episodes are replayed, not duplicated
@@ -154,6 +157,7 @@ def test_sigkill_then_same_command_resumes_to_identical_results(tmp_path, refere
     assert not checkpoints_under(tmp_path)  # a finished experiment drops its checkpoints
 
 
+@pytest.mark.slow  # rl-lab processes killed and run again: make e2e
 def test_sigterm_checkpoints_marks_killed_and_rerun_resumes(tmp_path, reference):
     cmd, proc = start_until_checkpoint(tmp_path)
     proc.send_signal(signal.SIGTERM)
@@ -178,6 +182,7 @@ def test_sigterm_checkpoints_marks_killed_and_rerun_resumes(tmp_path, reference)
     assert len(runs) == 3 and {r.info.status for r in runs} == {"FINISHED"}
 
 
+@pytest.mark.slow  # rl-lab processes killed and run again: make e2e
 def test_resume_with_changed_config_is_refused_listing_keys(tmp_path):
     cmd, proc = start_until_checkpoint(tmp_path)
     proc.send_signal(signal.SIGKILL)
@@ -229,6 +234,7 @@ def test_a_checkpoint_from_before_the_callbacks_is_refused_in_one_line(tmp_path)
     assert "checkpoint version 1" in lines[0] and "runner.resume=never" in lines[0], lines[0]
 
 
+@pytest.mark.slow  # rl-lab processes killed and run again: make e2e
 def test_sigterm_after_training_writes_its_end_state_and_resumes_there_without_training_again(tmp_path):
     """Training keeps its last state in memory and writes no checkpoint of its own (a short
     experiment pays for none); SIGTERM after it, in the final evaluation, writes that state,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from mlflow.tracking import MlflowClient
 
-from tests.conftest import rl_lab_cli
+from tests.conftest import copied_store, rl_lab_cli
 from tests.servers import free_port
 
 
@@ -16,9 +16,13 @@ def all_runs(uri):
 
 
 def test_runs_from_any_directory_with_default_store(tmp_path):
-    proc = rl_lab_cli("runner.runs=2", "runner.episodes=10", "runner.progress=log", cwd=tmp_path)
+    """The default store, made where the command runs; the training process itself imports
+    neither mlflow (its writer process does) nor torch (tabular Q does not need it)."""
+    proc = rl_lab_cli("runner.runs=2", "runner.episodes=10", "runner.progress=log",
+                      "runner.callbacks=[{_target_: tests.probes.ImportProbe}]", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
+    assert "PROBE mlflow=False torch=False" in out
     assert "rl-lab: tabular_q on cartpole, 2 runs x 10 episodes" in out
     assert "mlflow ui --backend-store-uri sqlite:///outputs/mlflow.db" in out
     assert (tmp_path / "outputs" / "mlflow.db").is_file()
@@ -94,7 +98,7 @@ def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, 
 
 
 def test_multirun_groups_jobs_by_sweep(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    uri = copied_store(tmp_path / "m.db")
     proc = rl_lab_cli("-m", "runner.seed=0,1", "runner.runs=1", "runner.episodes=5", f"tracking.uri={uri}", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     parents = [r for r in all_runs(uri) if "mlflow.parentRunId" not in r.data.tags]

@@ -12,7 +12,7 @@ from rl_lab import registry
 from rl_lab.agents.base import Agent, DivergenceError, UniformStreams
 from rl_lab.config import AgentConfig
 from rl_lab.experiment import run_experiment
-from tests.conftest import make_cfg, rl_lab_cli
+from tests.conftest import copied_store, make_cfg, rl_lab_cli
 
 R, E = 3, 12
 
@@ -82,7 +82,7 @@ def test_stop_experiment_fails_everything_with_a_named_error(tmp_path, sqlite_ur
 
 
 def test_overflowing_learning_rate_is_caught_through_the_cli(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    uri = copied_store(tmp_path / "m.db")
     proc = rl_lab_cli("agent=linear_q", "agent.alpha=1.0", "runner.runs=2", "runner.episodes=60",
                       "runner.on_divergence=stop_experiment", f"tracking.uri={uri}", "runner.progress=none",
                       cwd=tmp_path, timeout=300)

@@ -165,6 +165,7 @@ ARGS = ["agent=dqn", "agent.hidden=[16,16]", "agent.batch_size=8", "runner.runs=
         "env.max_episode_steps=100", "runner.eval_episodes=0", "runner.progress=none", "runner.threads=1"]
 
 
+@pytest.mark.slow  # two rl-lab commands and a real Ctrl-C: make e2e
 def test_cli_with_a_helper_gives_the_same_curves_and_survives_ctrl_c(tmp_path):
     """A real CLI run with agent.workers=2 equals agent.workers=1; Ctrl-C reaches the whole
     process group, the helper ignores it and the main process checkpoints and stops;

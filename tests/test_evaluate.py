@@ -14,14 +14,14 @@ from rl_lab.config import EvaluateAppConfig, EvaluateConfig
 from rl_lab.evaluate import run_evaluation
 from rl_lab.experiment import build, run_experiment
 from rl_lab.saving import AgentFileError, load_agents, load_run_state, save_agents
-from tests.conftest import compose_cfg, make_cfg
+from tests.conftest import compose_cfg, copied_store, make_cfg
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     """A tiny trained tabular experiment with saved agents and an MLflow parent."""
     tmp = tmp_path_factory.mktemp("trained")
-    uri = f"sqlite:///{tmp / 'm.db'}"
+    uri = copied_store(tmp / "m.db")
     overrides = ["runner.runs=3", "runner.episodes=150", "schedule.horizon=4000", "runner.eval_episodes=7",
                  f"tracking.uri={uri}", f"tracking.artifact_location={tmp / 'art'}", "runner.progress=none"]
     cfg = make_cfg(*overrides)
@@ -185,7 +185,7 @@ def test_value_slice_values_are_max_q():
 
 def test_evaluate_bad_source_is_a_clear_error(tmp_path):
     exe = Path(sys.executable).with_name("rl-lab-evaluate")
-    proc = subprocess.run([str(exe), f"evaluate.source={tmp_path / 'nope'}", f"tracking.uri=sqlite:///{tmp_path / 'x.db'}"],
+    proc = subprocess.run([str(exe), f"evaluate.source={tmp_path / 'nope'}", f"tracking.uri={copied_store(tmp_path / 'x.db')}"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
     assert "is neither a directory nor an MLflow run id" in proc.stderr

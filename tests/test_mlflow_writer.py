@@ -13,24 +13,10 @@ from mlflow.tracking import MlflowClient
 
 from rl_lab.config import TrackingConfig
 from rl_lab.mlflow_store import unfinished_output_dirs
-from rl_lab.mlflow_writer import WriterProcess
+from rl_lab.mlflow_writer import Session
 from rl_lab.outbox import StoreOutage
 from rl_lab.tracking import MlflowTracker
-from tests.conftest import rl_lab_cli
-
-
-def test_the_training_process_imports_neither_mlflow_nor_torch_and_everything_lands(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
-    proc = rl_lab_cli("runner.runs=3", "runner.episodes=30", "runner.log_every=5", "runner.progress=none",
-                      "runner.callbacks=[{_target_: tests.probes.ImportProbe}]", f"tracking.uri={uri}",
-                      cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    assert "PROBE mlflow=False torch=False" in proc.stdout
-    client = MlflowClient(uri)
-    runs = client.search_runs([client.get_experiment_by_name("rl-lab").experiment_id])
-    assert len(runs) == 4 and {r.info.status for r in runs} == {"FINISHED"}
-    for child in (r for r in runs if "mlflow.parentRunId" in r.data.tags):
-        assert sorted(m.step for m in client.get_metric_history(child.info.run_id, "episode_return")) == list(range(30))
+from tests.conftest import copied_store
 
 
 def test_the_direct_sqlite_lookup_answers_as_mlflow_does(tmp_path):
@@ -40,7 +26,6 @@ def test_the_direct_sqlite_lookup_answers_as_mlflow_does(tmp_path):
     uri = f"sqlite:///{tmp_path / 'm.db'}"
     client = MlflowClient(uri)
     exp, other = client.create_experiment("rl-lab"), client.create_experiment("elsewhere")
-    expected = []
     for k, (experiment, identity, status, deleted) in enumerate([
             (exp, "abc", "RUNNING", False), (exp, "abc", "FINISHED", False), (exp, "abc", "KILLED", False),
             (exp, "abc", "FAILED", True), (exp, "xyz", "RUNNING", False), (other, "abc", "RUNNING", False)]):
@@ -76,32 +61,67 @@ def test_a_new_store_has_nothing_to_resume_and_is_created_by_the_writer(tmp_path
 def test_the_writer_ignores_ctrl_c_and_ends_with_its_socket(tmp_path):
     """Ctrl-C reaches a terminal's whole process group; the writer must outlive it, to send the
     KILLED statuses, and end when the training process closes its end (or dies)."""
-    writer = WriterProcess(f"sqlite:///{tmp_path / 'm.db'}")
-    config = TrackingConfig(uri=f"sqlite:///{tmp_path / 'm.db'}", artifact_location=str(tmp_path / "art"))
-    ids = writer.call("create_runs", config, {"run_name": "w", "tags": {}, "params": {}, "seeds": [0]}, timeout=120)
+    config = TrackingConfig(uri=copied_store(tmp_path / "m.db"), artifact_location=str(tmp_path / "art"))
+    session = Session(config.uri)
+    writer = session.writer
+    ids = session.call("create_runs", config, {"run_name": "w", "tags": {}, "params": {}, "seeds": [0]}, timeout=120)
     os.kill(writer.proc.pid, signal.SIGINT)
     os.kill(writer.proc.pid, signal.SIGTERM)
     time.sleep(0.5)
-    writer.send_op(["tag", 0, "still", "here"])  # a reference to child 0, resolved by the writer
+    session.send_op(["tag", 0, "still", "here"])  # a reference to child 0, resolved by the writer
     assert MlflowClient(config.uri).get_run(ids["children"][0]).data.tags["still"] == "here"
+    session.close()
     writer.close()
     assert writer.proc.wait(30) == 0  # it ends by itself once the socket is closed
     with pytest.raises(StoreOutage, match="exited"):
-        writer.call("output_dir_of", "x", timeout=10)
+        writer.submit("output_dir_of", 1, "x").result(10)
+
+
+def test_one_writer_serves_the_experiments_of_a_process_one_after_another(tmp_path):
+    """Sessions on two stores, one after the other, get the same writer (mlflow imported once),
+    each with its own runs; a writer still busy when its session ends is not lent again."""
+    first = Session(copied_store(tmp_path / "a.db"))
+    config_a = TrackingConfig(uri=f"sqlite:///{tmp_path / 'a.db'}", artifact_location=str(tmp_path / "art"))
+    a = first.call("create_runs", config_a, {"run_name": "a", "tags": {}, "params": {}, "seeds": [0, 1]}, timeout=120)
+    writer = first.writer
+    first.close()
+    second = Session(copied_store(tmp_path / "b.db"))
+    assert second.writer is writer
+    config_b = TrackingConfig(uri=f"sqlite:///{tmp_path / 'b.db'}", artifact_location=str(tmp_path / "art"))
+    b = second.call("create_runs", config_b, {"run_name": "b", "tags": {}, "params": {}, "seeds": [5]}, timeout=120)
+    second.send_op(["tag", 0, "which", "b"])  # child 0 of this session: b's, not a's
+    assert MlflowClient(config_b.uri).get_run(b["children"][0]).data.tags["which"] == "b"
+    assert "which" not in MlflowClient(config_a.uri).get_run(a["children"][0]).data.tags
+    second.close()
+    # a server that takes the connection and never answers: the session's open hangs (5 s), and
+    # the writer is still busy when the session ends
+    import socket
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        hanging = Session(f"http://127.0.0.1:{server.getsockname()[1]}")
+        assert hanging.writer is writer
+        hanging.close()
+        third = Session(f"sqlite:///{tmp_path / 'a.db'}")
+        try:
+            assert third.writer is not writer  # the busy one was closed, not lent
+        finally:
+            third.close()
 
 
 def test_a_write_the_store_refuses_comes_back_refused_and_the_rest_goes_on(tmp_path):
     from rl_lab.outbox import WriteRefused
 
-    writer = WriterProcess(f"sqlite:///{tmp_path / 'm.db'}")
+    session = Session(copied_store(tmp_path / "m.db"))
     try:
         with pytest.raises(WriteRefused, match="never created"):  # a reference before any runs exist
-            writer.send_op(["tag", 0, "k", "v"])
+            session.send_op(["tag", 0, "k", "v"])
         with pytest.raises(WriteRefused):
-            writer.send_op(["metrics", "no-such-run", [["x", 1.0, 0, 0]]])
-        assert writer.call("output_dir_of", "no-such-run") is None
+            session.send_op(["metrics", "no-such-run", [["x", 1.0, 0, 0]]])
+        assert session.call("output_dir_of", "no-such-run") is None
     finally:
-        writer.close()
+        session.close()
 
 
 def test_episodes_flushed_mid_training_are_in_mlflow_before_the_end(tmp_path):

@@ -15,7 +15,7 @@ from optuna.distributions import CategoricalDistribution, FloatDistribution, Int
 
 from hydra_plugins.rl_lab_optuna_sweeper import sweeper as optuna_sweeper  # noqa: E402
 from hydra_plugins.rl_lab_optuna_sweeper.sweeper import SearchSpaceError, default_storage, parse_search_space  # noqa: E402
-from tests.conftest import rl_lab_cli  # noqa: E402
+from tests.conftest import copied_store, rl_lab_cli  # noqa: E402
 
 TINY = ("runner.runs=2", "runner.episodes=20", "runner.eval_episodes=5", "runner.progress=none")
 
@@ -61,7 +61,7 @@ def test_default_storage_sits_beside_a_sqlite_mlflow_store(tmp_path):
 @pytest.fixture(scope="module")
 def optuna_sweep(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("optuna")
-    uri = f"sqlite:///{tmp / 'store' / 'mlflow.db'}"
+    uri = copied_store(tmp / "store" / "mlflow.db")
     proc = rl_lab_cli("-m", "hydra/sweeper=optuna", "hydra.sweeper.n_trials=4", "hydra.sweeper.n_jobs=2",
                       "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "hydra.sweep.dir=sweep",
                       "agent.alpha=interval(0.05,0.5)", *TINY, f"tracking.uri={uri}", cwd=tmp)
@@ -69,6 +69,7 @@ def optuna_sweep(tmp_path_factory):
     return tmp, uri, proc
 
 
+@pytest.mark.slow  # a real Optuna study of several trials: make e2e
 def test_optuna_sweep_tags_parents_and_stores_the_study(optuna_sweep):
     tmp, uri, proc = optuna_sweep
     client = MlflowClient(uri)
@@ -103,7 +104,7 @@ def test_optuna_sweep_tags_parents_and_stores_the_study(optuna_sweep):
 
 def test_an_unknown_objective_lists_the_summary_metrics(tmp_path):
     proc = rl_lab_cli("objective=nope", "runner.runs=1", "runner.episodes=5", "runner.eval_episodes=0",
-                      "runner.progress=none", f"tracking.uri=sqlite:///{tmp_path / 'm.db'}", cwd=tmp_path)
+                      "runner.progress=none", f"tracking.uri={copied_store(tmp_path / 'm.db')}", cwd=tmp_path)
     assert proc.returncode == 2
     (line,) = proc.stderr.strip().splitlines()[-1:]
     assert line.startswith("rl-lab: error: objective=nope: this experiment has no such summary metric")
@@ -137,7 +138,7 @@ def pruned_sweep(tmp_path_factory):
     """One bad setting (random actions) beside a good one (the cart-pole heuristic): the median
     pruner, with one complete trial to compare against, stops the bad trials at their first value."""
     tmp = tmp_path_factory.mktemp("pruned")
-    uri = f"sqlite:///{tmp / 'mlflow.db'}"
+    uri = copied_store(tmp / "mlflow.db")
     proc = rl_lab_cli("-m", "hydra/sweeper=optuna", "hydra.sweeper.n_trials=5", "hydra.sweeper.pruner=median",
                       "hydra.sweeper.pruner_args={n_startup_trials: 1}", "hydra.sweep.dir=sweep",
                       "agent=choice(heuristic,random)", *PRUNE, f"tracking.uri={uri}", cwd=tmp)
@@ -145,6 +146,7 @@ def pruned_sweep(tmp_path_factory):
     return tmp, uri, proc
 
 
+@pytest.mark.slow  # a real Optuna study of several trials: make e2e
 def test_the_bad_trials_are_pruned_before_their_end(pruned_sweep):
     tmp, uri, proc = pruned_sweep
     study = optuna.load_study(study_name="sweep", storage=f"sqlite:///{tmp / 'optuna.db'}")
@@ -166,6 +168,7 @@ def test_the_bad_trials_are_pruned_before_their_end(pruned_sweep):
         {t.number: 20 for t in pruned}
 
 
+@pytest.mark.slow  # a real Optuna study of several trials: make e2e
 def test_a_pruned_trials_runs_end_killed_tagged_with_their_history(pruned_sweep):
     tmp, uri, _ = pruned_sweep
     client = MlflowClient(uri)
@@ -256,6 +259,7 @@ def test_a_bad_pruner_is_one_line_before_any_trial(tmp_path, args, message):
     assert not (tmp_path / "m.db").exists()
 
 
+@pytest.mark.slow  # a real Optuna study of several trials: make e2e
 def test_the_dpoac_tuning_preset_searches_its_space(tmp_path):
     """experiment=tune_dpoac_qtable, shrunk to one short trial: its space validates and a trial
     draws from it; the study is named after the preset."""
@@ -276,8 +280,9 @@ def test_the_dpoac_tuning_preset_searches_its_space(tmp_path):
     assert rerun["runner"]["runs"] == 20 and rerun["agent"] == config["agent"] and rerun["schedule"] == config["schedule"]
 
 
+@pytest.mark.slow  # a real Optuna study of several trials: make e2e
 def test_the_best_trial_is_re_run_with_rerun_best(tmp_path):
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    uri = copied_store(tmp_path / "mlflow.db")
     proc = rl_lab_cli("-m", "hydra/sweeper=optuna", "hydra.sweeper.n_trials=3", 'hydra.sweeper.rerun_best=["runner.runs=3"]',
                       "hydra.sweep.dir=sweep", "agent.alpha=interval(0.1,0.5)", *TINY, f"tracking.uri={uri}", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -310,6 +315,7 @@ def test_a_sweep_in_rerun_best_is_refused_before_any_trial(tmp_path):
         "rl-lab: error: hydra.sweeper: rerun_best: runner.runs=3,5 is a sweep; the re-run takes plain overrides")
 
 
+@pytest.mark.slow  # a real Optuna study of several trials: make e2e
 def test_a_continued_study_draws_new_trials(tmp_path):
     """The same study name again adds n_trials more; its random start-up trials are not the first ones again."""
     args = ("-m", "hydra/sweeper=optuna", "hydra.sweeper.n_trials=2", "hydra.sweeper.study_name=again",

@@ -12,7 +12,7 @@ from rl_lab.callbacks.evaluation import EvalCallback
 from rl_lab.runner import Runner, evaluate
 from rl_lab.seeding import check_seeds
 from rl_lab.saving import load_agents
-from tests.conftest import RecordedCheckpoints, make_cfg
+from tests.conftest import RecordedCheckpoints, copied_store, make_cfg
 
 OVR = ["runner.episodes=120", "schedule.horizon=3000", "runner.eval_every=30", "runner.eval_every_episodes=4",
        "runner.eval_episodes=5", "runner.progress=none"]
@@ -21,7 +21,7 @@ OVR = ["runner.episodes=120", "schedule.horizon=3000", "runner.eval_every=30", "
 @pytest.fixture(scope="module")
 def report(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("periodic")
-    uri = f"sqlite:///{tmp / 'm.db'}"
+    uri = copied_store(tmp / "m.db")
     cfg = make_cfg("runner.runs=3", *OVR, f"tracking.uri={uri}", f"tracking.artifact_location={tmp / 'art'}")
     return cfg, uri, run_experiment(cfg, output_dir=tmp / "out", resolved={"runner": {"runs": 3}})
 
@@ -157,7 +157,7 @@ def test_stop_learning_at_reaches_mlflow_and_needs_periodic_checks(tmp_path):
 
     with pytest.raises(ConfigError, match=r"runner\.stop_learning_at: 100.0 needs periodic checks: set runner\.eval_every > 0"):
         make_cfg("runner.stop_learning_at=100", "runner.eval_every=0")
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    uri = copied_store(tmp_path / "m.db")
     cfg = make_cfg("runner.runs=3", *OVR, "runner.stop_learning_at=0", f"tracking.uri={uri}",
                    f"tracking.artifact_location={tmp_path / 'art'}")
     rep = run_experiment(cfg, output_dir=tmp_path / "out", resolved={"runner": {"runs": 3}})

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
+from tests.conftest import copied_store
 
 REPO = Path(__file__).resolve().parents[1]
 GUIDE = REPO / "docs" / "writing-a-plugin.md"
@@ -130,7 +131,7 @@ def test_guide_commands_match_its_snippets():
 
 
 def test_guide_plugin_agent_and_env_run_into_mlflow(guide_site, tmp_path):
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    uri = copied_store(tmp_path / "m.db")
     proc = run("rl-lab", "agent=sign_q", "env=corridor", "runner.runs=2", "runner.episodes=5",
                "runner.eval_episodes=2", "runner.progress=none", f"tracking.uri={uri}",
                "runner.callbacks=[{_target_: rl_lab_signq.callbacks.LogLongEpisodes, every: 2}]",  # the guide's

@@ -13,7 +13,7 @@ from rl_lab.agents.policy import ActorCritic
 from rl_lab.agents.ppo import ppo_loss
 from rl_lab.experiment import build
 from rl_lab.runner import Runner
-from tests.conftest import RecordedCheckpoints, make_cfg
+from tests.conftest import RecordedCheckpoints, copied_store, make_cfg
 
 SMALL = ["agent=ppo", "agent.n_steps=16", "agent.batch_size=32", "agent.n_epochs=2", "runner.envs_per_run=2",
          "runner.episodes=null", "agent.ent_coef=0.01", "agent.clip_range_vf=0.3"]
@@ -133,11 +133,12 @@ def test_a_run_saved_loads_into_a_plain_actor_critic(tmp_path):
     np.testing.assert_allclose(logits.detach().numpy(), stacked[1].numpy(), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow  # a PPO experiment through the CLI: make e2e
 def test_the_cli_says_the_schedule_is_not_used_and_runs_one_torch_thread(tmp_path):
     from tests.conftest import rl_lab_cli
     from tests.test_sweeps import parents_and_children
 
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    uri = copied_store(tmp_path / "m.db")
     common = ("agent=ppo", "runner.runs=2", "runner.steps=64", "runner.episodes=null", "agent.n_steps=8",
               "agent.batch_size=8", "runner.eval_episodes=2", f"tracking.uri={uri}", "runner.progress=none")
     proc = rl_lab_cli(*common, f"hydra.run.dir={tmp_path / 'run'}", cwd=tmp_path)

@@ -17,7 +17,7 @@ from mlflow.tracking import MlflowClient
 from rl_lab.config import AgentConfig, ConfigError
 from rl_lab.experiment import run_experiment
 from rl_lab.shards import shard_bounds, shard_count
-from tests.conftest import make_cfg
+from tests.conftest import copied_store, make_cfg
 from tests.test_divergence import nan_agent  # noqa: F401 - the fixture registering the failing agent
 
 TIMING = {"wall_time_s", "env_steps_per_s"}  # the only summary entries that may differ
@@ -34,7 +34,7 @@ CASES = {
 
 
 def experiment(tmp_path, name: str, *overrides: str):
-    uri = f"sqlite:///{tmp_path / name / 'mlflow.db'}"
+    uri = copied_store(tmp_path / name / "mlflow.db")
     cfg = make_cfg(*overrides, "runner.progress=none", "runner.log_every=1", f"tracking.uri={uri}",
                    f"tracking.artifact_location={tmp_path / name / 'art'}")
     return run_experiment(cfg, output_dir=tmp_path / name / "out", resolved={}), MlflowClient(uri)
@@ -178,7 +178,7 @@ def test_ctrl_c_checkpoints_every_shard_and_the_same_command_resumes_to_the_same
 
     budget = ("runner.runs=4", "runner.episodes=400", "runner.progress=none", "runner.eval_episodes=5")
     reference, _ = experiment(tmp_path, "reference", *budget)
-    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    uri = copied_store(tmp_path / "m.db")
     cmd = [os.path.join(os.path.dirname(sys.executable), "rl-lab"), *budget, "runner.shards=2", f"tracking.uri={uri}",
            f"hydra.run.dir={tmp_path / 'out'}"]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

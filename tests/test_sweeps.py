@@ -15,7 +15,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 
 from rl_lab.compare import CompareError, compare, parse_args
-from tests.conftest import rl_lab_cli
+from tests.conftest import copied_store, rl_lab_cli
 from tests.servers import MlflowServer
 
 E = 12
@@ -43,7 +43,7 @@ def assert_complete(client, parents, children, runs_per_job, episodes):
 @pytest.fixture(scope="module")
 def joblib_sweep(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("sweep")
-    uri = f"sqlite:///{tmp / 'm.db'}"
+    uri = copied_store(tmp / "m.db")
     proc = rl_lab_cli("-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "schedule.end=0.05,0.5",
                       "runner.runs=2", f"runner.episodes={E}", "runner.eval_episodes=2", f"tracking.uri={uri}",
                       "runner.progress=none", cwd=tmp)
@@ -51,6 +51,7 @@ def joblib_sweep(tmp_path_factory):
     return tmp, uri
 
 
+@pytest.mark.slow  # multirun sweeps through real launchers: make e2e
 def test_joblib_two_jobs_share_a_sweep_tag_and_complete(joblib_sweep):
     tmp, uri = joblib_sweep
     client, parents, children = parents_and_children(uri)
@@ -63,6 +64,7 @@ def test_joblib_two_jobs_share_a_sweep_tag_and_complete(joblib_sweep):
     assert_complete(client, parents, children, 2, E)
 
 
+@pytest.mark.slow  # multirun sweeps through real launchers: make e2e
 def test_four_concurrent_writers_lose_nothing(tmp_path):
     """4 real processes log to one fresh sqlite store at once (flush every episode)."""
     uri = f"sqlite:///{tmp_path / 'shared.db'}"
@@ -83,6 +85,7 @@ def test_four_concurrent_writers_lose_nothing(tmp_path):
     assert total == 4 * 2 * 25
 
 
+@pytest.mark.slow  # multirun sweeps through real launchers: make e2e
 def test_submitit_local_runs_jobs_as_separate_processes(tmp_path):
     uri = f"sqlite:///{tmp_path / 'm.db'}"
     proc = rl_lab_cli("-m", "hydra/launcher=submitit_local", "runner.seed=0,5", "runner.runs=1", "runner.episodes=5",
@@ -96,6 +99,7 @@ def test_submitit_local_runs_jobs_as_separate_processes(tmp_path):
     assert len(logs) >= 2
 
 
+@pytest.mark.slow  # multirun sweeps through real launchers: make e2e
 def test_live_tracking_server_on_loopback(tmp_path):
     with MlflowServer(tmp_path / "server") as server:
         uri = server.url
@@ -118,6 +122,7 @@ def test_live_tracking_server_on_loopback(tmp_path):
         assert list((tmp_path / "server" / "artifacts").rglob("curves.csv"))
 
 
+@pytest.mark.slow  # multirun sweeps through real launchers: make e2e
 def test_compare_overlays_one_curve_per_job_and_matches_mlflow(joblib_sweep, tmp_path):
     tmp, uri = joblib_sweep
     sweep_dir = next((tmp / "outputs" / "multirun").glob("*/*"))
@@ -141,6 +146,7 @@ def test_compare_overlays_one_curve_per_job_and_matches_mlflow(joblib_sweep, tmp
     assert {a.path for a in client.list_artifacts(res["run_id"])} == {"compare.png", "compare.csv", "compare.md"}
 
 
+@pytest.mark.slow  # multirun sweeps through real launchers: make e2e
 def test_compare_group_by_pools_runs(tmp_path):
     uri = f"sqlite:///{tmp_path / 'm.db'}"
     proc = rl_lab_cli("-m", "runner.seed=0,2", "runner.runs=2", "runner.episodes=6", "runner.eval_episodes=0",

@@ -20,7 +20,8 @@ from rl_lab.config import DQNConfig, LinearQConfig, TabularQConfig
 from rl_lab_sarsa.agent import Sarsa
 from rl_lab_sarsa.config import SarsaConfig
 
-N = 20000
+N = 20000  # samples for the frequency checks
+RUNS = 500  # the agents' runs drawing them
 
 
 class FixedQ(ValueBasedAgent):
@@ -67,17 +68,23 @@ def test_first_maximiser_of_numpy_and_torch_values():
 
 
 # ---------------------------------------------------------------- the agent
+def acts(agent, epsilon, steps=N // RUNS):
+    """N actions: ``steps`` acts of the agent's RUNS runs (N runs each with a 4096-step stream
+    block would allocate 1.3 GB)."""
+    return np.concatenate([agent.act(np.zeros((RUNS, 1)), np.full(RUNS, epsilon)) for _ in range(steps)])
+
+
 def test_act_breaks_ties_uniformly_over_the_maximisers_only():
-    agent = FixedQ([1.0, 3.0, 0.0, 3.0, 3.0], num_runs=N)
-    c = counts(agent.act(np.zeros((N, 1)), np.zeros(N)), 5)
+    agent = FixedQ([1.0, 3.0, 0.0, 3.0, 3.0], num_runs=RUNS)
+    c = counts(acts(agent, 0.0), 5)
     assert c[0] == c[2] == 0
     np.testing.assert_allclose(c[[1, 3, 4]], 1 / 3, atol=0.02)
 
 
 @pytest.mark.parametrize("torch_values", [False, True])
 def test_act_with_epsilon_one_is_uniform_over_all_actions(torch_values):
-    agent = FixedQ([0.0, 5.0, 1.0, 2.0], num_runs=N, torch_values=torch_values)
-    c = counts(agent.act(np.zeros((N, 1)), np.ones(N)), 4)
+    agent = FixedQ([0.0, 5.0, 1.0, 2.0], num_runs=RUNS, torch_values=torch_values)
+    c = counts(acts(agent, 1.0), 4)
     np.testing.assert_allclose(c, 1 / 4, atol=0.02)  # the maximiser no more often than the others
 
 
