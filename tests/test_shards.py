@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -188,8 +189,10 @@ def test_ctrl_c_checkpoints_every_shard_and_the_same_command_resumes_to_the_same
         if "shard processes" in line:
             break
     time.sleep(1.5)
-    shards = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-    assert len(shards) == 2, "".join(lines)
+    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    # the shards, forked from the command; its other child is the MLflow writer (rl_lab.mlflow_writer)
+    shards = [pid for pid in children if b"mlflow_writer" not in Path(f"/proc/{pid}/cmdline").read_bytes()]
+    assert len(children) == 3 and len(shards) == 2, "".join(lines)
     proc.send_signal(signal.SIGINT)
     out = "".join(lines) + proc.communicate(timeout=60)[0]
     assert proc.returncode == 128 + signal.SIGINT, out[-3000:]
