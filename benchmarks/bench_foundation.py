@@ -33,27 +33,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bench_common import machine, remove_worktree, worktree  # benchmarks/
+
 HERE = Path(__file__).resolve().parent
-REPO = HERE.parent
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 TIMING = "runner.callbacks=[{_target_: tracking_timing.TrackingTiming, path: timing.json}]"
-
-
-def machine() -> str:
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), "unknown CPU")
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
-    return f"{model}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, commit {commit.strip()}"
-
-
-def worktree(commit: str, where: Path) -> Path:
-    """``commit``'s code in ``where``, importable as rl_lab (its configs linked where rl_lab.conf is looked up)."""
-    subprocess.run(["git", "worktree", "add", "--detach", str(where), commit], cwd=REPO, check=True,
-                   capture_output=True)
-    link = where / "rl_lab" / "conf"
-    if not link.exists():
-        link.symlink_to("../conf")
-    return where
 
 
 def run(args: list[str], cwd: Path, code: Path | None = None) -> dict:
@@ -101,8 +85,7 @@ def default_experiment(args: argparse.Namespace, tmp: Path) -> None:
         whole_mine, whole_theirs = (statistics.median(r["whole_s"] for r in rows[n]) for n in codes)
         print(f"{args.against} / this commit: loop {theirs / mine:.2f}x, whole process {whole_theirs / whole_mine:.2f}x"
               " (above 1: this commit is faster)")
-        subprocess.run(["git", "worktree", "remove", "--force", str(codes[args.against])], cwd=REPO,
-                       capture_output=True)
+        remove_worktree(codes[args.against])
 
 
 def against_plain_loop(tmp: Path) -> None:

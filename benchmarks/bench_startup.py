@@ -21,27 +21,11 @@ import tempfile
 import time
 from pathlib import Path
 
+from bench_common import machine, remove_worktree, worktree  # benchmarks/
+
 HERE = Path(__file__).resolve().parent
-REPO = HERE.parent
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 STAMP = ["runner.callbacks=[{_target_: first_step.FirstStep}]", "runner.progress=none"]
-
-
-def machine() -> str:
-    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                  if line.startswith("model name")), "unknown CPU")
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
-    return f"{model}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, commit {commit.strip()}"
-
-
-def worktree(commit: str, where: Path) -> Path:
-    """``commit``'s code in ``where``, importable as rl_lab (its configs linked where rl_lab.conf is looked up)."""
-    subprocess.run(["git", "worktree", "add", "--detach", str(where), commit], cwd=REPO, check=True,
-                   capture_output=True)
-    link = where / "rl_lab" / "conf"
-    if not link.exists():
-        link.symlink_to("../conf")
-    return where
 
 
 def timed(args: list[str], code: Path | None, cwd: Path, first_step: bool) -> float:
@@ -88,8 +72,7 @@ def main() -> None:
                         timed(STAMP, code, cwd, True)  # creates outputs/mlflow.db
                     times.setdefault((label, name), []).append(timed(cmd, code, cwd, first_step))
         if args.against:
-            subprocess.run(["git", "worktree", "remove", "--force", str(codes[args.against])], cwd=REPO,
-                           capture_output=True)
+            remove_worktree(codes[args.against])
     width = max(len(label) for label, *_ in CASES)
     print(f"{'':{width}}  " + "  ".join(f"{name:>22}" for name in codes) + ("   ratio" if args.against else ""))
     for label, *_ in CASES:

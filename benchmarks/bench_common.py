@@ -1,0 +1,35 @@
+"""What the benchmarks share: the machine line printed beside every figure, and another
+commit's code to time in the same invocation."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def machine() -> str:
+    """CPU model, cores, date and commit: the line every figure is printed beside."""
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), "unknown CPU")
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
+    return f"{model}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, commit {commit.strip()}"
+
+
+def worktree(commit: str, where: Path) -> Path:
+    """``commit``'s code in ``where`` (a git worktree), importable as rl_lab through PYTHONPATH with
+    this venv's packages; its configs are linked where rl_lab.conf is looked up (older commits
+    mapped them with a package-dir instead of rl_lab/conf)."""
+    subprocess.run(["git", "worktree", "add", "--detach", str(where), commit], cwd=REPO, check=True,
+                   capture_output=True)
+    link = where / "rl_lab" / "conf"
+    if not link.exists():
+        link.symlink_to("../conf")
+    return where
+
+
+def remove_worktree(where: Path) -> None:
+    subprocess.run(["git", "worktree", "remove", "--force", str(where)], cwd=REPO, capture_output=True)
