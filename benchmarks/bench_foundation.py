@@ -14,7 +14,7 @@
 3. Optional (``--unbatched``): the 20 runs one process each through Hydra's multirun
    (``-m runner.runs=1 runner.seed=range(0,20)``), against the batched command.
 
-    python benchmarks/bench_foundation.py [--pairs 2] [--against 48e0151] [--unbatched]
+    python benchmarks/bench_foundation.py [--pairs 2] [--against 48e0151] [--rounds 3] [--unbatched]
 """
 
 from __future__ import annotations
@@ -88,18 +88,30 @@ def default_experiment(args: argparse.Namespace, tmp: Path) -> None:
         remove_worktree(codes[args.against])
 
 
-def against_plain_loop(tmp: Path) -> None:
+def against_plain_loop(tmp: Path, rounds: int) -> None:
+    """Rounds of (plain loop, 4 runs, 20 runs), so that each ratio is taken within one round
+    (this machine's speed drifts by tens of percent within minutes); medians over the rounds."""
     episodes = 1000
-    plain = json.loads(subprocess.run([sys.executable, str(HERE / "reference_tabular_loop.py"), "--episodes",
-                                       str(episodes)], capture_output=True, text=True, check=True).stdout)
+    rates: dict[str, list[float]] = {"plain": [], "4": [], "20": []}
+    finals: dict[str, float] = {}
+    for i in range(rounds):
+        plain = json.loads(subprocess.run([sys.executable, str(HERE / "reference_tabular_loop.py"), "--episodes",
+                                           str(episodes)], capture_output=True, text=True, check=True).stdout)
+        rates["plain"].append(plain["steps_per_s"])
+        finals["plain"] = plain["last100"]
+        for runs in (4, 20):
+            r = run([f"runner.runs={runs}", f"runner.episodes={episodes}"], tmp / f"batched-{runs}-{i}")
+            rates[str(runs)].append(r["env_steps"] / r["loop_s"])
+            finals[str(runs)] = r["final"]
     print(f"== rl-lab's training loop against the plain single-env loop (benchmarks/reference_tabular_loop.py), "
-          f"{episodes} episodes per run")
-    print(f"plain loop, 1 run             {plain['steps_per_s']:9,.0f} env steps/s   (final {plain['last100']:.1f})")
-    for runs, target in ((4, 2.0), (20, 5.0)):
-        r = run([f"runner.runs={runs}", f"runner.episodes={episodes}"], tmp / f"batched-{runs}")
-        rate = r["env_steps"] / r["loop_s"]
-        print(f"rl-lab, {runs:2d} runs in one process {rate:9,.0f} env steps/s   {rate / plain['steps_per_s']:5.2f}x the "
-              f"plain loop (target {target:g}x)   (final {r['final']:.1f})")
+          f"{episodes} episodes per run; {rounds} round(s), each ratio within its round, medians")
+    print(f"plain loop, 1 run             {statistics.median(rates['plain']):9,.0f} env steps/s   "
+          f"(final {finals['plain']:.1f})")
+    for runs, target in (("4", 2.0), ("20", 5.0)):
+        ratios = [mine / plain for mine, plain in zip(rates[runs], rates["plain"])]
+        print(f"rl-lab, {runs:>2s} runs in one process {statistics.median(rates[runs]):9,.0f} env steps/s   "
+              f"{statistics.median(ratios):5.2f}x the plain loop (rounds: {', '.join(f'{x:.2f}' for x in ratios)}; "
+              f"target {target:g}x)   (final {finals[runs]:.1f})")
 
 
 def unbatched(tmp: Path) -> None:
@@ -124,12 +136,13 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=2, help="interleaved pairs of the default experiment")
     ap.add_argument("--against", default="48e0151", help="a commit to time beside this one ('' for none)")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the plain loop against 4 and 20 runs")
     ap.add_argument("--unbatched", action="store_true", help="also the 20 runs one process each")
     args = ap.parse_args()
     print(machine())
     with tempfile.TemporaryDirectory() as tmp:
         default_experiment(args, Path(tmp))
-        against_plain_loop(Path(tmp))
+        against_plain_loop(Path(tmp), args.rounds)
         if args.unbatched:
             unbatched(Path(tmp))
 

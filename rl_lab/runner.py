@@ -277,8 +277,10 @@ class Runner:
         self.obs_NO = next_obs_NO
         learn_each = self.acting.learns and not self._whole_step
         ended: list[tuple[np.ndarray, np.ndarray]] = []
+        columns = (reward_N, next_obs_NO, term_N, trunc_N, fresh_N, self.autoreset_N)
+        per_group = [columns] if E == 1 else zip(*map(self._groups, columns))
         masks = [self._group(e, obs_G[e], action_RE[:, e], *parts, epsilons[e], learn_each, ended)
-                 for e, parts in enumerate(zip(*map(self._groups, (reward_N, next_obs_NO, term_N, trunc_N, fresh_N))))]
+                 for e, parts in enumerate(per_group)]
         if self.acting.learns and self._whole_step:
             by_run = self._by_run
             self._learn(Transitions(by_run(obs_NO), action_RE, by_run(reward_N), by_run(next_obs_NO), by_run(term_N),
@@ -298,20 +300,20 @@ class Runner:
             return action_RE.reshape(-1)
         return np.clip(action_RE.reshape(-1, *self._box.shape), self._box.low, self._box.high)
 
-    def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R,
+    def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R, over_R,
                epsilon_R, learn: bool, ended: list) -> np.ndarray:
-        """Env e of every run: learn (if ``learn``), count, end episodes (appended to ``ended``
-        as (runs, episodes)); returns the mask of its transitions."""
+        """Env e of every run (``over_R``: terminated or truncated): learn (if ``learn``), count,
+        end episodes (appended to ``ended`` as (runs, episodes)); returns the mask of its transitions."""
         mask_R = self.live_R & fresh_R  # an autoreset step or a run past its budget is no transition
         if learn:
             self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R))
         group = self._group_slices[e]
-        ep_return_R = self.ep_return_N[group]  # views: updated in place
-        np.add(ep_return_R, np.where(mask_R, reward_R, 0.0), out=ep_return_R)
+        ep_return_R = self.ep_return_N[group]  # views: updated in place, only where mask_R
+        np.add(ep_return_R, reward_R, out=ep_return_R, where=mask_R)
         ep_length_R = self.ep_length_N[group]
-        np.add(ep_length_R, mask_R, out=ep_length_R)
+        np.add(ep_length_R, 1, out=ep_length_R, where=mask_R)
         self.steps_R += mask_R
-        done_R = (term_R | trunc_R) & mask_R
+        done_R = over_R & mask_R
         if np.count_nonzero(done_R):
             ended.append(self._end_episodes(done_R, epsilon_R, self._group_N[e]))
         if self.steps is not None:  # a run's N-th transition ends its budget (after its episode's end, if it was one)

@@ -216,3 +216,26 @@ def test_vector_cartpole_steps_as_gymnasiums_vector_env_bit_for_bit():
         np.testing.assert_array_equal(ours.state, theirs.state)
         resets += int(resetting.sum())
     assert resets > 100  # the check went through many episode ends, both kinds
+
+
+def test_every_reset_start_is_gymnasiums_own_draw_bit_for_bit():
+    """Sub-env k's successive starts (its first and each autoreset) are, in float64, the starts
+    of gymnasium.make("CartPole-v1") reset with k's seed and then reset again and again."""
+    seeds = [3, 4]
+    venv = PerRunCartPoleVectorEnv(num_envs=2, max_episode_steps=5)
+    venv.reset(seed=seeds)
+    starts = [[venv.state[:, k].copy()] for k in range(2)]
+    for _ in range(60):  # every 5th step ends an episode at the latest, the next one starts anew
+        resetting = venv.prev_done.copy()
+        venv.step(np.zeros(2, dtype=np.int64))
+        for k in np.flatnonzero(resetting):
+            starts[k].append(venv.state[:, k].copy())
+    for k, seed in enumerate(seeds):
+        single = gymnasium.make("CartPole-v1").unwrapped
+        single.reset(seed=seed)
+        want = [np.array(single.state, dtype=np.float64)]
+        while len(want) < len(starts[k]):
+            single.reset()
+            want.append(np.array(single.state, dtype=np.float64))
+        assert len(want) > 10
+        np.testing.assert_array_equal(np.array(starts[k]), np.array(want))

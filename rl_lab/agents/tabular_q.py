@@ -89,10 +89,11 @@ class TabularQ(ValueBasedAgent):
         self.alpha, self.gamma = config.alpha, config.gamma
         self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
         self._run_R = np.arange(self.num_runs)
-        # the cells act found for the observations it was given, for the learn that follows it in
-        # the same step: the runner hands learn the very array it acted on (and makes a new one
-        # each step), so the same object is the same observations; used once, then forgotten
-        self._acted: tuple[np.ndarray, np.ndarray] | None = None
+        # the cells last found, and of which array: act's, for the learn of the same step, and
+        # learn's next observations, for the act of the next step. The runner hands on the very
+        # arrays (the env makes new ones each step), so the same object holds the same
+        # observations; a memo is used once, by the next call, then forgotten
+        self._memo: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def memory_bytes(cls, *, config: Any, observation_space: Any, action_space: Any, num_runs: int,
@@ -101,14 +102,14 @@ class TabularQ(ValueBasedAgent):
         return super().memory_bytes(num_runs=num_runs) + num_runs * cells * 8
 
     def action_values(self, obs_RO: np.ndarray) -> np.ndarray:
-        s_R = self.discretize(obs_RO)
-        self._acted = (obs_RO, s_R)
+        s_R = self._cells(obs_RO)
+        self._memo = (obs_RO, s_R)
         return self.q_RSA[self._run_R, s_R]
 
     def _cells(self, obs_RO: np.ndarray) -> np.ndarray:
-        """``discretize(obs_RO)``: act's, if it was act's own array."""
-        acted, self._acted = self._acted, None
-        return acted[1] if acted is not None and acted[0] is obs_RO else self.discretize(obs_RO)
+        """``discretize(obs_RO)``, or the memo's cells if it was found for this very array."""
+        memo, self._memo = self._memo, None
+        return memo[1] if memo is not None and memo[0] is obs_RO else self.discretize(obs_RO)
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self.q_RSA[self._run_R[:, None], self.discretize(obs_RNO)]
@@ -132,6 +133,8 @@ class TabularQ(ValueBasedAgent):
             obs, next_obs, a, term, reward = (batch.obs_RO[run], batch.next_obs_RO[run], batch.action_R[run],
                                               batch.terminated_R[run], batch.reward_R[run])
         s, s_next = self._cells(obs), self.discretize(next_obs)
+        if learning == self.num_runs:  # the arrays the next act will see
+            self._memo = (next_obs, s_next)
         bootstrap = ~term
         target = reward + self.gamma * bootstrap * np.maximum.reduce(self.q_RSA[run, s_next], axis=1)
         # one transition per run, so (run, s, a) never repeats within a step

@@ -46,10 +46,11 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         ]
 
     def _draw_starts(self, which: np.ndarray) -> np.ndarray:
-        # (4, k) start states, one draw of 4 from each resetting sub-env's RNG
-        return np.stack(
-            [self.sub_rngs[i].uniform(self.low, self.high, size=(4,)) for i in which], axis=1
-        )
+        """(4, k) start states, one draw of 4 from each resetting sub-env's RNG: what
+        ``uniform(low, high, size=4)`` draws (its ``low + (high - low) u``, the same bits;
+        tests/test_runner.py), scaled for all of them at once."""
+        u_K4 = np.array([self.sub_rngs[i].random(4) for i in which])
+        return (self.low + (self.high - self.low) * u_K4).T
 
     def reset(
         self,
