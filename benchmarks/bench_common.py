@@ -16,7 +16,10 @@ def machine() -> str:
     model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                   if line.startswith("model name")), "unknown CPU")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
-    return f"{model}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, commit {commit.strip()}"
+    changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
+                             text=True).stdout.strip()  # a figure of uncommitted code says so
+    return (f"{model}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, commit {commit.strip()}"
+            f"{' with uncommitted changes' if changed else ''}")
 
 
 def worktree(commit: str, where: Path) -> Path:

@@ -191,13 +191,16 @@ def test_sub_env_seeds_extend_the_runs_env_seed():
     assert sub_env_seeds(np.array([2]), 4) == four[8:]  # run 2's envs do not depend on the other runs
 
 
-def test_vector_cartpole_steps_as_gymnasiums_vector_env_bit_for_bit():
+@pytest.mark.parametrize("integrator", ["euler", "semi-implicit euler"])
+def test_vector_cartpole_steps_as_gymnasiums_vector_env_bit_for_bit(integrator):
     """The same starts, the same actions: every observation, reward and flag equal to
-    Gymnasium's CartPoleVectorEnv, through terminations, truncations and resets."""
+    Gymnasium's CartPoleVectorEnv, through terminations, truncations and resets, with either
+    of Gymnasium's integrators (ours writes the Euler update as one expression)."""
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
     ours = PerRunCartPoleVectorEnv(num_envs=6, max_episode_steps=40)
     theirs = CartPoleVectorEnv(num_envs=6, max_episode_steps=40)
+    ours.kinematics_integrator = theirs.kinematics_integrator = integrator
     ours.reset(seed=list(range(6)))
     theirs.reset(seed=0)
     theirs.state = ours.state.copy()

@@ -166,14 +166,18 @@ def test_each_agent_explores_from_its_own_stream_with_the_shared_rule(name):
     assert "explore" in agent.state_dict()
 
 
-def test_the_two_action_greedy_picks_what_the_general_tie_breaking_picks():
-    """Every kind of pair: a strict order either way, ties (zeros, infinities), NaNs; every u."""
-    from rl_lab.agents.value_based import tie_broken_greedy, two_action_greedy
+def test_the_two_action_epsilon_greedy_picks_what_explore_and_the_general_greedy_pick():
+    """Ties, NaNs, strict orders; epsilon 0, 1 and between; u on both sides of 0.5 and at it."""
+    from rl_lab.agents.value_based import explore, tie_broken_greedy, two_action_epsilon_greedy
 
-    rng = np.random.default_rng(0)
-    values = np.array([0.0, -0.0, 1.0, -1.0, 2.5, np.inf, -np.inf, np.nan])
-    q = np.array([[a, b] for a in values for b in values] * 50)
-    q[: len(values) ** 2 * 25] = rng.integers(-2, 3, size=(len(values) ** 2 * 25, 2))  # small ints: many ties
-    u = np.concatenate([[0.0, 0.4999999999, 0.5, 0.9999999999], rng.random(len(q) - 4)])
-    np.testing.assert_array_equal(two_action_greedy(q, u), tie_broken_greedy(q, u))
-    assert (q[:, 0] == q[:, 1]).sum() > 100 and np.isnan(q).any(axis=1).sum() > 100  # both kinds were there
+    rng = np.random.default_rng(1)
+    n = 20_000
+    q = rng.integers(-2, 3, size=(n, 2)).astype(np.float64)
+    q[rng.random(n) < 0.1, rng.integers(2)] = np.nan
+    u = rng.random((n, 2))
+    u[:4, 1] = [0.0, 0.4999999999, 0.5, 0.9999999999]
+    epsilon = rng.choice([0.0, 1.0, 0.3], size=n)
+    want = explore(tie_broken_greedy(q, u[:, 1]), epsilon, u, 2)
+    np.testing.assert_array_equal(two_action_epsilon_greedy(q, epsilon, u), want)
+    explored = u[:, 0] < epsilon
+    assert explored.sum() > 1000 and (~explored & (q[:, 0] == q[:, 1])).sum() > 1000  # both shortcuts taken

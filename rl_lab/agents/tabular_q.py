@@ -21,6 +21,7 @@ import numpy as np
 from rl_lab.agents.base import Transitions, per_dimension, require_discrete
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.config import ConfigError, TabularQConfig
+from rl_lab.numerics import like
 
 
 DEFAULT_BINS = 10  # per dimension, where neither agent.bins nor env.bins is given
@@ -45,6 +46,7 @@ class Discretizer:
         # instead of an integer matrix product); the floats' product stays below 2**53
         self._bins_f, self._last_f, self._strides_f = (self.bins.astype(np.float64), (self.bins - 1).astype(np.float64),
                                                       self.strides.astype(np.float64))
+        self._by_shape: dict[tuple[int, ...], tuple[np.ndarray, ...]] = {}
         if self.n_states >= 2**53:
             raise ValueError(f"a grid of {self.n_states} cells cannot be indexed")
 
@@ -61,8 +63,19 @@ class Discretizer:
         return cls(bins=bins, low=list(low), high=list(high))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        cell = np.floor((obs - self.low) / self.width * self._bins_f)  # as the int64 cells, in floats
-        return np.minimum(np.maximum(cell, 0.0), self._last_f).dot(self._strides_f).astype(np.int64)
+        low, width, bins, zero, last = self._operands(obs.shape)
+        cell = np.floor((obs.astype(np.float64) - low) / width * bins)  # as the int64 cells, in floats
+        return np.minimum(np.maximum(cell, zero), last).dot(self._strides_f).astype(np.int64)
+
+    def _operands(self, shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+        """The grid's per-dimension numbers, as arrays of the observations' ``shape`` where that
+        is small (:func:`rl_lab.numerics.like`); the same values, so the same cells."""
+        got = self._by_shape.get(shape)
+        if got is None:
+            got = like((self.low, self.width, self._bins_f, np.zeros_like(self.low), self._last_f), shape)
+            if len(self._by_shape) < 64:  # the few shapes a run meets (all runs, some, evaluation's)
+                self._by_shape[shape] = got
+        return got
 
 
 class TabularQ(ValueBasedAgent):
@@ -87,6 +100,9 @@ class TabularQ(ValueBasedAgent):
             self.notes = [f"agent.bins: neither agent.bins nor env.bins is set, so a grid of {DEFAULT_BINS} bins per "
                           f"dimension ({self.discretize.n_states:,} states) over env.bounds; set agent.bins to change it"]
         self.alpha, self.gamma = config.alpha, config.gamma
+        # the update's numbers for a step where every run learns, one per run (rl_lab.numerics.like)
+        self._every_run = like((np.zeros(1), np.array([config.gamma]), np.array([1.0 - config.alpha]),
+                                np.array([config.alpha])), (self.num_runs,))
         self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
         self._run_R = np.arange(self.num_runs)
         # the cells last found, and of which array: act's, for the learn of the same step, and
@@ -128,17 +144,21 @@ class TabularQ(ValueBasedAgent):
         if learning == self.num_runs:  # every run has a transition: no rows to pick out
             run, obs, next_obs, a, term, reward = (self._run_R, batch.obs_RO, batch.next_obs_RO, batch.action_R,
                                                    batch.terminated_R, batch.reward_R)
+            zero, gamma, keep, alpha = self._every_run
         else:
             run = batch.mask_R.nonzero()[0]
             obs, next_obs, a, term, reward = (batch.obs_RO[run], batch.next_obs_RO[run], batch.action_R[run],
                                               batch.terminated_R[run], batch.reward_R[run])
+            zero, gamma, keep, alpha = 0.0, self.gamma, 1.0 - self.alpha, self.alpha
         s, s_next = self._cells(obs), self.discretize(next_obs)
         if learning == self.num_runs:  # the arrays the next act will see
             self._memo = (next_obs, s_next)
-        bootstrap = ~term
-        target = reward + self.gamma * bootstrap * np.maximum.reduce(self.q_RSA[run, s_next], axis=1)
+        q_next = self.q_RSA[run, s_next]
+        best = np.maximum(q_next[:, 0], q_next[:, 1]) if q_next.shape[1] == 2 else np.maximum.reduce(q_next, axis=1)
+        # r + gamma (1 - terminated) max_a' Q(s', a'): no bootstrap from a terminal state
+        target = reward.astype(np.float64) + np.where(term, zero, gamma) * best
         # one transition per run, so (run, s, a) never repeats within a step
-        self.q_RSA[run, s, a] = (1.0 - self.alpha) * self.q_RSA[run, s, a] + self.alpha * target
+        self.q_RSA[run, s, a] = keep * self.q_RSA[run, s, a] + alpha * target
 
     def state_dict(self) -> dict[str, Any]:
         return {"q_RSA": self.q_RSA.copy(), **super().state_dict()}

@@ -50,8 +50,9 @@ def epsilon_greedy(q_RA: np.ndarray, epsilon_R: np.ndarray, u_R2: np.ndarray) ->
     [0, 2]
     """
     n_actions = q_RA.shape[1]
-    greedy = two_action_greedy if n_actions == 2 else tie_broken_greedy
-    return explore(greedy(q_RA, u_R2[:, 1]), epsilon_R, u_R2, n_actions)
+    if n_actions == 2:
+        return two_action_epsilon_greedy(q_RA, epsilon_R, u_R2)
+    return explore(tie_broken_greedy(q_RA, u_R2[:, 1]), epsilon_R, u_R2, n_actions)
 
 
 def tie_broken_greedy(q_RA: np.ndarray, u_R: np.ndarray) -> np.ndarray:
@@ -68,18 +69,18 @@ def tie_broken_greedy(q_RA: np.ndarray, u_R: np.ndarray) -> np.ndarray:
     return np.argmax(count_RA > pick_R[:, None], axis=1)
 
 
-def two_action_greedy(q_R2: np.ndarray, u_R: np.ndarray) -> np.ndarray:
-    """:func:`tie_broken_greedy` for two actions in fewer array operations (the hot path of
-    CartPole's tabular agents), the same action for every input, NaN included
-    (tests/test_value_based.py): the larger value's action; on a tie the one ``u`` picks, the
-    first with ``u < 0.5``; with a NaN, neither compares larger, so action 0.
+def two_action_epsilon_greedy(q_R2: np.ndarray, epsilon_R: np.ndarray | float, u_R2: np.ndarray) -> np.ndarray:
+    """:func:`epsilon_greedy` for two actions (CartPole's hot path), the same action for every
+    input (tests/test_value_based.py) in fewer array operations. With two actions the random
+    action ``int(2 u)`` and a tie's pick are both ``u >= 0.5`` of the same uniform (column 1),
+    so exploring and a tie give one expression, and otherwise the larger value's action.
 
-    >>> two_action_greedy(np.array([[1.0, 3.0], [2.0, 2.0], [2.0, 2.0], [np.nan, 1.0]]), np.array([0.9, 0.2, 0.7, 0.5])).tolist()
-    [1, 0, 1, 0]
+    >>> two_action_epsilon_greedy(np.array([[1.0, 3.0], [2.0, 2.0], [1.0, 3.0]]), np.array([0.0, 0.0, 1.0]),
+    ...                           np.array([[0.5, 0.2], [0.5, 0.7], [0.5, 0.2]])).tolist()
+    [1, 1, 0]
     """
-    q0, q1 = q_R2[:, 0], q_R2[:, 1]
-    # a tie: pick = min(int(u * 2), 1), the pick-th maximiser, which is action pick itself
-    return np.where(q0 == q1, u_R >= 0.5, q1 > q0).astype(np.int64)
+    q0, q1, u_R = q_R2[:, 0], q_R2[:, 1], u_R2[:, 1]
+    return np.where((u_R2[:, 0] < epsilon_R) | (q0 == q1), u_R >= 0.5, q1 > q0).astype(np.int64)
 
 
 def _torch_tensor(q_RA: Any) -> bool:

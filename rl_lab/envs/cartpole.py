@@ -18,6 +18,7 @@ True
 
 from __future__ import annotations
 
+from types import SimpleNamespace
 from typing import Any, Sequence
 
 import gymnasium
@@ -26,6 +27,12 @@ from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 from gymnasium.utils import seeding
 
 from rl_lab.config import CartPoleConfig
+from rl_lab.numerics import like
+
+# the physics constants the step multiplies by (Gymnasium's CartPoleVectorEnv attributes)
+_CONSTANTS = ("gravity", "masspole", "total_mass", "length", "polemass_length", "tau", "x_threshold",
+              "theta_threshold_radians")
+_RATE_ROWS = np.array([1, 1, 3, 3])  # the state's rows x_dot and theta_dot, each twice
 
 
 class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
@@ -41,6 +48,16 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         super().__init__(num_envs=num_envs, **kwargs)  # Gymnasium's arguments and defaults
         self._kwargs = kwargs  # for side_by_side, a sibling with more sub-envs
         self._ones = np.ones(num_envs, np.float32)  # the reward of a step, copied (cheaper than made)
+        # Gymnasium's constants as arrays of one entry per sub-env (rl_lab.numerics: the same
+        # values, so the same results, at a fraction of a scalar operand's cost per ufunc)
+        per_env = like([np.array([float(getattr(self, name))]) for name in _CONSTANTS] + [np.array([4.0 / 3.0])],
+                       (num_envs,))
+        self._c = SimpleNamespace(
+            **dict(zip(_CONSTANTS + ("four_thirds",), per_env)),
+            tau_4N=like([np.array([float(self.tau)])], (4, num_envs))[0],
+            max_episode_steps=like([np.array([self.max_episode_steps], dtype=self.steps.dtype)], (num_envs,))[0],
+            force=np.array([-self.force_mag, self.force_mag]),  # np.sign(action - 0.5) * force_mag, by action
+        )
         self.sub_rngs: list[np.random.Generator] = [
             seeding.np_random(None)[0] for _ in range(num_envs)
         ]
@@ -70,35 +87,38 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         return self.state.T.astype(np.float32), {}
 
     def step(self, action: np.ndarray):
-        """Gymnasium's ``CartPoleVectorEnv.step``, expression for expression (the same numbers,
-        tested bit for bit), with the resets drawn from each sub-env's own generator. It leaves
-        out what costs a vector step most at few sub-envs: checking the actions against the
-        action space, and the shared generator's reset draws that the per-sub-env ones replace."""
-        x, x_dot, theta, theta_dot = self.state
-        force = np.sign(action - 0.5) * self.force_mag
+        """Gymnasium's ``CartPoleVectorEnv.step``, the same numbers (tested bit for bit), with the
+        resets drawn from each sub-env's own generator. Its expressions are Gymnasium's, in
+        Gymnasium's order, with the constants as per-sub-env arrays, the force looked up by
+        action, and the four Euler updates as one. It leaves out what costs a vector step most
+        at few sub-envs: checking the actions against the action space, and the shared
+        generator's reset draws that the per-sub-env ones replace."""
+        c = self._c
+        state = self.state
+        x, x_dot, theta, theta_dot = state
+        force = c.force[action]
         costheta = np.cos(theta)
         sintheta = np.sin(theta)
-        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
-        thetaacc = (self.gravity * sintheta - costheta * temp) / (
-            self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass))
-        xacc = temp - self.polemass_length * thetaacc * costheta / self.total_mass
-        if self.kinematics_integrator == "euler":
-            x = x + self.tau * x_dot
-            x_dot = x_dot + self.tau * xacc
-            theta = theta + self.tau * theta_dot
-            theta_dot = theta_dot + self.tau * thetaacc
+        temp = (force + c.polemass_length * np.square(theta_dot) * sintheta) / c.total_mass
+        thetaacc = (c.gravity * sintheta - costheta * temp) / (
+            c.length * (c.four_thirds - c.masspole * np.square(costheta) / c.total_mass))
+        xacc = temp - c.polemass_length * thetaacc * costheta / c.total_mass
+        if self.kinematics_integrator == "euler":  # the four updates x + tau x' as one (4, N) expression
+            rate = state[_RATE_ROWS]  # x_dot, x_dot, theta_dot, theta_dot, then rows 1 and 3 replaced
+            rate[1], rate[3] = xacc, thetaacc
+            state = state + c.tau_4N * rate
         else:  # semi-implicit euler
-            x_dot = x_dot + self.tau * xacc
-            x = x + self.tau * x_dot
-            theta_dot = theta_dot + self.tau * thetaacc
-            theta = theta + self.tau * theta_dot
-        state = np.empty((4, self.num_envs))  # np.stack of the four rows, without its checks
-        state[0], state[1], state[2], state[3] = x, x_dot, theta, theta_dot
+            x_dot = x_dot + c.tau * xacc
+            x = x + c.tau * x_dot
+            theta_dot = theta_dot + c.tau * thetaacc
+            theta = theta + c.tau * theta_dot
+            state = np.empty((4, self.num_envs))  # np.stack of the four rows, without its checks
+            state[0], state[1], state[2], state[3] = x, x_dot, theta, theta_dot
         self.state = state
         # |x| > threshold is (x < -threshold) | (x > threshold), NaN included (both false)
-        terminated = (np.abs(x) > self.x_threshold) | (np.abs(theta) > self.theta_threshold_radians)
+        terminated = (np.abs(state[0]) > c.x_threshold) | (np.abs(state[2]) > c.theta_threshold_radians)
         self.steps += 1
-        truncated = self.steps >= self.max_episode_steps
+        truncated = self.steps >= c.max_episode_steps
         reward = -terminated.astype(np.float32) if self._sutton_barto_reward else self._ones.copy()
         resetting = self.prev_done.nonzero()[0]
         if resetting.size:  # next-step autoreset: these sub-envs start a new episode instead

@@ -1,0 +1,40 @@
+"""Numerics of the batched step: how rl-lab's array code stays fast at a few runs.
+
+At a handful of runs a vector step is a few dozen numpy calls on arrays of a few entries, and
+each call's fixed cost, not its arithmetic, is the step's time. A ufunc whose operands share
+one shape and one dtype takes numpy's shortest path; a Python float, an array that broadcasts
+(a per-dimension row against ``(R, D)`` observations) or a mixed dtype each add a conversion or
+an iterator set-up that, at these sizes, costs as much again as the operation
+(``benchmarks/bench_numerics.py`` prints the figures).
+
+The remedy is data, not a second code path: the constants an expression multiplies by are made
+once as arrays of the shape they meet (:func:`like`). Every entry holds the same value as the
+scalar or the row it replaces, and numpy's elementwise ``+ - * /``, comparisons, ``floor``,
+``maximum`` and ``minimum`` round each entry alone, so the results are the same bits: the
+tests that hold a batched env or agent to Gymnasium or to a single-run loop bit for bit hold
+unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+SMALL = 4096  # entries up to which a constant is worth its own array of the operands' shape
+
+
+def like(values: Sequence[np.ndarray], shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
+    """Each of ``values`` (a row that broadcasts against ``shape``) as a contiguous array of
+    ``shape``, or unchanged where ``shape`` has more than :data:`SMALL` entries (there the
+    broadcast's cost is small beside the arithmetic, and the copies would not be).
+
+    >>> low, high = like([np.array([0.0, -1.0]), np.array([2.0])], (3, 2))
+    >>> low.tolist(), high.shape
+    ([[0.0, -1.0], [0.0, -1.0], [0.0, -1.0]], (3, 2))
+    >>> like([np.array([0.5])], (10_000,))[0].shape
+    (1,)
+    """
+    if int(np.prod(shape)) > SMALL:
+        return tuple(values)
+    return tuple(np.ascontiguousarray(np.broadcast_to(v, shape)) for v in values)
