@@ -501,6 +501,72 @@ class ReinforceConfig(PolicyConfig):
     normalize_advantage: bool = field(False, choices=(False,))  # not used: see normalize_returns
 
 
+def _sac_network() -> dict[str, Any]:
+    return {"_target_": "rl_lab.agents.networks.MLP", "hidden": [256, 256], "activation": "relu"}
+
+
+@dataclass
+class OffPolicyConfig(AgentConfig):
+    """What the off-policy agents share (rl_lab/kit/off_policy.py); defaults are Stable-Baselines3's SAC's."""
+
+    # the actor, a Hydra `_target_` module built with n_inputs = obs and n_outputs filled in; SB3's 2 x 256 ReLU
+    network: dict[str, Any] = dataclasses.field(default_factory=_sac_network)
+    # each critic, built with n_inputs = obs + action and n_outputs = 1 (null: the actor's network spec)
+    critic_network: Optional[dict[str, Any]] = None
+    buffer_size: int = field(1_000_000, ge=1)  # replay capacity per run, in transitions
+    learning_starts: int = field(100, ge=0)  # transitions per run of uniform random actions before learning
+    batch_size: int = field(256, ge=1)  # minibatch per run per gradient step
+    train_freq: int = field(1, ge=1)  # vector steps between rounds of updates
+    gradient_steps: int = field(1, ge=1)  # updates per round
+    gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
+    tau: float = field(0.005, gt=0.0, le=1.0)  # Polyak step of the target critics after each update
+    lr: float = field(3e-4, gt=0.0)  # Adam's step size, every network
+    n_critics: int = field(2, ge=1)  # Q-networks; the target is the smallest of their estimates
+    device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of the networks
+
+    def check(self) -> list[tuple[str, str]]:
+        for key in ("network", "critic_network"):
+            spec = getattr(self, key)
+            if spec is not None and not isinstance(spec.get("_target_"), str):
+                return [(key, f"needs a _target_ (e.g. agent.{key}._target_=rl_lab.agents.networks.MLP)")]
+        return []
+
+
+@dataclass
+class SACConfig(OffPolicyConfig):
+    """SAC (Haarnoja et al. 2018) with automatic entropy tuning; defaults are Stable-Baselines3's SAC."""
+
+    name: str = "sac"
+    # the entropy temperature alpha: "auto" learns log alpha towards target_entropy (SB3's "auto"),
+    # starting at ent_coef_init; a number fixes alpha
+    ent_coef: Any = "auto"
+    ent_coef_init: float = field(1.0, gt=0.0)  # alpha at the start with ent_coef=auto (SB3's "auto_1.0")
+    target_entropy: Optional[float] = None  # the entropy alpha is tuned towards; null: -dim(A), as the paper
+    target_update_interval: int = field(1, ge=1)  # gradient steps between Polyak updates of the target critics
+
+    def check(self) -> list[tuple[str, str]]:
+        ent = self.ent_coef
+        if ent != "auto" and not (isinstance(ent, (int, float)) and not isinstance(ent, bool) and ent > 0):
+            return [("ent_coef", f"must be 'auto' or a number > 0, got {ent!r}")]
+        return super().check()
+
+
+@dataclass
+class TD3Config(OffPolicyConfig):
+    """TD3 (Fujimoto et al. 2018); defaults are Stable-Baselines3's TD3. DDPG (Lillicrap et al. 2016) is
+    policy_delay=1, target_policy_noise=0, n_critics=1, as SB3's DDPG."""
+
+    name: str = "td3"
+    # the actor (a tanh squashes its outputs) and the critics: SB3's TD3 default, 400 then 300 ReLU
+    network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
+        "_target_": "rl_lab.agents.networks.MLP", "hidden": [400, 300], "activation": "relu"})
+    lr: float = field(1e-3, gt=0.0)  # Adam's step size, actor and critics
+    policy_delay: int = field(2, ge=1)  # critic updates per actor and target update
+    target_policy_noise: float = field(0.2, ge=0.0)  # std of the smoothing noise on the target's actions, in [-1, 1] units
+    target_noise_clip: float = field(0.5, ge=0.0)  # that noise clipped to +-this
+    action_noise: float = field(0.0, ge=0.0)  # std of the Gaussian exploration noise, in [-1, 1] units (SB3: none)
+
+
 # ---------------------------------------------------------------- schedules
 @dataclass
 class ScheduleConfig:
@@ -674,6 +740,8 @@ SCHEMAS: dict[str, dict[str, type]] = {
         "ppo": PPOConfig,
         "a2c": A2CConfig,
         "reinforce": ReinforceConfig,
+        "sac": SACConfig,
+        "td3": TD3Config,
     },
     "schedule": {"linear": LinearScheduleConfig, "constant": ConstantScheduleConfig},
     "runner": {"default": RunnerConfig},

@@ -11,3 +11,5 @@ agents.register("dqn", "rl_lab.agents.dqn:DQN", description="DQN, all runs batch
 agents.register("ppo", "rl_lab.agents.ppo:PPO", description="PPO (clipped surrogate, GAE), any torch modules as actor and critic")
 agents.register("a2c", "rl_lab.agents.a2c:A2C", description="A2C (n-step or GAE advantage actor-critic), any torch modules")
 agents.register("reinforce", "rl_lab.agents.reinforce:REINFORCE", description="REINFORCE (Monte-Carlo policy gradient, optional value baseline)")
+agents.register("sac", "rl_lab.agents.sac:SAC", description="SAC (twin critics, squashed Gaussian, automatic entropy), Box actions")
+agents.register("td3", "rl_lab.agents.td3:TD3", description="TD3 (clipped double Q, smoothing, delayed actor; DDPG by flags), Box actions")

@@ -1,0 +1,20 @@
+"""The algorithm kit: the pieces a batched torch agent is made of, each written once.
+
+Every piece holds R runs at once, run axis first, and keeps to one contract:
+
+* **Per-run randomness.** A piece that draws takes its numbers from the runs' own
+  streams (:class:`rl_lab.agents.base.UniformStreams`, :class:`~rl_lab.agents.base.NormalStreams`),
+  never from torch's or numpy's global generator, so run k's numbers depend on its seed only,
+  never on R or on its neighbours in the batch.
+* **Runs never mix.** Every reduction is over a run's own rows; a step that some runs skip
+  (a mask) leaves theirs bit for bit unchanged.
+* **One state protocol.** ``state_dict()`` returns plain tensors, arrays and numbers that
+  ``torch.save`` and ``torch.load(weights_only=True)`` take as they are, and
+  ``load_state_dict(state)`` continues exactly where it was (resume is bit-identical).
+
+The pieces: :mod:`rl_lab.kit.replay` (a replay buffer of any observation and action shape),
+:mod:`rl_lab.kit.target` (target networks: hard copies and Polyak averages),
+:mod:`rl_lab.kit.distributions` (the tanh-squashed Gaussian), :mod:`rl_lab.kit.off_policy`
+(collect, store, then ``update(batch) -> metrics``). The stacked parameters, their
+per-run Adam and gradient clipping are :mod:`rl_lab.agents.stacked`.
+"""

@@ -1,0 +1,93 @@
+"""A replay buffer for R runs at once, any observation and action shape.
+
+Run k's buffer is row k of ``(R, capacity, ...)`` arrays: a ring that overwrites its oldest
+transition once full, as Stable-Baselines3's ``ReplayBuffer`` does for one run. A minibatch
+draws B slots per run uniformly from that run's filled slots, from the caller's uniforms (one
+stream per run), so run k's batches depend on run k only.
+
+>>> import numpy as np
+>>> buf = ReplayBuffer(num_runs=2, capacity=3, obs_shape=(1,), action_shape=(2,))
+>>> for t in range(4):  # run 1 stores every step, run 0 every other
+...     obs = np.full((2, 1), t, np.float32)
+...     buf.add(np.array([t % 2 == 0, True]), obs, np.zeros((2, 2)), np.ones(2), obs + 1, np.zeros(2, bool))
+>>> buf.size_R.tolist(), buf.obs[1, :, 0].tolist()  # run 1's ring has overwritten its first slot
+([2, 3], [3.0, 1.0, 2.0])
+>>> batch = buf.sample(np.array([[0.0, 0.99], [0.5, 0.1]]))
+>>> batch["obs"][..., 0].tolist()
+[[0.0, 2.0], [1.0, 3.0]]
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+
+
+class ReplayBuffer:
+    """``(R, capacity, ...)`` arrays of observations, actions, rewards, next observations and
+    termination flags; ``pos_R`` the next slot and ``size_R`` the filled slots of each run."""
+
+    def __init__(self, *, num_runs: int, capacity: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...] = (),
+                 action_dtype: Any = np.float32, obs_dtype: Any = np.float32):
+        R, C = num_runs, capacity
+        self.num_runs, self.capacity = R, C
+        self.obs = np.zeros((R, C, *obs_shape), obs_dtype)
+        self.next_obs = np.zeros((R, C, *obs_shape), obs_dtype)
+        self.action = np.zeros((R, C, *action_shape), action_dtype)
+        self.reward = np.zeros((R, C), np.float32)
+        self.terminated = np.zeros((R, C), bool)
+        self.pos_R = np.zeros(R, np.int64)
+        self.size_R = np.zeros(R, np.int64)
+
+    @staticmethod
+    def nbytes(*, num_runs: int, capacity: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...] = (),
+               action_itemsize: int = 4, obs_itemsize: int = 4) -> int:
+        """What the arrays take, before they are made (rl_lab.resources)."""
+        per_slot = 2 * int(np.prod(obs_shape)) * obs_itemsize + int(np.prod(action_shape)) * action_itemsize + 4 + 1
+        return num_runs * capacity * per_slot
+
+    def add(self, mask_R: np.ndarray, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
+            next_obs: np.ndarray, terminated: np.ndarray) -> None:
+        """Stores row k of each ``(R, ...)`` argument in run k's buffer, for the runs in ``mask_R``."""
+        runs = np.flatnonzero(mask_R)
+        if runs.size == 0:
+            return
+        slots = self.pos_R[runs]
+        for name, value in zip(FIELDS, (obs, action, reward, next_obs, terminated)):
+            getattr(self, name)[runs, slots] = np.asarray(value)[runs]
+        self.pos_R[runs] = (slots + 1) % self.capacity
+        self.size_R[runs] = np.minimum(self.size_R[runs] + 1, self.capacity)
+
+    def slots(self, u_RB: np.ndarray) -> np.ndarray:
+        """``(R, B)`` slots drawn uniformly from each run's filled ones, ``int(u size)`` of the
+        uniforms ``u_RB`` in [0, 1) (slot 0 for a run with nothing stored)."""
+        size = np.maximum(self.size_R, 1)[:, None]
+        return np.minimum((u_RB * size).astype(np.int64), size - 1)
+
+    def sample(self, u_RB: np.ndarray) -> dict[str, np.ndarray]:
+        """A minibatch of B transitions per run: each field as ``(R, B, ...)`` (:meth:`slots`)."""
+        return self.gather(self.slots(u_RB))
+
+    def gather(self, slots_RB: np.ndarray) -> dict[str, np.ndarray]:
+        rows = np.arange(self.num_runs)[:, None]
+        return {name: getattr(self, name)[rows, slots_RB] for name in FIELDS}
+
+    # ---------------------------------------------------------------- state
+    def state_dict(self) -> dict[str, Any]:
+        """The filled part of every run's ring (the slots below the largest ``size_R``) and
+        the positions: a resumed buffer samples what this one would."""
+        used = int(self.size_R.max(initial=0))
+        return {**{name: getattr(self, name)[:, :used].copy() for name in FIELDS},
+                "pos_R": self.pos_R.copy(), "size_R": self.size_R.copy()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        used = np.asarray(state["obs"]).shape[1]
+        if used > self.capacity:
+            raise ValueError(f"replay: a saved buffer of {used} slots per run, capacity {self.capacity}")
+        for name in FIELDS:
+            getattr(self, name)[:, :used] = np.asarray(state[name])
+        self.pos_R[...] = np.asarray(state["pos_R"])
+        self.size_R[...] = np.asarray(state["size_R"])
