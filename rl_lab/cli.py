@@ -173,11 +173,17 @@ def mlflow_lines(tracking, report) -> list[str]:
     return lines
 
 
+def thread_cap(agent_class: type) -> int | None:
+    """The agent's ``max_threads``; one thread for an agent that does not say (a plugin's own
+    class included), the safe default of :class:`rl_lab.agents.base.Agent`."""
+    return getattr(agent_class, "max_threads", 1)
+
+
 def limit_threads(requested: int | None, cap: int | None = None) -> int:
     """Sizes the thread pools of this job's numerical libraries; returns the count.
 
-    ``cap``: the most threads the agent puts to use (its class's ``max_threads``),
-    applied when ``runner.threads`` is not set. Libraries loaded later (torch,
+    ``cap``: the most threads the agent puts to use (its class's ``max_threads``; None: no
+    cap), applied when ``runner.threads`` is not set. Libraries loaded later (torch,
     when a DQN agent is built) size their pools from the environment; a user's
     own OMP_NUM_THREADS wins unless ``runner.threads`` is set.
     """
@@ -226,7 +232,7 @@ def main(cfg: DictConfig) -> float:
         output_dir, overrides, tags, reporter = _hydra_context()
         apply_typed_budget(cfg, overrides)
         cfg_obj = to_object(cfg)
-        cap = getattr(registry.agents.load(cfg_obj.agent.name), "max_threads", None)
+        cap = thread_cap(registry.agents.load(cfg_obj.agent.name))
         tags["rl_lab.threads"] = str(limit_threads(cfg_obj.runner.threads, cap))
         keep_freed_memory()
         report = run_experiment(cfg_obj, output_dir=output_dir, resolved=OmegaConf.to_container(cfg, resolve=True),

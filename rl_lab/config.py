@@ -507,33 +507,40 @@ def _sac_network() -> dict[str, Any]:
 
 @dataclass
 class OffPolicyConfig(AgentConfig):
-    """What the off-policy agents share (rl_lab/kit/off_policy.py); defaults are Stable-Baselines3's SAC's."""
+    """What every agent on the off-policy base shares (rl_lab/kit/off_policy.py); defaults are SB3's SAC's."""
 
-    # the actor, a Hydra `_target_` module built with n_inputs = obs and n_outputs filled in; SB3's 2 x 256 ReLU
+    # the policy's (or the Q-function's) network, a Hydra `_target_` module built with n_inputs = obs and
+    # n_outputs filled in; SB3's 2 x 256 ReLU
     network: dict[str, Any] = dataclasses.field(default_factory=_sac_network)
-    # each critic, built with n_inputs = obs + action and n_outputs = 1 (null: the actor's network spec)
-    critic_network: Optional[dict[str, Any]] = None
     buffer_size: int = field(1_000_000, ge=1)  # replay capacity per run, in transitions
     learning_starts: int = field(100, ge=0)  # transitions per run of uniform random actions before learning
     batch_size: int = field(256, ge=1)  # minibatch per run per gradient step
     train_freq: int = field(1, ge=1)  # vector steps between rounds of updates
     gradient_steps: int = field(1, ge=1)  # updates per round
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
-    tau: float = field(0.005, gt=0.0, le=1.0)  # Polyak step of the target critics after each update
     lr: float = field(3e-4, gt=0.0)  # Adam's step size, every network
-    n_critics: int = field(2, ge=1)  # Q-networks; the target is the smallest of their estimates
     device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of the networks
 
     def check(self) -> list[tuple[str, str]]:
         for key in ("network", "critic_network"):
-            spec = getattr(self, key)
+            spec = getattr(self, key, None)
             if spec is not None and not isinstance(spec.get("_target_"), str):
                 return [(key, f"needs a _target_ (e.g. agent.{key}._target_=rl_lab.agents.networks.MLP)")]
         return []
 
 
 @dataclass
-class SACConfig(OffPolicyConfig):
+class OffPolicyActorCriticConfig(OffPolicyConfig):
+    """An actor and n critics with Polyak targets: what SAC and TD3 share."""
+
+    # each critic, built with n_inputs = obs + action and n_outputs = 1 (null: the actor's network spec)
+    critic_network: Optional[dict[str, Any]] = None
+    tau: float = field(0.005, gt=0.0, le=1.0)  # Polyak step of the targets after each update
+    n_critics: int = field(2, ge=1)  # Q-networks; the target is the smallest of their estimates
+
+
+@dataclass
+class SACConfig(OffPolicyActorCriticConfig):
     """SAC (Haarnoja et al. 2018) with automatic entropy tuning; defaults are Stable-Baselines3's SAC."""
 
     name: str = "sac"
@@ -552,7 +559,7 @@ class SACConfig(OffPolicyConfig):
 
 
 @dataclass
-class TD3Config(OffPolicyConfig):
+class TD3Config(OffPolicyActorCriticConfig):
     """TD3 (Fujimoto et al. 2018); defaults are Stable-Baselines3's TD3. DDPG (Lillicrap et al. 2016) is
     policy_delay=1, target_policy_noise=0, n_critics=1, as SB3's DDPG."""
 

@@ -315,7 +315,7 @@ def periodic_callback(cfg: RLLabConfig, built: Built, on_check: Any) -> Optional
         return None
     return EvalCallback(
         agent=built.agent, make_eval_agent=lambda: make_eval_agent(cfg, built.env, rc.runs),
-        make_env=lambda: make_env(cfg.env, rc.runs), seeds=built.seeds, every=rc.eval_every,
+        make_env=lambda: make_env(cfg.env, rc.runs), play=evaluate, seeds=built.seeds, every=rc.eval_every,
         # a step budget's episode count is unknown; it is at most the steps (each episode >= 1 step)
         episodes=rc.eval_every_episodes, total_episodes=rc.episodes or rc.steps, stop_at=rc.stop_learning_at,
         epsilon=rc.eval_epsilon, on_check=on_check,

@@ -34,6 +34,7 @@ from gymnasium.spaces import Box, Discrete
 from rl_lab.agents.base import Agent, DivergenceError, Transitions, UniformStreams
 from rl_lab.agents.value_based import explore
 from rl_lab.callbacks.base import Callback, CallbackList
+from rl_lab.stops import StoppedOnPurpose
 
 log = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ class RunResult:
                                    env_steps_RE=self.env_steps_RE[ok], episodes_R=self.episodes_R[ok])
 
 
-class Interrupted(Exception):
+class Interrupted(StoppedOnPurpose):
     """Training stopped on a signal (SIGTERM from a scheduler, SIGINT from Ctrl-C) after a checkpoint."""
 
     def __init__(self, signum: int, checkpoint: Optional[str]):
@@ -284,7 +285,8 @@ class Runner:
         if self.acting.learns and self._whole_step:
             by_run = self._by_run
             self._learn(Transitions(by_run(obs_NO), action_RE, by_run(reward_N), by_run(next_obs_NO), by_run(term_N),
-                                    by_run(trunc_N), np.stack(masks, axis=1) & self.learning_R[:, None]))
+                                    by_run(trunc_N), np.stack(masks, axis=1) & self.learning_R[:, None],
+                                    np.stack(epsilons, axis=1)))
         if ended:
             self.callbacks.on_episodes(self, *(np.concatenate(parts) for parts in zip(*ended)))
         if self.callbacks.per_step:
@@ -306,7 +308,8 @@ class Runner:
         end episodes (appended to ``ended`` as (runs, episodes)); returns the mask of its transitions."""
         mask_R = self.live_R & fresh_R  # an autoreset step or a run past its budget is no transition
         if learn:
-            self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R))
+            self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R,
+                                    epsilon_R))
         group = self._group_slices[e]
         ep_return_R = self.ep_return_N[group]  # views: updated in place, only where mask_R
         np.add(ep_return_R, reward_R, out=ep_return_R, where=mask_R)

@@ -35,12 +35,11 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from rl_lab.callbacks.pruning import Pruned
 from rl_lab.config import ConfigError, TrackingConfig
 from rl_lab.mlflow_store import SERVER_SCHEMES, check_uri, prepare_uri, sqlite_path
 from rl_lab.outbox import (PARENT_REF, PENDING_NAME, Outbox, StoreOutage, WriteRefused, read_pending, redact,
                            resolve_runs, write_pending)
-from rl_lab.runner import Interrupted
+from rl_lab.stops import StoppedOnPurpose
 
 log = logging.getLogger(__name__)
 
@@ -423,8 +422,8 @@ class MlflowTracker:
 
     def fail(self, exc: BaseException) -> None:
         """Keep what was logged, record the error, end every run FAILED/KILLED."""
-        # a pruned trial was stopped on purpose, like a signal: KILLED, not FAILED
-        status = "KILLED" if isinstance(exc, (KeyboardInterrupt, Interrupted, Pruned)) else "FAILED"
+        # a signal or a pruned trial stopped it on purpose (rl_lab.stops): KILLED, not FAILED
+        status = "KILLED" if isinstance(exc, (KeyboardInterrupt, StoppedOnPurpose)) else "FAILED"
         # who pressed Ctrl-C does not want to wait minutes for an absent server
         timeout = min(self.config.drain_timeout_s, 10.0) if status == "KILLED" else None
         try:
@@ -441,9 +440,8 @@ class MlflowTracker:
         now = int(time.time() * 1000)
         self.outbox.put(["tag", PARENT_REF, "rl_lab.error", f"{type(exc).__name__}: {exc}"[:5000]])
         for ref in [*range(self._num_runs), PARENT_REF]:
-            if isinstance(exc, Pruned):  # filter the UI with tags.rl_lab.pruned = 'true'
-                self.outbox.put(["tag", ref, "rl_lab.pruned", "true"])
-                self.outbox.put(["tag", ref, "rl_lab.pruned_at", str(exc.step)])
+            for name, value in (exc.tags if isinstance(exc, StoppedOnPurpose) else {}).items():
+                self.outbox.put(["tag", ref, name, value])
             self.outbox.put(["terminated", ref, status, now])
         self._close(self.output_dir, timeout=timeout)
 

@@ -122,3 +122,25 @@ def test_a_budget_typed_alone_replaces_the_composed_one_and_a_bounded_env_gets_a
 
     curves = pd.read_csv(next((tmp_path / "outputs" / "runs").rglob("curves.csv")))
     assert curves["run"].tolist() == [0, 1] and curves["env_steps"].tolist() == [200, 200]
+
+
+def test_an_agent_that_does_not_say_gets_one_thread_and_dqn_every_core():
+    from rl_lab.agents.dqn import DQN
+    from rl_lab.agents.ppo import PPO
+    from rl_lab.agents.tabular_q import TabularQ
+    from rl_lab.cli import limit_threads, thread_cap
+
+    class PluginAgent:  # a plugin's agent that subclasses nothing of rl-lab's
+        pass
+
+    assert [thread_cap(c) for c in (PluginAgent, TabularQ, PPO, DQN)] == [1, 1, 1, None]
+    import os
+    saved = {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "RL_LAB_JOB_CORES")}
+    try:
+        assert limit_threads(None, thread_cap(PluginAgent)) == 1
+        assert limit_threads(None, thread_cap(DQN)) == os.cpu_count()
+        assert limit_threads(2, thread_cap(PluginAgent)) == 2  # runner.threads wins
+    finally:
+        limit_threads(1)
+        for var, value in saved.items():
+            os.environ.pop(var) if value is None else os.environ.__setitem__(var, value)

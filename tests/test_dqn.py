@@ -166,7 +166,7 @@ def test_stacked_runs_equal_separately_trained_runs_for_100_updates():
         stacked.end_episodes(done)
         for k, single in enumerate(singles):
             assert single.act(obs[k : k + 1], np.full(1, 0.3))[0] == acts[k]
-            single.learn(Transitions(*(np.asarray(f)[k : k + 1] for f in batch.__dict__.values())))
+            single.learn(Transitions(*(None if f is None else np.asarray(f)[k : k + 1] for f in batch.__dict__.values())))
             single.end_episodes(done[k : k + 1])
     for k, single in enumerate(singles):
         assert single.updates_R[0] == stacked.updates_R[k] >= 100

@@ -14,7 +14,7 @@ optuna = pytest.importorskip("optuna")
 from optuna.distributions import CategoricalDistribution, FloatDistribution, IntDistribution  # noqa: E402
 
 from hydra_plugins.rl_lab_optuna_sweeper import sweeper as optuna_sweeper  # noqa: E402
-from hydra_plugins.rl_lab_optuna_sweeper.sweeper import SearchSpaceError, default_storage, parse_search_space  # noqa: E402
+from hydra_plugins.rl_lab_optuna_sweeper.sweeper import default_storage, parse_search_space  # noqa: E402
 from tests.conftest import copied_store, rl_lab_cli  # noqa: E402
 
 TINY = ("runner.runs=2", "runner.episodes=20", "runner.eval_episodes=5", "runner.progress=none")
@@ -47,7 +47,9 @@ def test_params_map_to_optuna_distributions():
     ("hydra.job.name=choice(a,b)", "task keys"),
 ])
 def test_bad_search_space_is_one_clear_message(line, message):
-    with pytest.raises(SearchSpaceError, match=message):
+    # the class looked up when raised: Hydra's plugin scan re-executes an imported plugin module
+    # (hydra/core/plugins.py), so a class imported before a scan is not the one raised after it
+    with pytest.raises(optuna_sweeper.SearchSpaceError, match=message):
         parse_search_space({}, [line])
 
 

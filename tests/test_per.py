@@ -37,7 +37,7 @@ def transitions(rng, R, mask=None):
 
 
 def run_slice(batch, k):
-    return Transitions(*(np.asarray(f)[k : k + 1] for f in batch.__dict__.values()))
+    return Transitions(*(None if f is None else np.asarray(f)[k : k + 1] for f in batch.__dict__.values()))
 
 
 def record_rows(agent):

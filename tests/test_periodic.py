@@ -73,7 +73,7 @@ def test_periodic_scores_are_batch_invariant(tmp_path, eval_epsilon):
     alone = scores(1, 2)["best_periodic_eval_mean"]
     cfg = make_cfg("runner.runs=3", *OVR, "tracking.enabled=false", "runner.save_agents=false")
     built = build(cfg)
-    periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
+    periodic = EvalCallback(agent=built.agent, play=evaluate, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
                             make_env=lambda: make_env(cfg.env, 3), seeds=built.seeds, every=30, episodes=4,
                             total_episodes=120, epsilon=eval_epsilon)
     Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
@@ -91,7 +91,7 @@ def test_periodic_state_survives_a_checkpoint(stop_at, tmp_path):
 
     def fresh(*extra):
         built = build(cfg)
-        periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 2),
+        periodic = EvalCallback(agent=built.agent, play=evaluate, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 2),
                                 make_env=lambda: make_env(cfg.env, 2), seeds=built.seeds, every=30, episodes=4,
                                 total_episodes=120, stop_at=stop_at)
         runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
@@ -115,7 +115,7 @@ def test_periodic_state_survives_a_checkpoint(stop_at, tmp_path):
 
 def periodic_run(cfg, runs, stop_at=None, epsilon=0.0):
     built = build(cfg)
-    periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * runs),
+    periodic = EvalCallback(agent=built.agent, play=evaluate, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * runs),
                             make_env=lambda: make_env(cfg.env, runs), seeds=built.seeds, every=30, episodes=4,
                             total_episodes=120, stop_at=stop_at, epsilon=epsilon)
     result = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=120, seeds=built.seeds,
@@ -255,7 +255,7 @@ def test_a_check_is_scored_before_its_run_reaches_the_next_one():
     cfg = make_cfg("runner.runs=3", *OVR, "tracking.enabled=false")
     built = build(cfg)
     logged = []
-    periodic = EvalCallback(agent=built.agent, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
+    periodic = EvalCallback(agent=built.agent, play=evaluate, make_eval_agent=lambda: make_agent(cfg, built.env, [np.random.default_rng(0)] * 3),
                             make_env=lambda: make_env(cfg.env, 3), seeds=built.seeds, every=3, episodes=2,
                             total_episodes=30, stop_at=-1.0, on_check=lambda c, n, r: logged.append((c, n, r)))
     none = np.zeros(3, dtype=bool)

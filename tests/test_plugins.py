@@ -9,6 +9,7 @@ behind, and a test run next to this one never sees a broken plugin.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -213,3 +214,59 @@ def test_two_packages_registering_one_name_is_an_error_naming_both(clash_site, g
     assert "'rl-lab-signq'" in line and "'rl-lab-test-clash'" in line and "uninstall one of them" in line
     info = run("rl-lab-info", sites=sites, cwd=tmp_path)
     assert info.returncode == 2 and "'rl-lab-test-clash'" in info.stderr and "Traceback" not in info.stderr
+
+
+# the guide's torch agent (section 11), trained in a process that sees the installed plugin:
+# reproducible, batch-invariant, and bit-identical after a checkpoint and restore
+KIT_AGENT_CHECKS = r"""
+import json, sys, tempfile
+from pathlib import Path
+import numpy as np, torch
+sys.path.insert(0, sys.argv[1])
+from rl_lab.experiment import build
+from rl_lab.runner import Runner
+from tests.conftest import RecordedCheckpoints, make_cfg
+
+SMALL = ["agent=expected_sarsa", "agent.learning_starts=50", "agent.batch_size=16", "agent.target_update_interval=20",
+         "agent.network.hidden=[16]", "schedule.horizon=1000", "runner.episodes=null"]
+
+def train(*overrides, runs=3, steps=400, callbacks=(), state=None):
+    built = build(make_cfg(*SMALL, f"runner.runs={runs}", f"runner.steps={steps}", *overrides))
+    runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=None, steps=steps,
+                    seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks)
+    if state is not None:
+        runner.restore(state)
+    return built.agent, runner.run()
+
+a3, r3 = train()
+again, r3b = train()
+a2, r2 = train("runner.seed=1", runs=2)
+n = r2.episodes_R[1]
+checks = RecordedCheckpoints(Path(tempfile.mkdtemp()), every=5)
+ref_agent, ref = train(runs=2, callbacks=[checks])
+state = checks.saved[0]
+resumed_agent, resumed = train(runs=2, state=state)
+print(json.dumps({
+    "type": type(a3).__name__, "updates": a3.gradient_steps, "epsilon_seen": float(a3.epsilon_R[0]),
+    "reproducible": bool(torch.equal(a3.q_p, again.q_p) and np.array_equal(r3.returns_RE, r3b.returns_RE, equal_nan=True)),
+    "batch_invariant": bool(torch.equal(a3.q_p[2], a2.q_p[1]) and np.array_equal(r3.returns_RE[2, :n], r2.returns_RE[1, :n])),
+    "resume_from_step": int(state["agent"]["vector_steps"]),
+    "resumed_equal": bool(np.array_equal(resumed.returns_RE, ref.returns_RE, equal_nan=True)
+                          and torch.equal(resumed_agent.q_p, ref_agent.q_p)),
+}))
+"""
+
+
+def test_guide_torch_agent_on_the_kit_reproduces_batch_invariant_and_resumes(guide_site, tmp_path):
+    files = guide_files()
+    lines = sum(len(files[f].splitlines()) for f in ("src/rl_lab_signq/esarsa.py",
+                                                     "src/rl_lab_signq/conf/agent/expected_sarsa.yaml"))
+    assert lines <= 120, lines  # the guide's promise: a torch agent on the kit is its loss and its update
+    proc = subprocess.run([sys.executable, "-c", KIT_AGENT_CHECKS, str(guide_site)], cwd=REPO, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got["type"] == "ExpectedSarsa" and got["updates"] > 100
+    assert 0.0 < got["epsilon_seen"] < 1.0  # learn was given the schedule's epsilon of its step
+    assert got["reproducible"] and got["batch_invariant"] and got["resumed_equal"], got
+    assert 0 < got["resume_from_step"] < 400

@@ -242,3 +242,31 @@ def test_every_reset_start_is_gymnasiums_own_draw_bit_for_bit():
             want.append(np.array(single.state, dtype=np.float64))
         assert len(want) > 10
         np.testing.assert_array_equal(np.array(starts[k]), np.array(want))
+
+
+def test_learn_is_given_the_epsilon_each_action_was_chosen_at():
+    """Transitions.epsilon_R is the schedule's epsilon that act got in the same step, per run."""
+    from rl_lab.agents.tabular_q import TabularQ
+
+    pairs = []
+
+    class Seen(TabularQ):
+        def act(self, obs_RO, epsilon_R):
+            pairs.append([np.array(epsilon_R)])
+            return super().act(obs_RO, epsilon_R)
+
+        def learn(self, batch):
+            pairs[-1].append(batch.epsilon_R)
+            super().learn(batch)
+
+    built = build(make_cfg("runner.runs=3", "runner.episodes=5", "schedule.horizon=300"))
+    agent = Seen(config=built.agent.config, observation_space=built.env.single_observation_space,
+                 action_space=built.env.single_action_space, num_runs=3, rngs=[np.random.default_rng(k) for k in range(3)],
+                 env_config=built.agent.env_config)
+    from rl_lab.runner import Runner
+    Runner(env=built.env, agent=agent, schedule=built.schedule, episodes=5, seeds=built.seeds,
+           env_seeds=built.env_seeds).run()
+    assert len(pairs) > 50
+    for acted, learned in pairs:
+        np.testing.assert_array_equal(learned, acted)
+    assert pairs[0][0][0] == 1.0 and 0.0 < pairs[60][0][0] < 1.0  # the schedule's decay, seen by learn

@@ -35,3 +35,17 @@ def test_a_cycle_through_a_function_local_import_is_found(tmp_path):
     assert structure.cycles(graph) == [["pkg.a", "pkg.c", "pkg.sub.b"]]
     lengths = dict((where, n) for n, where in structure.function_lengths(structure.modules(pkg)))
     assert lengths == {"pkg.sub.b:f": 3, "pkg.c:g": 2}
+
+
+def test_the_layers_point_one_way():
+    """The loop calls callbacks and tracking, never the reverse: no callback imports the runner,
+    tracking imports no callback and no runner, and the kit imports no algorithm."""
+    mods = structure.modules(REPO / "rl_lab")
+    graph = structure.import_graph(mods)
+    callbacks = [m for m in mods if m.startswith("rl_lab.callbacks.")]
+    assert "rl_lab.callbacks.evaluation" in callbacks
+    for m in callbacks:
+        assert "rl_lab.runner" not in graph[m], m
+    assert not {n for n in graph["rl_lab.tracking"] if n.startswith(("rl_lab.callbacks", "rl_lab.runner"))}
+    for m in (m for m in mods if m.startswith("rl_lab.kit.")):
+        assert not {n for n in graph[m] if n in ("rl_lab.agents.sac", "rl_lab.agents.td3", "rl_lab.runner")}, m

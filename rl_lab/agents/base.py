@@ -59,6 +59,8 @@ class Transitions:
     terminated_R: np.ndarray  # bool: episode ended in a terminal state (no bootstrap)
     truncated_R: np.ndarray  # bool: episode cut by a time limit (bootstrap)
     mask_R: np.ndarray  # bool: this row is a real transition of a live run
+    # the exploration rate each run's action was chosen at (NaN for an agent that explores by its policy)
+    epsilon_R: np.ndarray | None = None
 
 
 class DivergenceError(FloatingPointError):
@@ -139,6 +141,11 @@ class Agent:
     """Base class documenting the interface; subclasses override the calls."""
 
     notes: Sequence[str] = ()  # lines for the experiment's summary: defaults the agent chose for the user
+
+    # the most torch/BLAS threads a job gives this agent when runner.threads is not set: one by
+    # default, the safe choice for the small batched operations of an agent on a few runs (with the
+    # other core busy, two threads made such steps over 10x slower); None: every core of the job
+    max_threads: int | None = 1
 
     # the Gymnasium action-space kinds the agent can act in ("discrete": ``spaces.Discrete``,
     # "box": ``spaces.Box``), for error messages and ``rl-lab-info`` before anything is built

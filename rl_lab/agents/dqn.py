@@ -307,6 +307,8 @@ class Learner:
 class DQN(ValueBasedAgent):
     """DQN (article defaults), R runs trained together; see the module docstring."""
 
+    max_threads = None  # every core of the job: its batched products are large enough, and its workers set their own
+
     @classmethod
     def memory_bytes(cls, *, config: DQNConfig, observation_space: Any, action_space: Any, num_runs: int,
                      **kwargs: Any) -> int:

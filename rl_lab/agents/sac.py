@@ -36,6 +36,7 @@ from rl_lab.kit.target import polyak_
 class SAC(OffPolicyAgent):
     """SAC for Box actions (see the module docstring); ``agent=sac``."""
 
+    action_spaces = ("box",)
     n_streams = 4  # the actor's weights, the critics' weights, the policy's noise in acting and in updates
 
     def __init__(self, **kwargs: Any):
@@ -71,7 +72,7 @@ class SAC(OffPolicyAgent):
         mean, log_std = out.split(self.n_actions, dim=-1)
         return squashed_gaussian(mean, clamped_log_std(log_std), z)
 
-    def policy_action(self, obs_RBO: torch.Tensor) -> torch.Tensor:
+    def policy_action(self, obs_RBO: torch.Tensor, epsilon_R: np.ndarray) -> torch.Tensor:
         z = self.tensor(self._act_z.next()).reshape(*obs_RBO.shape[:2], self.n_actions)
         return self._policy(self.actor.run_forward(self.views["actor"], obs_RBO), z)[0]
 

@@ -34,6 +34,7 @@ from rl_lab.kit.target import polyak_
 class TD3(OffPolicyAgent):
     """TD3 for Box actions (see the module docstring); ``agent=td3``."""
 
+    action_spaces = ("box",)
     n_streams = 4  # the actor's weights, the critics' weights, the exploration noise, the smoothing noise
 
     def __init__(self, **kwargs: Any):
@@ -60,7 +61,7 @@ class TD3(OffPolicyAgent):
         """The deterministic policy in [-1, 1]: tanh of the actor's outputs (``net``: its forward under autograd)."""
         return torch.tanh(net(obs) if net is not None else self.actor.run_forward(self.views[which], obs))
 
-    def policy_action(self, obs_RBO: torch.Tensor) -> torch.Tensor:
+    def policy_action(self, obs_RBO: torch.Tensor, epsilon_R: np.ndarray) -> torch.Tensor:
         noise = self.tensor(self._act_z.next()).reshape(*obs_RBO.shape[:2], self.n_actions) * self.config.action_noise
         return (self._mu("actor", obs_RBO) + noise).clamp(-1.0, 1.0)
 

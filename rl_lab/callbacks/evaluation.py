@@ -33,7 +33,6 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from rl_lab.callbacks.base import Callback
-from rl_lab.runner import evaluate
 from rl_lab.seeding import check_explore_rngs, check_seeds
 
 
@@ -70,6 +69,7 @@ class EvalCallback(Callback):
         agent: Any,
         make_eval_agent: Callable[[], Any],
         make_env: Callable[[], Any],
+        play: Callable[..., Any],
         seeds: np.ndarray,
         every: int,
         episodes: int,
@@ -79,6 +79,9 @@ class EvalCallback(Callback):
         epsilon: float = 0.0,
     ):
         self.agent, self.make_eval_agent, self.make_env = agent, make_eval_agent, make_env
+        # the greedy episodes of an agent (rl_lab.runner.evaluate, handed in: the loop calls callbacks,
+        # a callback does not import the loop)
+        self.play = play
         self.seeds = np.asarray(seeds)
         self.every, self.episodes = every, episodes
         self.n_checks = total_episodes // every
@@ -185,7 +188,7 @@ class EvalCallback(Callback):
         padded = chunk + [chunk[0]] * pad
         checks = [c for c, _ in padded]
         seeds = np.array([self.seeds[k] for _, k in padded])
-        result = evaluate(self._eval_agent, self.make_env(), episodes=self.episodes,
+        result = self.play(self._eval_agent, self.make_env(), episodes=self.episodes,
                           env_seeds=check_seeds(seeds, checks), seeds=seeds, epsilon=self.epsilon,
                           explore_rngs=check_explore_rngs(seeds, checks) if self.epsilon > 0 else None)
         for j, (c, k) in enumerate(chunk):  # in check order, so ties keep the earlier snapshot

@@ -26,6 +26,7 @@ from typing import Any, Optional, Protocol
 import numpy as np
 
 from rl_lab.callbacks.base import Callback
+from rl_lab.stops import StoppedOnPurpose
 
 
 class Reporter(Protocol):
@@ -35,8 +36,12 @@ class Reporter(Protocol):
         """Record ``value`` at ``step``; True: the pruner would stop this trial."""
 
 
-class Pruned(Exception):
+class Pruned(StoppedOnPurpose):
     """The search's pruner stopped this trial at ``step`` (its intermediate value ``value``)."""
+
+    @property
+    def tags(self) -> dict[str, str]:
+        return {"rl_lab.pruned": "true", "rl_lab.pruned_at": str(self.step)}
 
     def __init__(self, trial: int, step: int, value: float):
         self.trial, self.step, self.value = trial, step, value

@@ -3,15 +3,18 @@ steps run ``gradient_steps`` updates on minibatches from the replay buffer.
 
 An algorithm built on :class:`OffPolicyAgent` writes its networks in ``__init__``, its
 exploring and greedy actions (:meth:`~OffPolicyAgent.policy_action`,
-:meth:`~OffPolicyAgent.greedy_action`, in [-1, 1] units) and ``update(batch, active_R) ->
-metrics``: Stable-Baselines3's ``OffPolicyAlgorithm`` and ``train()``, batched over runs.
+:meth:`~OffPolicyAgent.greedy_action`) and ``update(batch, active_R) -> metrics``:
+Stable-Baselines3's ``OffPolicyAlgorithm`` and ``train()``, batched over runs.
 
-What the base does, for Box action spaces:
+What the base does:
 
-* **Units.** The policy acts in [-1, 1]; the env gets ``low + (a + 1) (high - low) / 2``
-  (SB3's ``unscale_action``) and the buffer keeps the policy's own ``a``.
-* **Warm-up.** Until a run has ``learning_starts`` transitions it acts uniformly at random in
-  the box (SB3's ``_sample_action``) and does not learn.
+* **Units.** For a Box the policy acts in [-1, 1]; the env gets ``low + (a + 1) (high - low)
+  / 2`` (SB3's ``unscale_action``) and the buffer keeps the policy's own ``a``. A Discrete
+  space's actions are indices, as they are.
+* **Epsilon.** An algorithm with ``uses_epsilon = True`` (a value-based one) gets the
+  runner's epsilon schedule in ``policy_action``, and its transitions carry it.
+* **Warm-up.** Until a run has ``learning_starts`` transitions it acts uniformly at random
+  (SB3's ``_sample_action``) and does not learn.
 * **Streams.** Each run's generator is split into children (:meth:`OffPolicyAgent.stream`):
   the warm-up actions, the minibatch slots, and those the algorithm asks for. Every stream
   is drawn at every call for every run, learning or not, so a run's draws never depend on the
@@ -28,17 +31,23 @@ from typing import Any
 import numpy as np
 import torch
 
+from gymnasium import spaces
+
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams
 from rl_lab.agents.stacked import resolve_device
 from rl_lab.config import ConfigError
 from rl_lab.kit.replay import ReplayBuffer
 
 
+def _numpy(x: Any) -> np.ndarray:
+    return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
+
+
 class OffPolicyAgent(Agent):
     """Base of ``sac`` and ``td3`` (see the module docstring)."""
 
-    action_spaces = ("box",)
-    uses_epsilon = False  # the policy explores: no epsilon schedule
+    action_spaces = ("box", "discrete")  # an algorithm narrows it to what its policy can act in
+    uses_epsilon = False  # True: the runner's epsilon schedule reaches policy_action (a value-based agent)
     wants_envs_per_run = True
     steps_all_envs = True  # act, greedy and learn take every env of a run at once: (R, E, ...) arrays
     max_threads = 1  # small batched products: one torch thread unless runner.threads says otherwise
@@ -54,24 +63,30 @@ class OffPolicyAgent(Agent):
         super().__init__(**kwargs)
         cfg = self.config
         space = self.action_space
-        if len(space.shape) != 1 or not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
+        self.discrete = isinstance(space, spaces.Discrete)
+        if not self.discrete and (len(space.shape) != 1 or not (np.isfinite(space.low).all()
+                                                               and np.isfinite(space.high).all())):
             raise ConfigError(f"agent={cfg.name} needs a 1-d Box action space with finite bounds, got {space}")
         self.n_obs = int(np.prod(self.observation_space.shape))
-        self.n_actions = int(space.shape[0])
+        self.n_actions = int(space.n) if self.discrete else int(space.shape[0])  # choices, or dimensions
+        self.action_shape: tuple[int, ...] = () if self.discrete else (self.n_actions,)
         self.envs_per_run = envs_per_run
         self.device = resolve_device(cfg.device)
-        self._low, self._high = (np.asarray(b, dtype=np.float64) for b in (space.low, space.high))
+        if not self.discrete:
+            self._low, self._high = (np.asarray(b, dtype=np.float64) for b in (space.low, space.high))
         self._children = [rng.spawn(2 + self.n_streams) for rng in self.rngs]
-        E, A = envs_per_run, self.n_actions
-        self._warmup_u = UniformStreams([c[0] for c in self._children], per_step=E * A, block=max(1, 4096 // (E * A)))
+        # one act per env of a run, or (uses_epsilon: the runner acts env by env) one per call
+        per_act = (1 if self.uses_epsilon else envs_per_run) * (1 if self.discrete else self.n_actions)
+        self._warmup_u = UniformStreams([c[0] for c in self._children], per_step=per_act, block=max(1, 4096 // per_act))
         self._slots_u = UniformStreams([c[1] for c in self._children], per_step=cfg.batch_size,
                                        block=max(1, 16384 // cfg.batch_size))
         self.replay = ReplayBuffer(num_runs=self.num_runs, capacity=cfg.buffer_size, obs_shape=(self.n_obs,),
-                                   action_shape=(A,))
+                                   action_shape=self.action_shape, action_dtype=np.int64 if self.discrete else np.float32)
         self.env_steps_R = np.zeros(self.num_runs, dtype=np.int64)  # transitions stored, per run
         self.vector_steps = 0
         self.gradient_steps = 0
         self.metrics: dict[str, np.ndarray] = {}  # the last update's (R,) terms
+        self.epsilon_R = np.full(self.num_runs, np.nan)  # the runner's epsilon at the last step learned from
         self._acted: tuple[np.ndarray, np.ndarray] | None = None  # (env actions, the policy's [-1, 1] actions)
 
     # ------------------------------------------------------------ streams and units
@@ -83,10 +98,14 @@ class OffPolicyAgent(Agent):
         return NormalStreams(self.stream(i), per_step=per_step, block=max(1, 16384 // per_step))
 
     def to_env(self, a: np.ndarray) -> np.ndarray:
-        """[-1, 1] actions in the env's units, float32."""
+        """[-1, 1] actions in the env's units, float32 (a Discrete space's indices as they are)."""
+        if self.discrete:
+            return np.asarray(a, dtype=np.int64)
         return (self._low + (np.asarray(a, dtype=np.float64) + 1.0) * 0.5 * (self._high - self._low)).astype(np.float32)
 
     def from_env(self, a: np.ndarray) -> np.ndarray:
+        if self.discrete:
+            return np.asarray(a, dtype=np.int64)
         return (2.0 * (np.asarray(a, dtype=np.float64) - self._low) / (self._high - self._low) - 1.0).astype(np.float32)
 
     def tensor(self, x: np.ndarray) -> torch.Tensor:
@@ -96,48 +115,53 @@ class OffPolicyAgent(Agent):
         """``(R, ...)`` or ``(R, E, ...)`` observations as ``(R, B, O)``."""
         return np.asarray(obs, dtype=np.float32).reshape(self.num_runs, -1, self.n_obs)
 
-    def _shaped(self, a_RBA: np.ndarray, obs: np.ndarray) -> np.ndarray:
-        return a_RBA.reshape(*np.shape(obs)[:-len(self.observation_space.shape)], self.n_actions)
+    def _shaped(self, a_RB: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        """``(R, B, ...)`` actions as the observations came: ``(R, ...)`` or ``(R, E, ...)``."""
+        return a_RB.reshape(*np.shape(obs)[:-len(self.observation_space.shape)], *self.action_shape)
 
     # ------------------------------------------------------------ acting
-    def policy_action(self, obs_RBO: torch.Tensor) -> torch.Tensor:
-        """``(R, B, A)`` exploring actions in [-1, 1]: the algorithm's."""
+    def policy_action(self, obs_RBO: torch.Tensor, epsilon_R: np.ndarray) -> np.ndarray | torch.Tensor:
+        """``(R, B, ...)`` exploring actions (a Box: in [-1, 1]; a Discrete space: indices) at the
+        runner's ``epsilon_R`` (NaN for an agent with ``uses_epsilon = False``): the algorithm's."""
         raise NotImplementedError
 
-    def greedy_action(self, obs_RBO: torch.Tensor) -> torch.Tensor:
-        """``(R, B, A)`` deterministic actions in [-1, 1]: the algorithm's."""
+    def greedy_action(self, obs_RBO: torch.Tensor) -> np.ndarray | torch.Tensor:
+        """``(R, B, ...)`` deterministic actions: the algorithm's."""
         raise NotImplementedError
 
     def act(self, obs_REO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
         obs = self._by_run(obs_REO)
         with torch.no_grad():
-            policy = self.policy_action(self.tensor(obs)).cpu().numpy()
-        random = 2.0 * self._warmup_u.next().reshape(policy.shape) - 1.0
-        warm = (self.env_steps_R < self.config.learning_starts)[:, None, None]
-        a = np.where(warm, random, policy).astype(np.float32)
+            policy = np.asarray(_numpy(self.policy_action(self.tensor(obs), epsilon_R)))
+        u = self._warmup_u.next().reshape(policy.shape)
+        random = np.minimum((u * self.n_actions).astype(np.int64), self.n_actions - 1) if self.discrete else 2.0 * u - 1.0
+        warm = (self.env_steps_R < self.config.learning_starts).reshape(-1, *[1] * (policy.ndim - 1))
+        a = np.where(warm, random, policy).astype(self.replay.action.dtype)
         env_a = self._shaped(self.to_env(a), obs_REO)
         self._acted = (env_a, a)
         return env_a
 
     def greedy(self, obs_REO: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            a = self.greedy_action(self.tensor(self._by_run(obs_REO))).cpu().numpy()
+            a = np.asarray(_numpy(self.greedy_action(self.tensor(self._by_run(obs_REO)))))
         return self._shaped(self.to_env(a), obs_REO)
 
     # ------------------------------------------------------------ learning
     def learn(self, batch: Transitions) -> None:
         """Stores each env's transition (env by env, as from one env), then the updates when due."""
-        R, E, A = self.num_runs, self.envs_per_run, self.n_actions
+        R, E = self.num_runs, self.envs_per_run
         acted = self._acted
         policy_a = acted[1] if acted is not None and acted[0] is batch.action_R else self.from_env(batch.action_R)
         self._acted = None
         mask = np.asarray(batch.mask_R, dtype=bool).reshape(R, E)
-        columns = (self._by_run(batch.obs_RO), np.asarray(policy_a, np.float32).reshape(R, E, A),
+        columns = (self._by_run(batch.obs_RO), np.asarray(policy_a).reshape(R, E, *self.action_shape),
                    np.asarray(batch.reward_R).reshape(R, E), self._by_run(batch.next_obs_RO),
                    np.asarray(batch.terminated_R, dtype=bool).reshape(R, E))
         for e in range(E):
             self.replay.add(mask[:, e], *(c[:, e] for c in columns))
         self.env_steps_R += mask.sum(axis=1)
+        if batch.epsilon_R is not None:  # what the step acted at, for a target that needs it (expected SARSA)
+            self.epsilon_R = np.asarray(batch.epsilon_R, dtype=np.float64).reshape(R, -1)[:, -1]
         self.vector_steps += 1
         if self.vector_steps % self.config.train_freq:
             return
@@ -145,13 +169,15 @@ class OffPolicyAgent(Agent):
         for _ in range(self.config.gradient_steps):
             sample = self.replay.sample(self._slots_u.next())  # drawn for every run, learning or not
             if active_R.any():
-                terms = self.update({k: self.tensor(v) for k, v in sample.items()}, active_R)
+                terms = self.update({k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
+                                     for k, v in sample.items()}, active_R)
                 self.metrics = {k: v.detach().cpu().numpy() for k, v in terms.items()}
             self.gradient_steps += 1
 
     def update(self, batch: dict[str, torch.Tensor], active_R: np.ndarray) -> dict[str, torch.Tensor]:
         """One gradient step of the runs in ``active_R`` on ``(R, B, ...)`` minibatches
-        (``obs``, ``action`` in [-1, 1], ``reward``, ``next_obs``, ``terminated``); returns
+        (``obs``, ``action`` (a Box's in [-1, 1], float; a Discrete space's int64), ``reward``,
+        ``next_obs``, ``terminated`` as float); returns
         ``(R,)`` metrics. The algorithm's."""
         raise NotImplementedError
 
