@@ -249,7 +249,7 @@ def plot_learning_curve(
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(loc="upper left")
+    ax.legend(loc="best")  # where it covers the fewest points: a curve rising to 0 (Pendulum) runs along the top
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)

@@ -13,11 +13,18 @@ scalar or the row it replaces, and numpy's elementwise ``+ - * /``, comparisons,
 ``maximum`` and ``minimum`` round each entry alone, so the results are the same bits: the
 tests that hold a batched env or agent to Gymnasium or to a single-run loop bit for bit hold
 unchanged.
+
+**Denormals.** Adam's first moment of a parameter whose gradient is 0 (a dead ReLU unit)
+decays by 0.9 per step into denormal floats, and arithmetic on denormals is many times slower
+on x86 CPUs: after some thousands of updates a torch agent's update would slow down several-fold
+(``benchmarks/bench_dqn.py`` prints the update time). :func:`flush_denormals` around an update
+flushes them to zero, which changes values below 1.2e-38 only.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+import contextlib
+from typing import Iterator, Sequence
 
 import numpy as np
 
@@ -38,3 +45,17 @@ def like(values: Sequence[np.ndarray], shape: tuple[int, ...]) -> tuple[np.ndarr
     if int(np.prod(shape)) > SMALL:
         return tuple(values)
     return tuple(np.ascontiguousarray(np.broadcast_to(v, shape)) for v in values)
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[None]:
+    """Torch flushes denormal floats to zero inside the block (a per-thread CPU flag, switched
+    off again afterwards; a no-op where the CPU has no such flag). See the module docstring."""
+    import torch  # only torch agents call this: the numpy agents never import torch
+
+    flushed = torch.set_flush_denormal(True)
+    try:
+        yield
+    finally:
+        if flushed:
+            torch.set_flush_denormal(False)

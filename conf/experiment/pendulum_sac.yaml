@@ -18,3 +18,6 @@ runner:
   runs: 20
   steps: 20000
   episodes: null
+  # Pendulum's episodes are 200 steps, so 20k steps are 100 episodes: the summary's final return is the
+  # mean of the last 10 (the last 2000 steps), not of all of training
+  final_episodes: 10

@@ -90,6 +90,7 @@ from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, r
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.agents.workers import UpdatePool, update_workers
 from rl_lab.config import DQNConfig
+from rl_lab.numerics import flush_denormals
 
 COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
 SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
@@ -471,18 +472,8 @@ class DQN(ValueBasedAgent):
         # the article: one gradient step per env step once the buffer holds a batch
         active_R = mask_R & (self.size_R >= self.cfg.batch_size)
         if active_R.any():
-            # Adam's first moment of a parameter whose gradient is 0 (a dead ReLU unit) decays
-            # by 0.9 per step into denormal floats, and arithmetic on denormals is many times
-            # slower on x86 CPUs: after some thousands of steps the update would slow down
-            # several-fold (benchmarks/bench_dqn.py prints the update time). Flushing changes
-            # values below 1.2e-38 only. It is a per-thread CPU flag, switched on for the
-            # update and off again afterwards.
-            flushed = torch.set_flush_denormal(True)
-            try:
+            with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.numerics)
                 self._update(u_RB, active_R)
-            finally:
-                if flushed:
-                    torch.set_flush_denormal(False)
         if self.cfg.target_update == "steps":
             self._sync_target(mask_R & (self.env_steps_R % self.cfg.target_every == 0))
 

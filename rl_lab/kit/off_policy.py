@@ -37,6 +37,7 @@ from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams
 from rl_lab.agents.stacked import resolve_device
 from rl_lab.config import ConfigError
 from rl_lab.kit.replay import ReplayBuffer
+from rl_lab.numerics import flush_denormals
 
 
 def _numpy(x: Any) -> np.ndarray:
@@ -169,8 +170,10 @@ class OffPolicyAgent(Agent):
         for _ in range(self.config.gradient_steps):
             sample = self.replay.sample(self._slots_u.next())  # drawn for every run, learning or not
             if active_R.any():
-                terms = self.update({k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
-                                     for k, v in sample.items()}, active_R)
+                tensors = {k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
+                           for k, v in sample.items()}
+                with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.numerics)
+                    terms = self.update(tensors, active_R)
                 self.metrics = {k: v.detach().cpu().numpy() for k, v in terms.items()}
             self.gradient_steps += 1
 
