@@ -15,11 +15,11 @@ from gymnasium.vector import SyncVectorEnv
 
 from rl_lab.agents.a2c import A2C
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, require_discrete
-from rl_lab.agents.policy import (ActorCritic, PolicyAgent, entropy, evaluate_actions, gaussian_split, log_prob,
-                                  policy_output)
+from rl_lab.agents.policy import ActorCritic, PolicyAgent, evaluate_actions, policy_output
 from rl_lab.agents.ppo import PPO
 from rl_lab.agents.reinforce import REINFORCE
 from rl_lab.config import A2CConfig, PPOConfig, ReinforceConfig
+from rl_lab.kit.distributions import entropy, gaussian_split, log_prob
 from rl_lab.runner import Runner
 from rl_lab.seeding import run_seeds, run_streams, sub_env_seeds
 from tests.conftest import RecordedCheckpoints

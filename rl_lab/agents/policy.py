@@ -59,7 +59,6 @@ either way (:class:`LogStd`, SB3's ``log_std_init``).
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium
@@ -72,41 +71,10 @@ from rl_lab.agents.networks import MLP, QNetwork, build_network
 from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stacked_call,
                                    sub_params)
 from rl_lab.agents.workers import job_cores, update_workers
+from rl_lab.kit.distributions import entropy, gaussian_split, log_prob
 
 
 LOG_STD_INIT = 0.0  # Stable-Baselines3's log_std_init: every std starts at 1
-LOG_2PI = math.log(2.0 * math.pi)
-
-
-def gaussian_split(out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """The mean and the log-std halves of a Gaussian policy's output ``[mean, log_std]`` (last axis 2A)."""
-    half = out.shape[-1] // 2
-    return out[..., :half], out[..., half:]
-
-
-def log_prob(out: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-    """log pi(action) under the policy output ``out``, any leading axes. A float ``action``
-    ``(..., A)`` is a diagonal Gaussian's sample (``out = [mean, log_std]``):
-    sum over A of ``-((a - mu) / std)^2 / 2 - log_std - log(2 pi) / 2``, as
-    ``torch.distributions.Normal(mu, std).log_prob(a).sum(-1)`` (SB3's
-    ``sum_independent_dims``). An integer ``action`` ``(...)`` is a categorical's index
-    (``out``: logits): its log-softmax."""
-    if action.is_floating_point():
-        mean, log_std = gaussian_split(out)
-        return (-0.5 * ((action - mean) / log_std.exp()) ** 2 - log_std - 0.5 * LOG_2PI).sum(-1)
-    return torch.log_softmax(out, dim=-1).gather(-1, action.unsqueeze(-1)).squeeze(-1)
-
-
-def entropy(out: torch.Tensor, *, gaussian: bool) -> torch.Tensor:
-    """The policy's entropy at each of ``out``'s rows: a diagonal Gaussian's, sum over A of
-    ``1/2 + log(2 pi) / 2 + log_std`` (``Normal(mu, std).entropy().sum(-1)``), or a
-    categorical's, ``-sum p log p``."""
-    if gaussian:
-        return (0.5 + 0.5 * LOG_2PI + gaussian_split(out)[1]).sum(-1)
-    logp_all = torch.log_softmax(out, dim=-1)
-    return -(logp_all.exp() * logp_all).sum(-1)
-
-
 def evaluate_actions(net, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Log-probabilities of ``action``, the policy's entropies and the values at ``obs``
     (SB3's ``evaluate_actions``), for the policy of ``net(obs) -> (out, value)``: a diagonal

@@ -14,7 +14,8 @@ Every piece holds R runs at once, run axis first, and keeps to one contract:
 
 The pieces: :mod:`rl_lab.kit.replay` (a replay buffer of any observation and action shape),
 :mod:`rl_lab.kit.target` (target networks: hard copies and Polyak averages),
-:mod:`rl_lab.kit.distributions` (the tanh-squashed Gaussian), :mod:`rl_lab.kit.off_policy`
+:mod:`rl_lab.kit.distributions` (categorical, diagonal Gaussian, tanh-squashed Gaussian),
+:mod:`rl_lab.kit.optim` (per-run Adam and its state), :mod:`rl_lab.kit.critics` (n Q-networks), :mod:`rl_lab.kit.off_policy`
 (collect, store, then ``update(batch) -> metrics``). The stacked parameters, their
 per-run Adam and gradient clipping are :mod:`rl_lab.agents.stacked`.
 """
