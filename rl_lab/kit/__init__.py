@@ -15,7 +15,10 @@ Every piece holds R runs at once, run axis first, and keeps to one contract:
 The pieces: :mod:`rl_lab.kit.replay` (a replay buffer of any observation and action shape),
 :mod:`rl_lab.kit.target` (target networks: hard copies and Polyak averages),
 :mod:`rl_lab.kit.distributions` (categorical, diagonal Gaussian, tanh-squashed Gaussian),
-:mod:`rl_lab.kit.optim` (per-run Adam and its state), :mod:`rl_lab.kit.critics` (n Q-networks), :mod:`rl_lab.kit.off_policy`
-(collect, store, then ``update(batch) -> metrics``). The stacked parameters, their
-per-run Adam and gradient clipping are :mod:`rl_lab.agents.stacked`.
+:mod:`rl_lab.kit.optim` (per-run Adam with its gradient buffer and moments, one gradient step
+of a loss), :mod:`rl_lab.kit.critics` (n Q-networks on (observation, action)) and
+:mod:`rl_lab.kit.off_policy` (collect, store, then ``update(batch) -> metrics``). The stacked
+parameters themselves (R copies of any module, their forward and per-run gradients, Adam's
+arithmetic, clipping) are :mod:`rl_lab.agents.stacked`; the few-run numerics (constants as
+arrays, denormals) are :mod:`rl_lab.numerics`.
 """
