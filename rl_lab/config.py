@@ -518,6 +518,7 @@ class OffPolicyConfig(AgentConfig):
     train_freq: int = field(1, ge=1)  # vector steps between rounds of updates
     gradient_steps: int = field(1, ge=1)  # updates per round
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
+    n_step: int = field(1, ge=1)  # n-step returns in the targets, cut at episode ends (1: one-step, SB3's default)
     lr: float = field(3e-4, gt=0.0)  # Adam's step size, every network
     device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of the networks
 

@@ -62,7 +62,7 @@ def plain_sac_step(actor, critics, target, log_alpha, b, z, *, gamma, tau, lr, t
     with torch.no_grad():
         a2, logp2 = sample(b["next_obs"], z[1])
         q2 = target(torch.cat([b["next_obs"], a2], -1)).min(-1).values - alpha * logp2
-        y = b["reward"] + (1 - b["terminated"]) * gamma * q2
+        y = b["reward"] + (1 - b["terminated"]) * gamma * q2  # gamma: the one-step discount
     q = critics(torch.cat([b["obs"], b["action"]], -1))
     critic_loss = 0.5 * sum(((q[:, i] - y) ** 2).mean() for i in range(q.shape[1]))
     optims[1].zero_grad()
@@ -87,7 +87,7 @@ def test_one_update_equals_a_plain_single_run_sac_for_every_run():
     g = torch.Generator().manual_seed(0)
     batch = {"obs": torch.randn(R, B, O, generator=g), "action": torch.rand(R, B, A, generator=g) * 2 - 1,
              "reward": torch.randn(R, B, generator=g), "next_obs": torch.randn(R, B, O, generator=g),
-             "terminated": (torch.rand(R, B, generator=g) < 0.3).float()}
+             "terminated": (torch.rand(R, B, generator=g) < 0.3).float(), "discount": torch.full((R, B), 0.99)}
     agent.critic_p.add_(0.1 * torch.randn(agent.critic_p.shape, generator=g))  # targets apart from the critics
     before = {k: [copy.deepcopy(net.run_module(p, k)) for k in range(R)] for k, net, p in
               (("actor", agent.actor, agent.actor_p), ("critic", agent.critics, agent.critic_p),
@@ -118,7 +118,7 @@ def test_a_run_that_does_not_learn_keeps_every_tensor():
     before = [t.clone() for t in (agent.actor_p, agent.critic_p, agent.target_p, agent.log_alpha)]
     g = torch.Generator().manual_seed(1)
     batch = {"obs": torch.randn(3, 8, 3, generator=g), "action": torch.zeros(3, 8, 1), "reward": torch.ones(3, 8),
-             "next_obs": torch.randn(3, 8, 3, generator=g), "terminated": torch.zeros(3, 8)}
+             "next_obs": torch.randn(3, 8, 3, generator=g), "terminated": torch.zeros(3, 8), "discount": torch.full((3, 8), 0.99)}
     agent.update(batch, np.array([True, False, True]))
     for old, new in zip(before, (agent.actor_p, agent.critic_p, agent.target_p, agent.log_alpha)):
         assert torch.equal(old[1], new[1])
@@ -173,3 +173,34 @@ def test_sac_resumes_bit_for_bit(tmp_path):
     np.testing.assert_array_equal(result.returns_RE, ref.returns_RE)
     for name in ("actor_p", "critic_p", "target_p", "log_alpha"):
         assert torch.equal(getattr(again.agent, name), getattr(reference.agent, name)), name
+
+
+def test_n_step_returns_by_hand_stop_at_episode_ends_and_the_newest_transition():
+    """One run's ring of 6: rewards 1..6 at slots 0..5, written 8 times (slots 0 and 1 hold the
+    7th and 8th); an episode truncated after the 3rd transition and terminated after the 5th."""
+    buf = ReplayBuffer(num_runs=1, capacity=6, obs_shape=(1,))
+    term = {5: True}
+    trunc = {3: True}
+    for t in range(1, 9):  # transition t: reward t, next_obs t
+        o = np.array([[float(t)]], np.float32)
+        buf.add(np.array([True]), o - 1, np.zeros(1), np.array([float(t)]), o, np.array([term.get(t, False)]),
+                np.array([term.get(t, False) or trunc.get(t, False)]))
+    g = 0.9
+    # the slots of transitions 3, 4, 5, 6, 7, 8 are 2, 3, 4, 5, 0, 1
+    got = buf.gather(np.array([[2, 3, 4, 5, 0, 1]]), n_step=3, gamma=g)
+    want_reward = [3.0, 4 + g * 5, 5.0, 6 + g * 7 + g * g * 8, 7 + g * 8, 8.0]
+    np.testing.assert_allclose(got["reward"][0], want_reward, rtol=1e-6)
+    # 3: truncated, bootstraps from its own next state; 4: stops at the termination of 5; 6: three
+    # steps to 8; 7 and 8: cut at the newest transition
+    assert got["next_obs"][0, :, 0].tolist() == [3.0, 5.0, 5.0, 8.0, 8.0, 8.0]
+    assert got["terminated"][0].tolist() == [False, True, True, False, False, False]
+    np.testing.assert_allclose(got["discount"][0], [g, g**2, g, g**3, g**2, g], rtol=1e-6)
+    one = buf.gather(np.array([[2, 3]]), n_step=1, gamma=g)
+    assert one["reward"][0].tolist() == [3.0, 4.0] and np.allclose(one["discount"], g)
+
+
+def test_sac_trains_on_n_step_targets():
+    built = small("agent.n_step=3", runs=2, steps=100)
+    res = runner_of(built, 100).run()
+    assert built.agent.gradient_steps > 50 and np.isfinite(built.agent.metrics["critic_loss"]).all()
+    assert res.env_steps == 200

@@ -58,7 +58,8 @@ def test_updates_equal_a_plain_single_run_td3_for_every_run(flags):
     g = torch.Generator().manual_seed(0)
     batches = [{"obs": torch.randn(R, B, O, generator=g), "action": torch.rand(R, B, A, generator=g) * 2 - 1,
                 "reward": torch.randn(R, B, generator=g), "next_obs": torch.randn(R, B, O, generator=g),
-                "terminated": (torch.rand(R, B, generator=g) < 0.3).float()} for _ in range(4)]
+                "terminated": (torch.rand(R, B, generator=g) < 0.3).float(), "discount": torch.full((R, B), cfg.gamma)}
+               for _ in range(4)]
     nets = [(agent.actor, agent.actor_p), (agent.critics, agent.critic_p), (agent.actor, agent.actor_target_p),
             (agent.critics, agent.critic_target_p)]
     plain = [[copy.deepcopy(net.run_module(p, k)) for net, p in nets] for k in range(R)]
@@ -68,7 +69,8 @@ def test_updates_equal_a_plain_single_run_td3_for_every_run(flags):
         agent.update(b, np.ones(R, dtype=bool))
         agent.gradient_steps += 1
     for k in range(R):
-        plain_td3_steps(plain[k], [{n: v[k] for n, v in b.items()} for b in batches], [z[k] for z in noises],
+        plain_td3_steps(plain[k], [{n: v[k] for n, v in b.items() if n != "discount"} for b in batches],
+                        [z[k] for z in noises],
                         gamma=cfg.gamma, tau=cfg.tau, lr=cfg.lr, delay=cfg.policy_delay,
                         sigma=cfg.target_policy_noise, clip=cfg.target_noise_clip)
         for (net, flat), module in zip(nets, plain[k]):

@@ -10,7 +10,8 @@ on a minibatch (s, a, r, s', d) of each run's replay:
     L_pi    = mean (alpha log pi(a~ | s) - min_i Q_i(s, a~)),                  a~ ~ pi(. | s)
     L_alpha = -mean log alpha (log pi(a~ | s) + H_target),   H_target = -dim(A)
 
-with pi the tanh-squashed Gaussian (:mod:`rl_lab.kit.distributions`), the critics stepped
+(with ``agent.n_step`` = n, r an n-step return and gamma its gamma^m: rl_lab/kit/replay.py), with
+pi the tanh-squashed Gaussian (:mod:`rl_lab.kit.distributions`), the critics stepped
 before the actor, alpha and the targets Q'_i <- (1 - tau) Q'_i + tau Q_i after them, and the
 alpha of every loss the one from before this step's update (SB3's order).
 """
@@ -90,7 +91,7 @@ class SAC(OffPolicyAgent):
         with torch.no_grad():
             next_a, next_logp = self._policy(self.actor.run_forward(self.views["actor"], b["next_obs"]), z[:, 1])
             soft_q = self._min_q("target", b["next_obs"], next_a) - alpha * next_logp
-            y = b["reward"] + (1.0 - b["terminated"]) * cfg.gamma * soft_q
+            y = b["reward"] + (1.0 - b["terminated"]) * b["discount"] * soft_q
 
         def critic_loss(q_net, x, y):
             return 0.5 * (q_net(x) - y.unsqueeze(-1)).square().mean(dim=1).sum(dim=-1)

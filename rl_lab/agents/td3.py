@@ -8,6 +8,7 @@ defaults are TD3Config's). Per gradient step, on a minibatch (s, a, r, s', d) of
     y    = r + gamma (1 - d) min_i Q'_i(s', a')                              (clipped double Q)
     L_Q  = sum_i mean (Q_i(s, a) - y)^2
 
+(with ``agent.n_step`` = n, r an n-step return and gamma its gamma^m: rl_lab/kit/replay.py),
 and every ``policy_delay``-th step (delayed updates) the actor's ``L_mu = -mean Q_0(s, mu(s))``,
 then the Polyak step of the target actor and critics. The actor ``mu`` is ``tanh`` of its
 network's outputs; it explores with Gaussian noise of std ``action_noise`` (SB3's
@@ -77,7 +78,7 @@ class TD3(OffPolicyAgent):
         with torch.no_grad():
             smoothing = eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
             next_a = (self._mu("actor_target", b["next_obs"]) + smoothing).clamp(-1.0, 1.0)
-            y = b["reward"] + (1.0 - b["terminated"]) * cfg.gamma * self._q("critic_target", b["next_obs"], next_a).min(-1).values
+            y = b["reward"] + (1.0 - b["terminated"]) * b["discount"] * self._q("critic_target", b["next_obs"], next_a).min(-1).values
 
         def critic_loss(q_net, x, y):
             return (q_net(x) - y.unsqueeze(-1)).square().mean(dim=1).sum(dim=-1)

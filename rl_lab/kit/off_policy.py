@@ -157,7 +157,8 @@ class OffPolicyAgent(Agent):
         mask = np.asarray(batch.mask_R, dtype=bool).reshape(R, E)
         columns = (self._by_run(batch.obs_RO), np.asarray(policy_a).reshape(R, E, *self.action_shape),
                    np.asarray(batch.reward_R).reshape(R, E), self._by_run(batch.next_obs_RO),
-                   np.asarray(batch.terminated_R, dtype=bool).reshape(R, E))
+                   np.asarray(batch.terminated_R, dtype=bool).reshape(R, E),
+                   (np.asarray(batch.terminated_R, dtype=bool) | np.asarray(batch.truncated_R, dtype=bool)).reshape(R, E))
         for e in range(E):
             self.replay.add(mask[:, e], *(c[:, e] for c in columns))
         self.env_steps_R += mask.sum(axis=1)
@@ -168,7 +169,8 @@ class OffPolicyAgent(Agent):
             return
         active_R = mask.any(axis=1) & (self.env_steps_R >= self.config.learning_starts)
         for _ in range(self.config.gradient_steps):
-            sample = self.replay.sample(self._slots_u.next())  # drawn for every run, learning or not
+            # drawn for every run, learning or not
+            sample = self.replay.sample(self._slots_u.next(), n_step=self.config.n_step, gamma=self.config.gamma)
             if active_R.any():
                 tensors = {k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
                            for k, v in sample.items()}
@@ -180,7 +182,8 @@ class OffPolicyAgent(Agent):
     def update(self, batch: dict[str, torch.Tensor], active_R: np.ndarray) -> dict[str, torch.Tensor]:
         """One gradient step of the runs in ``active_R`` on ``(R, B, ...)`` minibatches
         (``obs``, ``action`` (a Box's in [-1, 1], float; a Discrete space's int64), ``reward``,
-        ``next_obs``, ``terminated`` as float); returns
+        ``next_obs``, ``terminated`` as float, and ``discount``: gamma, or gamma^m of an m-step
+        return with ``agent.n_step``; a target is ``reward + discount (1 - terminated) V``); returns
         ``(R,)`` metrics. The algorithm's."""
         raise NotImplementedError
 

@@ -5,6 +5,13 @@ transition once full, as Stable-Baselines3's ``ReplayBuffer`` does for one run. 
 draws B slots per run uniformly from that run's filled slots, from the caller's uniforms (one
 stream per run), so run k's batches depend on run k only.
 
+**n-step returns** (``sample(u, n_step=n, gamma=g)``; Sutton and Barto 2018, sec. 7.1; the
+Rainbow agent's multi-step targets): slot i's transition becomes ``(s_i, a_i, sum_{k<m} g^k
+r_{i+k}, s'_{i+m-1}, d_{i+m-1})`` with ``discount = g^m``, where m <= n stops at the end of an
+episode (a termination, or a truncation, after which the target bootstraps from the state it
+was cut in) and at the run's newest transition. Every minibatch carries ``discount`` (g for
+n = 1), so a target is ``r + discount (1 - d) V(s')`` either way.
+
 >>> import numpy as np
 >>> buf = ReplayBuffer(num_runs=2, capacity=3, obs_shape=(1,), action_shape=(2,))
 >>> for t in range(4):  # run 1 stores every step, run 0 every other
@@ -23,12 +30,13 @@ from typing import Any
 
 import numpy as np
 
-FIELDS = ("obs", "action", "reward", "next_obs", "terminated")
+FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "ended")
 
 
 class ReplayBuffer:
-    """``(R, capacity, ...)`` arrays of observations, actions, rewards, next observations and
-    termination flags; ``pos_R`` the next slot and ``size_R`` the filled slots of each run."""
+    """``(R, capacity, ...)`` arrays of observations, actions, rewards, next observations,
+    termination flags and episode ends (terminated or truncated); ``pos_R`` the next slot and
+    ``size_R`` the filled slots of each run."""
 
     def __init__(self, *, num_runs: int, capacity: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...] = (),
                  action_dtype: Any = np.float32, obs_dtype: Any = np.float32):
@@ -39,6 +47,7 @@ class ReplayBuffer:
         self.action = np.zeros((R, C, *action_shape), action_dtype)
         self.reward = np.zeros((R, C), np.float32)
         self.terminated = np.zeros((R, C), bool)
+        self.ended = np.zeros((R, C), bool)
         self.pos_R = np.zeros(R, np.int64)
         self.size_R = np.zeros(R, np.int64)
 
@@ -46,17 +55,19 @@ class ReplayBuffer:
     def nbytes(*, num_runs: int, capacity: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...] = (),
                action_itemsize: int = 4, obs_itemsize: int = 4) -> int:
         """What the arrays take, before they are made (rl_lab.resources)."""
-        per_slot = 2 * int(np.prod(obs_shape)) * obs_itemsize + int(np.prod(action_shape)) * action_itemsize + 4 + 1
+        per_slot = 2 * int(np.prod(obs_shape)) * obs_itemsize + int(np.prod(action_shape)) * action_itemsize + 4 + 2
         return num_runs * capacity * per_slot
 
     def add(self, mask_R: np.ndarray, obs: np.ndarray, action: np.ndarray, reward: np.ndarray,
-            next_obs: np.ndarray, terminated: np.ndarray) -> None:
-        """Stores row k of each ``(R, ...)`` argument in run k's buffer, for the runs in ``mask_R``."""
+            next_obs: np.ndarray, terminated: np.ndarray, ended: np.ndarray | None = None) -> None:
+        """Stores row k of each ``(R, ...)`` argument in run k's buffer, for the runs in ``mask_R``
+        (``ended``: the episode ended there, terminated or truncated; None: where terminated)."""
         runs = np.flatnonzero(mask_R)
         if runs.size == 0:
             return
         slots = self.pos_R[runs]
-        for name, value in zip(FIELDS, (obs, action, reward, next_obs, terminated)):
+        ended = terminated if ended is None else ended
+        for name, value in zip(FIELDS, (obs, action, reward, next_obs, terminated, ended)):
             getattr(self, name)[runs, slots] = np.asarray(value)[runs]
         self.pos_R[runs] = (slots + 1) % self.capacity
         self.size_R[runs] = np.minimum(self.size_R[runs] + 1, self.capacity)
@@ -67,13 +78,31 @@ class ReplayBuffer:
         size = np.maximum(self.size_R, 1)[:, None]
         return np.minimum((u_RB * size).astype(np.int64), size - 1)
 
-    def sample(self, u_RB: np.ndarray) -> dict[str, np.ndarray]:
-        """A minibatch of B transitions per run: each field as ``(R, B, ...)`` (:meth:`slots`)."""
-        return self.gather(self.slots(u_RB))
+    def sample(self, u_RB: np.ndarray, *, n_step: int = 1, gamma: float = 1.0) -> dict[str, np.ndarray]:
+        """A minibatch of B transitions per run (:meth:`slots`), each field ``(R, B, ...)``, with
+        n-step returns and their ``discount`` (see the module docstring)."""
+        return self.gather(self.slots(u_RB), n_step=n_step, gamma=gamma)
 
-    def gather(self, slots_RB: np.ndarray) -> dict[str, np.ndarray]:
+    def gather(self, slots_RB: np.ndarray, *, n_step: int = 1, gamma: float = 1.0) -> dict[str, np.ndarray]:
         rows = np.arange(self.num_runs)[:, None]
-        return {name: getattr(self, name)[rows, slots_RB] for name in FIELDS}
+        out = {name: getattr(self, name)[rows, slots_RB] for name in FIELDS if name != "ended"}
+        if n_step == 1:
+            out["discount"] = np.full(slots_RB.shape, gamma, np.float32)
+            return out
+        # the transitions stored after slot i: up to the run's newest, pos - 1
+        after = (self.pos_R[:, None] - 1 - slots_RB) % self.capacity
+        going = np.ones(slots_RB.shape, bool)
+        ret, discount, last = np.zeros(slots_RB.shape), np.ones(slots_RB.shape), slots_RB
+        for k in range(n_step):
+            idx = (slots_RB + k) % self.capacity
+            step = going & (k <= after)
+            ret += np.where(step, discount * self.reward[rows, idx], 0.0)
+            discount = np.where(step, discount * gamma, discount)
+            last = np.where(step, idx, last)
+            going = step & ~self.ended[rows, idx]
+        out.update(reward=ret.astype(np.float32), next_obs=self.next_obs[rows, last],
+                   terminated=self.terminated[rows, last], discount=discount.astype(np.float32))
+        return out
 
     # ---------------------------------------------------------------- state
     def state_dict(self) -> dict[str, Any]:
@@ -88,6 +117,6 @@ class ReplayBuffer:
         if used > self.capacity:
             raise ValueError(f"replay: a saved buffer of {used} slots per run, capacity {self.capacity}")
         for name in FIELDS:
-            getattr(self, name)[:, :used] = np.asarray(state[name])
+            getattr(self, name)[:, :used] = np.asarray(state[name] if name in state else state["terminated"])
         self.pos_R[...] = np.asarray(state["pos_R"])
         self.size_R[...] = np.asarray(state["size_R"])
