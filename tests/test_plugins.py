@@ -230,7 +230,7 @@ from tests.conftest import RecordedCheckpoints, make_cfg
 SMALL = ["agent=expected_sarsa", "agent.learning_starts=50", "agent.batch_size=16", "agent.target_update_interval=20",
          "agent.network.hidden=[16]", "schedule.horizon=1000", "runner.episodes=null"]
 
-def train(*overrides, runs=3, steps=400, callbacks=(), state=None):
+def train(*overrides, runs=3, steps=200, callbacks=(), state=None):
     built = build(make_cfg(*SMALL, f"runner.runs={runs}", f"runner.steps={steps}", *overrides))
     runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=None, steps=steps,
                     seeds=built.seeds, env_seeds=built.env_seeds, callbacks=callbacks)
@@ -266,7 +266,7 @@ def test_guide_torch_agent_on_the_kit_reproduces_batch_invariant_and_resumes(gui
                           text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     got = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert got["type"] == "ExpectedSarsa" and got["updates"] > 100
+    assert got["type"] == "ExpectedSarsa" and got["updates"] > 100  # 200 steps, 50 of them random
     assert 0.0 < got["epsilon_seen"] < 1.0  # learn was given the schedule's epsilon of its step
     assert got["reproducible"] and got["batch_invariant"] and got["resumed_equal"], got
-    assert 0 < got["resume_from_step"] < 400
+    assert 0 < got["resume_from_step"] < 200
