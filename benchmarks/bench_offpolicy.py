@@ -3,7 +3,9 @@
 Both with the preset's settings (``experiment=pendulum_sac``: the RL Zoo's SAC, 20k env steps,
 step size 1e-3, SB3's defaults otherwise; ``experiment=pendulum_td3``: the Zoo's TD3). SB3 runs
 ``--seeds`` single-seed processes two at a time (one per core, one torch thread each); rl-lab
-runs ``--runs`` runs in one command with ``runner.threads=2`` (both cores). Printed per
+runs ``--runs`` runs in one command with ``runner.shards=2`` (two processes, one per core, each
+training half of the runs; the same numbers as one process). Two torch threads in one process
+are slower than one for these products (a 4-run SAC took longer with ``runner.threads=2``). Printed per
 algorithm: each side's env steps per second over the whole machine and their ratio, the mean
 of each run's last 10 training episodes (2000 env steps), and the greedy return of the final
 agents (rl-lab: its summary's 100 evaluation episodes per run; SB3: 10 episodes per seed with
@@ -74,7 +76,7 @@ def rl_lab_run(algo: str, runs: int, steps: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         start = time.perf_counter()
         proc = subprocess.run([RL_LAB, f"experiment=pendulum_{algo}", f"runner.runs={runs}", f"runner.steps={steps}",
-                               "runner.threads=2", "runner.progress=none", f"hydra.run.dir={tmp}/run",
+                               "runner.shards=2", "runner.progress=none", f"hydra.run.dir={tmp}/run",
                                f"tracking.uri=sqlite:///{tmp}/m.db"], capture_output=True, text=True, cwd=tmp)
         wall = time.perf_counter() - start
         if proc.returncode != 0:

@@ -30,7 +30,6 @@ from typing import Any
 
 import numpy as np
 import torch
-
 from gymnasium import spaces
 
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams
@@ -45,13 +44,12 @@ def _numpy(x: Any) -> np.ndarray:
 
 
 class OffPolicyAgent(Agent):
-    """Base of ``sac`` and ``td3`` (see the module docstring)."""
+    """Base of ``sac``, ``td3`` and the plugin guide's expected SARSA (see the module docstring)."""
 
     action_spaces = ("box", "discrete")  # an algorithm narrows it to what its policy can act in
     uses_epsilon = False  # True: the runner's epsilon schedule reaches policy_action (a value-based agent)
     wants_envs_per_run = True
     steps_all_envs = True  # act, greedy and learn take every env of a run at once: (R, E, ...) arrays
-    max_threads = 1  # small batched products: one torch thread unless runner.threads says otherwise
     n_streams = 0  # the algorithm's own child streams per run (weights, noise), after the base's two
 
     @classmethod
