@@ -31,6 +31,10 @@ CASES = {
     # a policy agent on a step budget with two envs per run
     "ppo": ("agent=ppo", "runner.runs=4", "runner.steps=256", "runner.episodes=null", "runner.envs_per_run=2",
             "agent.n_steps=16", "agent.batch_size=32", "runner.eval_episodes=3"),
+    # an agent on the kit (replay, Adam states and streams nested in its state_dict), Box actions
+    "sac": ("agent=sac", "env=gym", "env.id=Pendulum-v1", "env.max_episode_steps=40", "runner.runs=4",
+            "runner.steps=160", "runner.episodes=null", "agent.network.hidden=[16,16]", "agent.batch_size=16",
+            "agent.learning_starts=40", "runner.eval_episodes=2"),
 }
 
 
