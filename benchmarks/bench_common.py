@@ -3,8 +3,10 @@ commit's code to time in the same invocation."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -36,3 +38,18 @@ def worktree(commit: str, where: Path) -> Path:
 
 def remove_worktree(where: Path) -> None:
     subprocess.run(["git", "worktree", "remove", "--force", str(where)], cwd=REPO, capture_output=True)
+
+
+def two_at_a_time(script: str, arg_lists: list[list[str]], what: str = "Stable-Baselines3 reference") -> list[dict]:
+    """``python -c script *args`` for each of ``arg_lists``, two processes at a time (one per core
+    of this 2-core machine); each prints a JSON line last, returned in order."""
+    outs = []
+    for first in range(0, len(arg_lists), 2):
+        procs = [subprocess.Popen([sys.executable, "-c", script, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True) for args in arg_lists[first:first + 2]]
+        for p in procs:
+            out, err = p.communicate()
+            if p.returncode != 0:
+                sys.exit(f"{what} failed (pip install -e '.[bench]'):\n{err[-2000:]}")
+            outs.append(json.loads(out.strip().splitlines()[-1]))
+    return outs

@@ -18,7 +18,6 @@ agents (rl-lab: its summary's 100 evaluation episodes per run; SB3: 10 episodes 
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import subprocess
 import sys
@@ -29,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from bench_common import machine
+from bench_common import machine, two_at_a_time
 
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 
@@ -58,15 +57,7 @@ print(json.dumps({"seconds": seconds, "steps": model.num_timesteps, "last10": la
 
 def sb3_reference(algo: str, seeds: int, steps: int) -> dict:
     start = time.perf_counter()
-    outs = []
-    for first in range(0, seeds, 2):
-        procs = [subprocess.Popen([sys.executable, "-c", SB3_RUN, algo, str(seed), str(steps)], stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True) for seed in range(first, min(first + 2, seeds))]
-        for p in procs:
-            out, err = p.communicate()
-            if p.returncode != 0:
-                sys.exit(f"Stable-Baselines3 {algo} failed (pip install -e '.[bench]'):\n{err[-2000:]}")
-            outs.append(json.loads(out.strip().splitlines()[-1]))
+    outs = two_at_a_time(SB3_RUN, [[algo, str(seed), str(steps)] for seed in range(seeds)], f"Stable-Baselines3 {algo}")
     wall = time.perf_counter() - start
     return {"wall_s": wall, "rate": sum(o["steps"] for o in outs) / wall, "last10": np.array([o["last10"] for o in outs]),
             "greedy": np.array([o["greedy"] for o in outs])}

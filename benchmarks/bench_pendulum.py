@@ -17,7 +17,6 @@ invocation.
 from __future__ import annotations
 
 import argparse
-import json
 import re
 import subprocess
 import sys
@@ -26,6 +25,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from bench_common import two_at_a_time
 
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 
@@ -49,15 +50,7 @@ print(json.dumps({"seconds": time.perf_counter() - start, "steps": model.num_tim
 def sb3_reference(seeds: int, steps: int) -> dict:
     """``seeds`` single-seed Stable-Baselines3 processes, two at a time."""
     start = time.perf_counter()
-    outs = []
-    for first in range(0, seeds, 2):
-        procs = [subprocess.Popen([sys.executable, "-c", SB3_RUN, str(seed), str(steps)], stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True) for seed in range(first, min(first + 2, seeds))]
-        for p in procs:
-            out, err = p.communicate()
-            if p.returncode != 0:
-                sys.exit(f"Stable-Baselines3 reference failed (pip install -e '.[bench]'):\n{err[-2000:]}")
-            outs.append(json.loads(out.strip().splitlines()[-1]))
+    outs = two_at_a_time(SB3_RUN, [[str(seed), str(steps)] for seed in range(seeds)])
     finals = np.array([o["final"] for o in outs])
     return {"wall_s": time.perf_counter() - start, "finals": finals, "steps": sum(o["steps"] for o in outs)}
 

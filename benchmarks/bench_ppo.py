@@ -22,12 +22,13 @@ the ratio, and the fraction of greedy starts that reach 500 steps.
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+from bench_common import two_at_a_time
 
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 
@@ -67,14 +68,7 @@ DEFAULT_STEPS = {"ppo": 100_000, "a2c": 500_000}  # the RL Zoo's CartPole-v1 bud
 def sb3_reference(algo: str, steps: int) -> dict:
     """Two single-seed Stable-Baselines3 processes at once; their combined env steps/s."""
     start = time.perf_counter()
-    procs = [subprocess.Popen([sys.executable, "-c", SB3_RUN, str(seed), str(steps), algo], stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for seed in (0, 1)]
-    outs = []
-    for p in procs:
-        out, err = p.communicate()
-        if p.returncode != 0:
-            sys.exit(f"Stable-Baselines3 reference failed (pip install -e '.[bench]'):\n{err[-2000:]}")
-        outs.append(json.loads(out.strip().splitlines()[-1]))
+    outs = two_at_a_time(SB3_RUN, [[str(seed), str(steps), algo] for seed in (0, 1)])
     wall = time.perf_counter() - start
     return {"wall_s": wall, "steps": sum(o["steps"] for o in outs), "per_process": outs,
             "steps_per_s": sum(o["steps"] for o in outs) / wall, "success": sum(o["success"] for o in outs) / 2}
