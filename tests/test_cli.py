@@ -128,7 +128,7 @@ def test_an_agent_that_does_not_say_gets_one_thread_and_dqn_every_core():
     from rl_lab.agents.dqn import DQN
     from rl_lab.agents.ppo import PPO
     from rl_lab.agents.tabular_q import TabularQ
-    from rl_lab.cli import limit_threads, thread_cap
+    from rl_lab.cli import job_threads, limit_threads, thread_cap
 
     class PluginAgent:  # a plugin's agent that subclasses nothing of rl-lab's
         pass
@@ -138,7 +138,7 @@ def test_an_agent_that_does_not_say_gets_one_thread_and_dqn_every_core():
     saved = {v: os.environ.get(v) for v in ("OMP_NUM_THREADS", "RL_LAB_JOB_CORES")}
     try:
         assert limit_threads(None, thread_cap(PluginAgent)) == 1
-        assert limit_threads(None, thread_cap(DQN)) == os.cpu_count()
+        assert limit_threads(None, thread_cap(DQN)) == job_threads(None)  # the job's cores (its CPU affinity)
         assert limit_threads(2, thread_cap(PluginAgent)) == 2  # runner.threads wins
     finally:
         limit_threads(1)
