@@ -200,7 +200,9 @@ def test_n_step_returns_by_hand_stop_at_episode_ends_and_the_newest_transition()
 
 
 def test_sac_trains_on_n_step_targets():
-    built = small("agent.n_step=3", runs=2, steps=100)
-    res = runner_of(built, 100).run()
-    assert built.agent.gradient_steps > 50 and np.isfinite(built.agent.metrics["critic_loss"]).all()
-    assert res.env_steps == 200
+    """agent.n_step reaches the critics' targets: the same seeds learn other weights than one-step."""
+    three, one = small("agent.n_step=3", runs=2, steps=100), small(runs=2, steps=100)
+    for built in (three, one):
+        assert runner_of(built, 100).run().env_steps == 200
+    assert three.agent.gradient_steps > 50 and np.isfinite(three.agent.metrics["critic_loss"]).all()
+    assert not torch.equal(three.agent.critic_p, one.agent.critic_p)

@@ -55,8 +55,9 @@ class OffPolicyAgent(Agent):
     @classmethod
     def memory_bytes(cls, *, config: Any, observation_space: Any, action_space: Any, num_runs: int,
                      envs_per_run: int, **kwargs: Any) -> int:
+        discrete = isinstance(action_space, spaces.Discrete)  # int64 indices, else float32 components
         return ReplayBuffer.nbytes(num_runs=num_runs, capacity=config.buffer_size, obs_shape=observation_space.shape,
-                                   action_shape=action_space.shape)
+                                   action_shape=action_space.shape, action_itemsize=8 if discrete else 4)
 
     def __init__(self, *, envs_per_run: int = 1, **kwargs: Any):
         super().__init__(**kwargs)
@@ -167,9 +168,9 @@ class OffPolicyAgent(Agent):
             return
         active_R = mask.any(axis=1) & (self.env_steps_R >= self.config.learning_starts)
         for _ in range(self.config.gradient_steps):
-            # drawn for every run, learning or not
-            sample = self.replay.sample(self._slots_u.next(), n_step=self.config.n_step, gamma=self.config.gamma)
+            u_RB = self._slots_u.next()  # drawn for every run, learning or not; gathered only if one learns
             if active_R.any():
+                sample = self.replay.sample(u_RB, n_step=self.config.n_step, gamma=self.config.gamma)
                 tensors = {k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
                            for k, v in sample.items()}
                 with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.numerics)

@@ -20,7 +20,7 @@ import torch
 def polyak_(target_RP: torch.Tensor, online_RP: torch.Tensor, tau: float, mask_R: torch.Tensor | None = None) -> None:
     """``target <- (1 - tau) target + tau online`` in place, in SB3's order (``mul_`` by
     ``1 - tau``, then ``add_`` of ``tau online``), for the runs in ``mask_R`` (None: all)."""
-    if mask_R is None:
+    if mask_R is None or bool(mask_R.all()):  # every run: in place, no gather and scatter
         target_RP.mul_(1.0 - tau).add_(online_RP, alpha=tau)
         return
     rows = mask_R.nonzero().squeeze(1)
@@ -30,7 +30,7 @@ def polyak_(target_RP: torch.Tensor, online_RP: torch.Tensor, tau: float, mask_R
 
 def hard_copy_(target_RP: torch.Tensor, online_RP: torch.Tensor, mask_R: torch.Tensor | None = None) -> None:
     """``target <- online`` for the runs in ``mask_R`` (None: all)."""
-    if mask_R is None:
+    if mask_R is None or bool(mask_R.all()):
         target_RP.copy_(online_RP)
     else:
         rows = mask_R.nonzero().squeeze(1)
