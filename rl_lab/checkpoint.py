@@ -40,7 +40,9 @@ def to_safe(obj: Any) -> Any:
     import torch
 
     if isinstance(obj, np.ndarray):
-        return {"__ndarray__": torch.from_numpy(np.ascontiguousarray(obj).copy())}
+        # np.array, not np.ascontiguousarray: the latter makes a 0-d array 1-d, and a resumed
+        # run's snapshots (a counter's row) would no longer stack with new ones
+        return {"__ndarray__": torch.from_numpy(np.array(obj, order="C", copy=True))}
     if isinstance(obj, np.generic):
         return obj.item()
     if isinstance(obj, dict):

@@ -1,7 +1,7 @@
 """Saved agents: each run's learned state as ``agents/run-<k>.npz`` (or ``.pt``).
 
-Only arrays go in: the entries of ``agent.state_dict()`` whose leading axis
-is the run axis, sliced to run k, plus marker entries that identify the file
+Only arrays go in: the per-run entries of ``agent.state_dict()`` (its
+top-level arrays, :func:`rl_lab.agents.base.per_run_entries`), sliced to run k, plus marker entries that identify the file
 as an rl-lab agent. numpy state goes to ``.npz`` (loadable with
 ``allow_pickle=False``); torch state (DQN weights) to ``.pt``, a plain
 state_dict loadable with ``torch.load(weights_only=True)``. Loading stacks the
@@ -15,6 +15,8 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from rl_lab.agents.base import per_run_entries
+
 MARKER = "__rl_lab_agent__"
 
 
@@ -26,10 +28,8 @@ def save_agents(agent: Any, directory: str | Path, *, agent_name: str, seeds: Se
     directory = Path(directory)
     directory.mkdir(parents=True, exist_ok=True)
     runs = len(seeds)
-    state = {
-        k: v for k, v in agent.state_dict().items()
-        if hasattr(v, "shape") and len(v.shape) >= 1 and v.shape[0] == runs
-    }
+    full = agent.state_dict()
+    state = {k: full[k] for k in per_run_entries(full, runs)}
     use_torch = any(hasattr(v, "clone") for v in state.values())
     paths = []
     for k, seed in enumerate(seeds):

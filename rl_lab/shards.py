@@ -48,9 +48,9 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
-from rl_lab.agents.base import DivergenceError
+from rl_lab.agents.base import DivergenceError, run_rows, stack_rows
 from rl_lab.callbacks.base import Callback
-from rl_lab.callbacks.evaluation import EvalCallback, run_rows, stack_rows
+from rl_lab.callbacks.evaluation import EvalCallback
 from rl_lab.runner import Interrupted, Runner, RunResult
 
 log = logging.getLogger(__name__)

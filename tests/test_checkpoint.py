@@ -54,7 +54,8 @@ def test_restore_continues_bit_for_bit(agent, env, extra, tmp_path):
 
 def test_checkpoint_file_is_weights_only_and_round_trips(tmp_path):
     payload = {"a": np.arange(5, dtype=np.int32), "b": {"c": 1.5, "rng": np.random.default_rng(0).bit_generator.state},
-               "t": torch.ones(2), "flags": np.array([True, False])}
+               "t": torch.ones(2), "flags": np.array([True, False]), "count": np.array(7),
+               "column": np.arange(6.0).reshape(2, 3)[:, 1]}
     path = ckpt.save(tmp_path, payload)
     raw = torch.load(path, weights_only=True)  # no pickled code objects
     assert raw["format"] == "rl-lab-checkpoint"
@@ -62,6 +63,10 @@ def test_checkpoint_file_is_weights_only_and_round_trips(tmp_path):
     assert back["a"].dtype == np.int32 and back["a"].tolist() == [0, 1, 2, 3, 4]
     assert back["flags"].dtype == bool and back["b"]["rng"] == payload["b"]["rng"]
     assert torch.equal(back["t"], torch.ones(2))
+    # shapes as they were: a 0-d counter stays 0-d (a 1-d one no longer stacks with new
+    # snapshots of the same counter), a strided view comes back as its values
+    assert back["count"].shape == () and back["count"] == 7
+    assert back["column"].tolist() == [1.0, 4.0]
 
 
 def test_truncated_checkpoint_falls_back_to_previous_or_fails_clearly(tmp_path):

@@ -164,8 +164,33 @@ def test_agent_state_dict_round_trips_exactly(agent, env):
         np.testing.assert_array_equal(built.agent.greedy(o), built2.agent.greedy(o))
 
 
+@pytest.mark.parametrize("agent,env", PAIRS)
+def test_agent_state_declares_its_per_run_entries(agent, env):
+    """The state_dict contract: every top-level array has the R rows (3 here, a count no layer or
+    buffer shares by chance), and a state put together from each run's rows is the state."""
+    from rl_lab.agents.base import per_run_entries, run_rows, stack_rows
+
+    built = build_or_skip(agent, env, ["runner.runs=3", "runner.episodes=2"])
+    train(built, 2)
+    state = built.agent.state_dict()
+    names = per_run_entries(state, 3)  # raises StateLayoutError naming a shared top-level array
+    assert names or not state or agent in ("random", "heuristic", "lqr"), "no per-run state"
+    assert_same_state(stack_rows([run_rows(state, k, 3) for k in range(3)], state), state)
+
+
 @pytest.mark.parametrize("pair,reason", INCOMPATIBLE.items())
 def test_incompatible_pair_fails_clearly(pair, reason):
     agent, env = pair
     with pytest.raises(ConfigError, match=reason):
         build(cfg_for(agent, env))
+
+
+def test_a_shared_top_level_array_is_an_error_naming_it():
+    """Not a guess by shape: an array without the R rows at the top level is refused, by name."""
+    from rl_lab.agents.base import StateLayoutError, per_run_entries
+
+    assert per_run_entries({"w": np.zeros((3, 2)), "stream": {"buf": np.zeros(5)}, "t": 4}, 3) == ["w"]
+    with pytest.raises(StateLayoutError, match=r"'edges' has shape \(5,\).*3 rows.*nested dict"):
+        per_run_entries({"w": np.zeros((3, 2)), "edges": np.zeros(5)}, 3)
+    with pytest.raises(StateLayoutError, match=r"'t' has shape \(\)"):
+        per_run_entries({"t": np.array(4)}, 3)

@@ -272,3 +272,40 @@ def test_a_check_is_scored_before_its_run_reaches_the_next_one():
     alone = evaluate(make_agent(cfg, built.env, [np.random.default_rng(0)] * 3), make_env(cfg.env, 3), episodes=2,
                      env_seeds=check_seeds(built.seeds, 0), seeds=built.seeds)
     np.testing.assert_allclose(periodic.scores_RC[:, 0], alone.returns_RE.mean(axis=1))
+
+
+def test_a_checkpoint_with_snapshots_waiting_resumes_exactly(tmp_path, one_torch_thread):
+    """Snapshots taken before a checkpoint and scored after it, beside new ones: DQN's per-run
+    counters are 0-d rows, and they must come back 0-d from the file to stack with new rows."""
+    from rl_lab import checkpoint as ckpt
+    from rl_lab.callbacks.base import Callback
+    from rl_lab.experiment import periodic_callback
+
+    cfg = make_cfg("experiment=cartpole_dqn_article", "runner.runs=3", "runner.episodes=16", "runner.eval_every=4",
+                   "runner.eval_every_episodes=3", "runner.eval_episodes=2", "env.max_episode_steps=40",
+                   "agent.buffer_size=300", "agent.workers=1", "runner.progress=none", "tracking.enabled=false")
+
+    class EveryEpisodeEnd(Callback):
+        def __init__(self):
+            self.saved = []
+
+        def on_episodes(self, runner, runs_K, episodes_K):
+            if periodic.pending:  # through the file format, as a resume reads it
+                self.saved.append(ckpt.from_safe(ckpt.to_safe(runner.checkpoint_state())))
+
+    def fresh(*extra):
+        nonlocal periodic
+        built = build(cfg)
+        periodic = periodic_callback(cfg, built, None)
+        return Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=16, seeds=built.seeds,
+                      env_seeds=built.env_seeds, callbacks=[periodic, *extra])
+
+    periodic = None
+    reference = fresh().run()
+    recorder = EveryEpisodeEnd()
+    fresh(recorder).run()
+    assert recorder.saved, "no episode end with snapshots waiting"
+    for state in recorder.saved[:3]:
+        resumed = fresh()
+        resumed.restore(state)
+        np.testing.assert_array_equal(resumed.run().returns_RE, reference.returns_RE)

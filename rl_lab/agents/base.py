@@ -16,9 +16,13 @@ and answers:
 * ``learn(batch)``: one :class:`Transitions` row per run, with ``batch.mask_R``
   false where that row is not a transition (a finished run, an autoreset step);
 * ``end_episodes(done_R)``: hook called with the runs whose episode just ended;
-* ``state_dict() / load_state_dict()``: the learned state as numpy arrays with
-  the run axis first (saved per run as ``agents/run-<k>.npz``); other entries
-  (exploration stream positions) are optional and only restore a full batch;
+* ``state_dict() / load_state_dict()``: the learned state. **Its top-level
+  arrays (numpy or torch) are the per-run state**, run axis first: saved per run
+  as ``agents/run-<k>.npz`` (``.pt``), snapshotted per run by periodic checks and
+  split between shards (:func:`run_rows`). Everything else goes under a nested
+  dict or as a plain value (stream positions, replay, shared settings) and only
+  restores a full batch. A top-level array without the R rows is an error
+  (:class:`StateLayoutError`), not a guess;
 * ``checkpoint_state() / load_checkpoint_state()``: everything needed to
   continue training bit for bit (default: ``state_dict``);
 * optionally ``greedy_of_run(k, obs_NO) -> actions_N`` with ``greedy_rows_exact``
@@ -228,6 +232,46 @@ class Agent:
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         raise NotImplementedError(f"{type(self).__name__} has no Q values")
+
+
+class StateLayoutError(ValueError):
+    """A ``state_dict`` whose top-level arrays are not all per-run; the message names the entry."""
+
+
+def per_run_entries(state: dict[str, Any], runs: int) -> list[str]:
+    """The names of ``state``'s per-run entries: its top-level arrays, each checked to have
+    ``runs`` rows (the state_dict contract in the module docstring)."""
+    names = []
+    for name, v in state.items():
+        if not hasattr(v, "shape"):
+            continue
+        if len(v.shape) == 0 or v.shape[0] != runs:
+            raise StateLayoutError(
+                f"state_dict entry {name!r} has shape {tuple(v.shape)}, but top-level arrays are per-run "
+                f"with the run axis first ({runs} rows); put state shared by the runs under a nested dict")
+        names.append(name)
+    return names
+
+
+def run_rows(state: dict[str, Any], k: int, runs: int) -> dict[str, Any]:
+    """Run k's rows of every per-run entry of a state dict (copies; numpy or torch)."""
+    return {name: (state[name][k].clone() if hasattr(state[name], "clone") else np.array(state[name][k]))
+            for name in per_run_entries(state, runs)}
+
+
+def stack_rows(rows: list[dict[str, Any]], template: dict[str, Any]) -> dict[str, Any]:
+    """A full-batch state from per-run rows (:func:`run_rows`, one per run, in order); the
+    entries that are not per-run come from ``template``."""
+    out = dict(template)
+    for name in rows[0]:
+        values = [r[name] for r in rows]
+        if hasattr(values[0], "clone"):  # torch tensors stay tensors
+            import torch  # only reached with torch tensors, so torch is already loaded
+
+            out[name] = torch.stack(values)
+        else:
+            out[name] = np.stack([np.asarray(v) for v in values])
+    return out
 
 
 def per_dimension(key: str, own: Any, env_config: Any, n_dims: int, *, broadcast: bool = False,

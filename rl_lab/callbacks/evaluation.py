@@ -32,32 +32,9 @@ from typing import Any, Callable, Optional
 
 import numpy as np
 
+from rl_lab.agents.base import run_rows, stack_rows
 from rl_lab.callbacks.base import Callback
 from rl_lab.seeding import check_explore_rngs, check_seeds
-
-
-def run_rows(state: dict[str, Any], k: int, runs: int) -> dict[str, Any]:
-    """Run k's slice of every run-axis array (numpy or torch) in a state dict (copies)."""
-    return {name: (v[k].clone() if hasattr(v, "clone") else np.array(v[k]))
-            for name, v in state.items() if _is_run_array(v, runs)}
-
-
-def _is_run_array(v: Any, runs: int) -> bool:
-    return hasattr(v, "shape") and len(v.shape) >= 1 and v.shape[0] == runs
-
-
-def stack_rows(rows: list[dict[str, Any]], template: dict[str, Any]) -> dict[str, Any]:
-    """Full-batch state from per-run rows; entries that are not per-run come from ``template``."""
-    out = dict(template)
-    for name in rows[0]:
-        values = [r[name] for r in rows]
-        if hasattr(values[0], "clone"):  # torch tensors stay tensors
-            import torch  # only reached with torch tensors, so torch is already loaded
-
-            out[name] = torch.stack(values)
-        else:
-            out[name] = np.stack([np.asarray(v) for v in values])
-    return out
 
 
 class EvalCallback(Callback):
