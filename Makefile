@@ -6,8 +6,9 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 TEST_STAMP := $(VENV)/.installed-test
+DOCS_STAMP := $(VENV)/.installed-docs
 
-.PHONY: run test e2e bench install install-test clean
+.PHONY: run test e2e bench docs install install-test clean
 
 # what running needs: rl-lab and its dependencies, pinned by constraints.txt
 $(STAMP): pyproject.toml constraints.txt
@@ -20,6 +21,11 @@ $(STAMP): pyproject.toml constraints.txt
 $(TEST_STAMP): $(STAMP) plugins/rl-lab-sarsa/pyproject.toml
 	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[test]" -e plugins/rl-lab-sarsa
 	touch $(TEST_STAMP)
+
+# the documentation site's builder (mkdocs, mkdocs-material)
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/python -m pip install --quiet -c constraints.txt -e ".[docs]"
+	touch $(DOCS_STAMP)
 
 install: $(STAMP)
 
@@ -40,6 +46,12 @@ e2e: $(TEST_STAMP)
 bench: $(TEST_STAMP)
 	$(BIN)/python benchmarks/bench_foundation.py
 	$(BIN)/python benchmarks/bench_dpoac.py
+
+# the site in site/, strict: a warning (a broken link or anchor, a page missing from the nav) fails;
+# the reference pages are generated from the code during the build (tools/reference.py, a mkdocs hook);
+# NO_MKDOCS_2_WARNING: mkdocs-material prints its end-of-life notice (May 2027) on every build otherwise
+docs: $(DOCS_STAMP)
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict --site-dir site
 
 clean:
 	rm -rf $(VENV)

@@ -1,4 +1,4 @@
-"""The runner's callback protocol, and a user's callback added through config (the README's example)."""
+"""The runner's callback protocol, and a user's callback added through config (the example of docs/guide/callbacks.md)."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ import os
 import re
 import subprocess
 import sys
+import textwrap
 from pathlib import Path
 
 import numpy as np
@@ -93,17 +94,19 @@ def test_bad_callback_entries_name_the_key():
         instantiate_callbacks([{"_target_": "collections.OrderedDict"}])
 
 
-def readme_callback() -> str:
-    """The example callback as the README shows it."""
-    text = (REPO / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", text, flags=re.S)
+GUIDE = REPO / "docs" / "guide" / "callbacks.md"
+
+
+def guide_callback() -> str:
+    """The example callback as the callbacks guide shows it."""
+    blocks = re.findall(r"```python\n(.*?)```", GUIDE.read_text(), flags=re.S)
     code = [b for b in blocks if "class LogMeanLength(Callback)" in b]
-    assert len(code) == 1, "the README shows one LogMeanLength example"
-    return "\n".join(line[2:] if line.startswith("  ") else line for line in code[0].splitlines())
+    assert len(code) == 1, f"{GUIDE.relative_to(REPO)} shows one LogMeanLength example"
+    return textwrap.dedent(code[0])
 
 
-def test_the_readmes_callback_logs_to_the_mlflow_parent(tmp_path):
-    (tmp_path / "my_callbacks.py").write_text(readme_callback())
+def test_the_guides_callback_logs_to_the_mlflow_parent(tmp_path):
+    (tmp_path / "my_callbacks.py").write_text(guide_callback())
     uri = copied_store(tmp_path / "mlflow.db")
     env = {**os.environ, "PYTHONPATH": str(tmp_path)}
     out = tmp_path / "run"
