@@ -143,7 +143,9 @@ def test_compare_overlays_one_curve_per_job_and_matches_mlflow(joblib_sweep, tmp
     assert res["plot"].stat().st_size > 10_000 and "| label" in res["markdown"].read_text()
     logged = client.get_run(res["run_id"])
     assert logged.data.tags["rl_lab.mode"] == "compare"
-    assert {a.path for a in client.list_artifacts(res["run_id"])} == {"compare.png", "compare.csv", "compare.md"}
+    assert {a.path for a in client.list_artifacts(res["run_id"])} == {"compare.png", "compare.csv", "compare.md",
+                                                                       "compare_iqm.png", "compare_profile.png",
+                                                                       "compare_improvement.csv"}
 
 
 @pytest.mark.slow  # multirun sweeps through real launchers: make e2e
