@@ -222,8 +222,20 @@ def keep_freed_memory() -> bool:
     return bool(mallopt(M_MMAP_THRESHOLD, 1 << 30)) and bool(mallopt(M_TRIM_THRESHOLD, 1 << 31))
 
 
+def main() -> Any:
+    """``rl-lab``: refuses an override of a setting that a schedule now holds in one line
+    naming the new key (Hydra would only say the key is unknown), then runs :func:`run`."""
+    from rl_lab.config import renamed_keys
+
+    gone = renamed_keys([a for a in sys.argv[1:] if "=" in a and not a.startswith("-")])
+    if gone:
+        print(f"rl-lab: error: {gone[0]}", file=sys.stderr)
+        sys.exit(2)
+    return run()
+
+
 @hydra.main(version_base="1.3", config_path="pkg://rl_lab.conf", config_name="config")
-def main(cfg: DictConfig) -> float:
+def run(cfg: DictConfig) -> float:
     """Run one experiment; returns its summary metric ``objective`` (for sweepers)."""
     # imported here, not at the top: `rl-lab --help` and config errors stay fast (scipy, pandas)
     from rl_lab.experiment import run_experiment

@@ -25,6 +25,11 @@ class ConfigError(ValueError):
     """A config value outside its allowed range; the message names the key."""
 
 
+# a scheduled setting's type: a number (held) or a schedule mapping of ScheduleConfig's shape
+# (OmegaConf has no union of a float and a dataclass, so the check is validate()'s: check_schedule)
+Scheduled = Any
+
+
 def field(
     default: Any = MISSING,
     *,
@@ -34,9 +39,12 @@ def field(
     lt: float | None = None,
     choices: tuple[Any, ...] | None = None,
     factory: Any = None,
+    units: tuple[str, ...] | None = None,
 ) -> Any:
-    """A dataclass field whose allowed range :func:`validate` checks."""
-    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices}
+    """A dataclass field whose allowed range :func:`validate` checks. ``units``: the field is
+    scheduled (a number, or a schedule mapping of :class:`ScheduleConfig`'s shape) and these
+    are the counters its schedule may run over; the range then holds for the schedule's values."""
+    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": choices, "units": units}
     meta = {k: v for k, v in meta.items() if v is not None}
     if factory is not None:
         return dataclasses.field(default_factory=factory, metadata=meta)
@@ -44,6 +52,9 @@ def field(
 
 
 def _range_text(meta: dict[str, Any]) -> str:
+    if "units" in meta:  # a scheduled setting: its values' range and its counters
+        values = _range_text({k: v for k, v in meta.items() if k != "units"}) if len(meta) > 1 else "any value"
+        return f"{values}; a number or a schedule over {' or '.join(meta['units'])}"
     if "choices" in meta:
         return "one of " + ", ".join(repr(c) for c in meta["choices"])
     lo = f"{meta['ge']} <=" if "ge" in meta else f"{meta['gt']} <" if "gt" in meta else ""
@@ -52,6 +63,7 @@ def _range_text(meta: dict[str, Any]) -> str:
 
 
 def _in_range(value: Any, meta: dict[str, Any]) -> bool:
+    meta = {k: v for k, v in meta.items() if k != "units"}
     if "choices" in meta:
         return value in meta["choices"]
     values = value if isinstance(value, (list, tuple)) else [value]
@@ -82,6 +94,9 @@ def validate(obj: Any, path: str = "") -> None:
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
         key = f"{path}{f.name}"
+        if "units" in f.metadata:
+            check_schedule(value, key, dict(f.metadata))
+            continue
         if f.metadata and not _in_range(value, dict(f.metadata)):
             raise ConfigError(
                 f"{key}={value!r} is out of range: allowed {_range_text(dict(f.metadata))}"
@@ -91,6 +106,54 @@ def validate(obj: Any, path: str = "") -> None:
     if callable(check):
         for sub_key, message in check():
             raise ConfigError(f"{path}{sub_key}: {message}")
+
+
+def schedule_config(value: Any, key: str) -> "ScheduleConfig":
+    """A scheduled setting as a :class:`ScheduleConfig`: a number is that value held
+    (``constant``); a mapping is read key by key (an unknown key is named with the known ones)."""
+    from collections.abc import Mapping
+
+    if isinstance(value, ScheduleConfig):
+        return value
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return ScheduleConfig(name="constant", start=float(value))
+    if isinstance(value, (Mapping, DictConfig)):
+        known = [f.name for f in dataclasses.fields(ScheduleConfig)]
+        unknown = sorted(set(value) - set(known))
+        if unknown:
+            raise ConfigError(f"{key}.{unknown[0]} is not a schedule setting; known: {', '.join(known)}")
+        return ScheduleConfig(**{k: value[k] for k in value})
+    raise ConfigError(f"{key}={value!r} is neither a number nor a schedule "
+                      "({name: linear, start: ..., end: ..., horizon: ..., unit: ...})")
+
+
+def check_schedule(value: Any, key: str, meta: dict[str, Any]) -> None:
+    """A scheduled setting's kind, unit and values: ``start`` within the field's range, and a
+    decay's ``end`` within it with open bounds closed (a step size may decay to 0)."""
+    from rl_lab.registry import schedules
+
+    sc = schedule_config(value, key)
+    try:
+        schedules.load(sc.name)
+    except Exception as exc:  # RegistryError: an unknown kind, listed with the known ones
+        raise ConfigError(f"{key}.name={sc.name!r}: {exc}") from None
+    if sc.unit not in meta["units"]:
+        raise ConfigError(f"{key}.unit={sc.unit!r} is out of range: allowed one of "
+                          f"{', '.join(repr(u) for u in meta['units'])}")
+    if sc.name != "constant" and sc.horizon is None:
+        raise ConfigError(f"{key}.horizon is null: a {sc.name} schedule needs its length (a preset's "
+                          f"${{runner.steps}} is null under an episode budget); set {key}.horizon=N, or {key}=<number> "
+                          "to hold one value")
+    if sc.name != "constant" and not (isinstance(sc.horizon, int) and sc.horizon >= 1):
+        raise ConfigError(f"{key}.horizon={sc.horizon!r} is out of range: allowed 1 <= value")
+    values = {k: v for k, v in meta.items() if k != "units"}
+    closed = {("ge" if k == "gt" else "le" if k == "lt" else k): v for k, v in values.items()}
+    for name, v, allowed in (("start", sc.start, values), ("end", sc.end, closed)):
+        if name == "end" and sc.name == "constant":
+            continue
+        if not isinstance(v, (int, float)) or not _in_range(v, allowed):
+            shown = f"{key}={v!r}" if isinstance(value, (int, float)) else f"{key}.{name}={v!r}"
+            raise ConfigError(f"{shown} is out of range: allowed {_range_text(allowed)}")
 
 
 def _check_bounds(key: str, bounds: Optional[list[list[float]]]) -> list[tuple[str, str]]:
@@ -378,10 +441,8 @@ class DQNConfig(AgentConfig):
     loss: str = field("mse", choices=("mse", "huber"))  # TD loss per sample; the article: MSE
     huber_delta: float = field(1.0, gt=0.0)  # loss=huber: quadratic within |delta|, linear beyond
     gamma: float = field(0.98, ge=0.0, le=1.0)  # discount factor (the article: 0.98)
-    lr: float = field(5e-4, gt=0.0)  # Adam step size (the article: 5e-4); the start value of a linear schedule
-    lr_schedule: str = field("constant", choices=("constant", "linear"))  # linear: lr -> lr_end over lr_horizon
-    lr_end: float = field(0.0, ge=0.0)  # lr_schedule=linear: the step size from lr_horizon updates on
-    lr_horizon: int = field(100_000, ge=1)  # lr_schedule=linear: decay length, in gradient steps of that run
+    # Adam step size (the article: 5e-4): a number, or a schedule over the run's gradient updates or env steps
+    lr: Scheduled = field(5e-4, gt=0.0, units=("updates", "steps"))
     adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default)
     buffer_size: int = field(10_000, ge=1)  # replay capacity per run (the article: 10,000)
     batch_size: int = field(32, ge=1)  # minibatch per gradient step; updates start once the buffer holds one
@@ -389,8 +450,9 @@ class DQNConfig(AgentConfig):
     # each sample's loss weighted by (N P(i))^-beta / the minibatch's largest
     prioritized: bool = False  # prioritized replay on; false: uniform sampling (the article's)
     per_alpha: float = field(0.6, ge=0.0)  # prioritized: priority exponent alpha (0: uniform); Schaul et al.: 0.6
-    per_beta: float = field(0.4, ge=0.0, le=1.0)  # prioritized: importance-weight exponent beta at the start (-> 1)
-    per_beta_steps: int = field(100_000, ge=1)  # prioritized: beta reaches 1 after this many env steps of that run
+    # prioritized: the importance-weight exponent beta, a schedule (Schaul et al.: 0.4 -> 1) over the run's env steps
+    per_beta: Scheduled = field(factory=lambda: {"name": "linear", "start": 0.4, "end": 1.0, "horizon": 100_000,
+                                           "unit": "steps"}, ge=0.0, le=1.0, units=("steps",))
     per_eps: float = field(1e-6, gt=0.0)  # prioritized: added to |delta| so that no priority is 0
     # when the target net follows the online net: every `target_every` finished episodes or env steps of that run
     target_update: str = field("episodes", choices=("episodes", "steps"))
@@ -440,12 +502,11 @@ class PolicyConfig(AgentConfig):
     n_steps: int = field(2048, ge=1)  # vector steps per rollout (each of a run's envs_per_run envs: n_steps cells)
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
     gae_lambda: float = field(0.95, ge=0.0, le=1.0)  # GAE's lambda (1: n-step returns to the rollout's end)
-    lr: float = field(3e-4, gt=0.0)  # step size at the start
-    lr_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the step size after decay_steps, as a fraction of lr
-    # linear decays over this many transitions per run (null: constant); conf/agent/*.yaml sets runner.steps
-    decay_steps: Optional[int] = field(None, ge=1)
+    # Adam's (A2C: RMSprop's) step size: a number, or a schedule over the run's env steps (SB3's linear_schedule:
+    # {name: linear, start: 3.0e-4, end: 0.0, horizon: ${runner.steps}})
+    lr: Scheduled = field(3e-4, gt=0.0, units=("steps",))
     normalize_advantage: bool = True  # per minibatch
-    ent_coef: float = field(0.0, ge=0.0)  # entropy bonus weight
+    ent_coef: Scheduled = field(0.0, ge=0.0, units=("steps",))  # entropy bonus weight: a number or a schedule over env steps
     vf_coef: float = field(0.5, ge=0.0)  # value loss weight
     max_grad_norm: Optional[float] = field(0.5, gt=0.0)  # per-run gradient-norm clip (null: none)
     adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default; SB3 uses 1e-5)
@@ -464,8 +525,7 @@ class PPOConfig(PolicyConfig):
     name: str = "ppo"
     batch_size: int = field(64, ge=1)  # minibatch, in rollout cells per run
     n_epochs: int = field(10, ge=1)  # passes over each rollout
-    clip_range: float = field(0.2, gt=0.0)  # c of the clipped surrogate at the start
-    clip_end_fraction: float = field(1.0, ge=0.0, le=1.0)  # the clip range after decay_steps, as a fraction
+    clip_range: Scheduled = field(0.2, gt=0.0, units=("steps",))  # c of the clipped surrogate: a number or a schedule
     clip_range_vf: Optional[float] = field(None, gt=0.0)  # clip the value around the rollout's (null: no clip)
     # a run's update stops at the first minibatch whose approximate KL passes 1.5 target_kl, as SB3 (null: never)
     target_kl: Optional[float] = field(None, gt=0.0)
@@ -481,7 +541,7 @@ class A2CConfig(PolicyConfig):
     name: str = "a2c"
     n_steps: int = field(5, ge=1)  # vector steps per rollout: one gradient step each
     gae_lambda: float = field(1.0, ge=0.0, le=1.0)  # 1: n-step returns to the rollout's end (SB3's default)
-    lr: float = field(7e-4, gt=0.0)  # step size at the start
+    lr: Scheduled = field(7e-4, gt=0.0, units=("steps",))  # RMSprop's step size: a number or a schedule over env steps
     normalize_advantage: bool = False  # SB3's default for A2C
     optimizer: str = field("rmsprop", choices=("rmsprop", "adam"))  # SB3's A2C: RMSprop(alpha=0.99, eps=1e-5)
     rms_alpha: float = field(0.99, gt=0.0, lt=1.0)  # RMSprop's smoothing constant
@@ -494,7 +554,7 @@ class ReinforceConfig(PolicyConfig):
 
     name: str = "reinforce"
     n_steps: int = field(256, ge=1)  # vector steps per update; an episode still running is carried to the next
-    lr: float = field(1e-3, gt=0.0)  # Adam's step size at the start
+    lr: Scheduled = field(1e-3, gt=0.0, units=("steps",))  # Adam's step size: a number or a schedule over env steps
     baseline: bool = field(True, choices=(True, False))  # subtract a learned baseline b(s) = V(s), fit by MSE to G
     normalize_returns: bool = field(True, choices=(True, False))  # standardise G (or G - b) per run per update
     gae_lambda: float = field(1.0, ge=1.0, le=1.0)  # fixed: Monte-Carlo returns (no bootstrap, no GAE)
@@ -519,7 +579,8 @@ class OffPolicyConfig(AgentConfig):
     gradient_steps: int = field(1, ge=1)  # updates per round
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
     n_step: int = field(1, ge=1)  # n-step returns in the targets, cut at episode ends (1: one-step, SB3's default)
-    lr: float = field(3e-4, gt=0.0)  # Adam's step size, every network
+    # Adam's step size, every network: a number, or a schedule over each optimizer's updates or the env steps
+    lr: Scheduled = field(3e-4, gt=0.0, units=("updates", "steps"))
     device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of the networks
 
     def check(self) -> list[tuple[str, str]]:
@@ -568,7 +629,7 @@ class TD3Config(OffPolicyActorCriticConfig):
     # the actor (a tanh squashes its outputs) and the critics: SB3's TD3 default, 400 then 300 ReLU
     network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
         "_target_": "rl_lab.agents.networks.MLP", "hidden": [400, 300], "activation": "relu"})
-    lr: float = field(1e-3, gt=0.0)  # Adam's step size, actor and critics
+    lr: Scheduled = field(1e-3, gt=0.0, units=("updates", "steps"))  # Adam's step size, actor and critics (a schedule too)
     policy_delay: int = field(2, ge=1)  # critic updates per actor and target update
     target_policy_noise: float = field(0.2, ge=0.0)  # std of the smoothing noise on the target's actions, in [-1, 1] units
     target_noise_clip: float = field(0.5, ge=0.0)  # that noise clipped to +-this
@@ -578,25 +639,34 @@ class TD3Config(OffPolicyActorCriticConfig):
 # ---------------------------------------------------------------- schedules
 @dataclass
 class ScheduleConfig:
-    name: str = MISSING  # registry name of the epsilon schedule
+    """One shape for every scheduled setting (epsilon, step sizes, clip ranges, PER's beta;
+    rl_lab/schedules.py). ``linear`` is the DPOAC paper's decay ("Machine Learning Methods
+    for Control of a Double Pendulum on A Cart", sec. 5.2.1): r = max((N-n)/N, 0),
+    v = (s-e) r + e. A scheduled agent setting may also be a plain number: that value held."""
+
+    name: str = "linear"  # the kind: linear (the paper's decay), constant (start held), or a plugin's
+    start: float = 1.0  # s: the value at n = 0 (constant: the value)
+    end: float = 0.0  # e: the value from n = N on (linear)
+    horizon: int = 40_000  # N: decay length, in `unit`s of that run
+    unit: str = "steps"  # what n counts: steps (the run's env steps), episodes, updates (its gradient steps)
 
 
 @dataclass
 class LinearScheduleConfig(ScheduleConfig):
-    """The DPOAC paper's decay ("Machine Learning Methods for Control of a Double Pendulum on A Cart",
-    sec. 5.2.1): r = max((N-n)/N, 0), eps = (s-e) r + e."""
+    """``schedule=linear``: epsilon from 1 to 0 over 40,000 env steps of each run (ScheduleConfig's shape)."""
 
     name: str = "linear"
-    start: float = field(1.0, ge=0.0, le=1.0)  # s: epsilon at n = 0
-    end: float = field(0.0, ge=0.0, le=1.0)  # e: epsilon from n = N on
-    horizon: int = field(40_000, ge=1)  # N: decay length, in `unit`s of that run
-    unit: str = field("steps", choices=("steps", "episodes"))  # what n counts
 
 
 @dataclass
 class ConstantScheduleConfig(ScheduleConfig):
+    """``schedule=constant``: a fixed epsilon, ``start`` (the CartPole article's DQN used 0.1)."""
+
     name: str = "constant"
-    value: float = field(0.1, ge=0.0, le=1.0)  # the CartPole article's DQN used 0.1
+    start: float = 0.1  # the CartPole article's DQN used 0.1
+
+
+EPSILON_UNITS = ("steps", "episodes")
 
 
 # ------------------------------------------------------------------- runner
@@ -712,6 +782,11 @@ class RLLabConfig:
     tracking: TrackingConfig = dataclasses.field(default_factory=TrackingConfig)
     objective: str = "final_return_mean"  # the summary metric `rl-lab` returns to a sweeper (hydra/sweeper=optuna)
 
+    def check(self) -> list[tuple[str, str]]:
+        if isinstance(self.schedule, ScheduleConfig):  # epsilon: a probability, over steps or episodes
+            check_schedule(self.schedule, "schedule", {"ge": 0.0, "le": 1.0, "units": EPSILON_UNITS})
+        return []
+
 
 @dataclass
 class EvaluateConfig:
@@ -798,6 +873,31 @@ def _reject_unknown_keys(node: Any, obj: Any, path: str = "") -> None:
                 f"({type(obj).__name__}); known: {', '.join(sorted(fields))}"
             )
         _reject_unknown_keys(node[key], getattr(obj, key), f"{path}{key}.")
+
+
+# settings that became part of a scheduled one: an override naming one gets a one-line error
+# naming the setting that holds it now (rl_lab.cli, before Hydra composes)
+RENAMED = {
+    "lr_schedule": "agent.lr={name:linear,start:5e-4,end:0.0,horizon:100000,unit:updates}",
+    "lr_end": "agent.lr.end (with agent.lr a schedule: agent.lr={name:linear,start:...,end:...,horizon:...})",
+    "lr_horizon": "agent.lr.horizon (with agent.lr a schedule: agent.lr={name:linear,start:...,end:...,horizon:...})",
+    "lr_end_fraction": "agent.lr.end, the end value itself (agent.lr={name:linear,start:3e-4,end:0.0,horizon:...})",
+    "decay_steps": "agent.lr.horizon and agent.clip_range.horizon (each schedule has its own horizon)",
+    "clip_end_fraction": "agent.clip_range.end, the end value itself (agent.clip_range={name:linear,start:0.2,end:0.0,horizon:...})",
+    "per_beta_steps": "agent.per_beta.horizon",
+    "value": "schedule.start (a constant schedule holds its start)",
+}
+
+
+def renamed_keys(overrides: list[str]) -> list[str]:
+    """One line per override that names a setting now held by a schedule (:data:`RENAMED`)."""
+    lines = []
+    for o in overrides:
+        key = o.split("=", 1)[0].lstrip("+~")
+        group, _, leaf = key.rpartition(".")
+        if group in ("agent", "schedule") and leaf in RENAMED and (leaf == "value") == (group == "schedule"):
+            lines.append(f"{key} is gone: use {RENAMED[leaf]}")
+    return lines
 
 
 BUDGET_KEYS = ("runner.episodes", "runner.steps")

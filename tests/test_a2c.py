@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from rl_lab.agents.a2c import RunRMSprop, a2c_loss
+from rl_lab.agents.a2c import a2c_loss
 from rl_lab.experiment import build
 from rl_lab.runner import Runner
 from tests.conftest import RecordedCheckpoints, make_cfg
@@ -49,24 +49,6 @@ def test_loss_and_gradients_equal_a_plain_actor_critic_for_every_run():
         assert loss_R[k].item() == pytest.approx(want.item(), rel=1e-5)
         for name, p in module.named_parameters():
             np.testing.assert_allclose(grads[name][k].numpy(), p.grad.numpy(), rtol=1e-4, atol=1e-7, err_msg=name)
-
-
-def test_run_rmsprop_equals_separate_torch_rmsprops():
-    R, P = 3, 7
-    g = torch.Generator().manual_seed(1)
-    params, grads = torch.randn(R, P, generator=g), torch.zeros(R, P)
-    opt = RunRMSprop(params=params, grads=grads, alpha=0.99, eps=1e-5)
-    refs = [torch.nn.Parameter(params[k].clone()) for k in range(R)]
-    torch_opts = [torch.optim.RMSprop([p], lr=7e-4, alpha=0.99, eps=1e-5, foreach=False) for p in refs]
-    for t in range(20):
-        grads.copy_(torch.randn(R, P, generator=g))
-        step = np.array([True, t % 3 != 0, True])  # run 1 skips some steps and must keep its state then
-        opt.step(step, np.full(R, 7e-4))
-        for k in np.flatnonzero(step):
-            refs[k].grad = grads[k].clone()
-            torch_opts[k].step()
-    for k in range(R):
-        np.testing.assert_array_equal(params[k].numpy(), refs[k].detach().numpy())
 
 
 def test_a2c_learns_batch_invariant_and_resumes_bit_identically(tmp_path):

@@ -50,8 +50,14 @@ def test_a_run_alone_equals_the_same_run_in_a_batch_under_a_step_budget():
 def test_exactly_one_budget_and_the_one_typed_replaces_the_composed_one():
     # typed alone, a budget replaces the default's (runner.episodes: 1000) or a preset's
     assert (make_cfg("runner.steps=100").runner.episodes, make_cfg("runner.steps=100").runner.steps) == (None, 100)
-    ppo = make_cfg("experiment=cartpole_ppo", "runner.episodes=50").runner
+    ppo = make_cfg("experiment=pendulum_ppo", "runner.episodes=50").runner
     assert (ppo.episodes, ppo.steps) == (50, None)
+    # the preset decays over its step budget, which an episode budget leaves null: said, with the fix
+    with pytest.raises(ConfigError, match=r"^agent\.lr\.horizon is null: a linear schedule needs its length.*"
+                                          r"set agent\.lr\.horizon=N, or agent\.lr=<number>"):
+        make_cfg("experiment=cartpole_ppo", "runner.episodes=50")
+    typed = make_cfg("experiment=cartpole_ppo", "runner.episodes=50", "agent.lr=1e-3", "agent.clip_range.horizon=5000")
+    assert (typed.runner.episodes, typed.runner.steps, typed.agent.clip_range["horizon"]) == (50, None, 5000)
     assert make_cfg("experiment=cartpole_ppo").runner.steps == 100_000  # the preset's, untyped
     with pytest.raises(ConfigError, match=r"runner\.steps: 100 and runner\.episodes=5: give exactly one budget"):
         make_cfg("runner.steps=100", "runner.episodes=5")

@@ -144,10 +144,12 @@ def test_the_preset_gives_four_tuned_agents_one_step_budget():
         own = make_cfg(f"experiment={preset}")
         assert (cfg.runner.steps, cfg.runner.episodes, cfg.env.name) == (100000, None, "cartpole")
         assert (cfg.runner.runs, cfg.runner.envs_per_run) == (20, own.runner.envs_per_run)
-        # the preset's agent, its decays (decay_steps: ${runner.steps}) over the common budget
+        # the preset's agent, its decays over the step budget (horizon: ${runner.steps}) over the common one
         mine, theirs = dataclasses.asdict(cfg.agent), dataclasses.asdict(own.agent)
-        assert mine.pop("decay_steps", 100000) == 100000
-        theirs.pop("decay_steps", None)
+        for key in ("lr", "clip_range", "ent_coef"):
+            if isinstance(theirs.get(key), dict) and theirs[key]["horizon"] == own.runner.steps:
+                assert mine[key]["horizon"] == 100000, (preset, key)
+                mine[key] = theirs[key]
         assert mine == theirs
         seen[preset] = cfg.agent.name
     assert seen == dict(zip(PRESETS, ["ppo", "a2c", "reinforce", "dqn"]))

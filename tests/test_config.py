@@ -112,8 +112,8 @@ def test_dpoac_bad_parameters_name_key_and_range(override, key):
 
 
 def test_constant_schedule_range_checked():
-    with pytest.raises(ConfigError, match=r"schedule\.value=1\.2 .*0\.0 <= value <= 1\.0"):
-        make_cfg("schedule=constant", "schedule.value=1.2")
+    with pytest.raises(ConfigError, match=r"schedule\.start=1\.2 .*0\.0 <= value <= 1\.0"):
+        make_cfg("schedule=constant", "schedule.start=1.2")
 
 
 def test_validate_accepts_boundaries():
@@ -131,7 +131,7 @@ def test_article_preset_takes_another_schedule():
     """`experiment=cartpole_dqn_article schedule=linear`: the preset's epsilon is the constant
     schedule's default, not a key a linear schedule would refuse."""
     article = make_cfg("experiment=cartpole_dqn_article")
-    assert article.schedule.name == "constant" and article.schedule.value == 0.1
+    assert article.schedule.name == "constant" and article.schedule.start == 0.1
     cfg = make_cfg("experiment=cartpole_dqn_article", "schedule=linear", "schedule.horizon=1000")
     assert cfg.schedule.name == "linear" and cfg.schedule.horizon == 1000 and cfg.runner.episodes == 3000
 
@@ -199,7 +199,7 @@ def test_copies_of_the_config_store_are_the_store_and_composing_leaves_it_as_it_
     make_cfg()  # the first composition registers the plugins' configs (launchers, sweepers, plugin agents)
     before = snapshot(store.repo)
     make_cfg("experiment=cartpole_dqn", "agent.lr=0.123", "runner.runs=3", "env.max_episode_steps=7")
-    make_cfg("env=dpoac", "agent=linear_q", "agent.order=2", "schedule=constant", "schedule.value=0.3")
+    make_cfg("env=dpoac", "agent=linear_q", "agent.order=2", "schedule=constant", "schedule.start=0.3")
     assert snapshot(store.repo) == before
 
 

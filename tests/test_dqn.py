@@ -98,7 +98,9 @@ def test_one_update_equals_hand_written_single_network_update(loss, double, duel
 @pytest.mark.parametrize("lr_schedule", ["constant", "linear"])
 def test_fused_adam_and_fallback_agree_and_skip_inactive_runs(lr_schedule):
     """torch's fused kernel (one call per step size) and the per-run-coefficient fallback."""
-    agents = [make_agent(runs=3, lr_schedule=lr_schedule, lr_end=1e-4, lr_horizon=3) for _ in range(2)]
+    lr = 5e-4 if lr_schedule == "constant" else {"name": "linear", "start": 5e-4, "end": 1e-4, "horizon": 3,
+                                                  "unit": "updates"}
+    agents = [make_agent(runs=3, lr=lr) for _ in range(2)]
     agents[1].learner.fused = False
     for step in range(4):
         active = np.array([True, step % 2 == 0, True])
@@ -281,16 +283,20 @@ def test_huber_loss_differs_from_mse_on_large_errors():
     assert (huber < 0.2 * mse).all()
 
 
-def test_linear_learning_rate_schedule_decays_to_lr_end():
+def lr_decay(end: float, horizon: int) -> dict:
+    return {"name": "linear", "start": 5e-4, "end": end, "horizon": horizon, "unit": "updates"}
+
+
+def test_linear_learning_rate_schedule_decays_to_its_end():
     mb = minibatch(2, 4)
     active = np.ones(2, bool)
-    const, decay = make_agent(runs=2), make_agent(runs=2, lr_schedule="linear", lr_end=0.0, lr_horizon=1)
+    const, decay = make_agent(runs=2), make_agent(runs=2, lr=lr_decay(0.0, 1))
     for agent in (const, decay):
         start = agent.online.clone()
         agent.update_minibatch(**mb, active_R=active)  # update 0: lr = 5e-4 for both
         assert not torch.equal(agent.online, start)
     np.testing.assert_allclose(decay._lr(np.array([0, 1, 5])), [5e-4, 0.0, 0.0])
-    np.testing.assert_allclose(make_agent(lr_schedule="linear", lr_end=1e-4, lr_horizon=4)._lr(np.array([2])), [3e-4])
+    np.testing.assert_allclose(make_agent(lr=lr_decay(1e-4, 4))._lr(np.array([2])), [3e-4])
     before_c, before_d = const.online.clone(), decay.online.clone()
     for agent in (const, decay):
         agent.update_minibatch(**mb, active_R=active)  # update 1: lr = 0 for the decayed one
@@ -405,7 +411,7 @@ def test_dpoac_preset_reports_best_and_final_agents_success_rates(tmp_path):
     cfg = make_cfg("experiment=dpoac_dqn", "runner.runs=2", "runner.episodes=12", "runner.eval_every=4",
                    "runner.eval_every_episodes=2", "runner.eval_episodes=5", "agent.buffer_size=500",
                    "env.max_steps=30", "tracking.enabled=false", "runner.progress=none")
-    assert cfg.agent.double and cfg.agent.lr_schedule == "linear" and cfg.agent.target_update == "steps"
+    assert cfg.agent.double and cfg.agent.lr["name"] == "linear" and cfg.agent.target_update == "steps"
     report = run_experiment(cfg, output_dir=tmp_path, resolved={})
     s = report.summary
     assert report.eval_result.returns_RE.shape == (2, 5)

@@ -12,7 +12,7 @@ from scipy import stats
 
 from rl_lab.agents.base import Transitions
 from rl_lab.agents.dqn import DQN
-from rl_lab.agents.replay import PrioritizedReplay, annealed_beta
+from rl_lab.agents.replay import PrioritizedReplay
 from rl_lab.config import ConfigError, DQNConfig
 from rl_lab.experiment import build
 from rl_lab.runner import Runner
@@ -200,8 +200,9 @@ def test_new_transitions_get_the_largest_priority_so_far():
 
 # ------------------------------------------------------------------ (4) beta
 def test_beta_anneals_linearly_to_one_over_the_runs_env_steps():
-    np.testing.assert_allclose(annealed_beta(0.4, 1000, np.array([0, 250, 500, 1000, 5000])), [0.4, 0.55, 0.7, 1.0, 1.0])
-    agent = make_agent(per_beta=0.5, per_beta_steps=40)
+    assert make_agent().per_beta(np.array([0, 25_000, 50_000, 100_000, 500_000])).tolist() == pytest.approx(
+        [0.4, 0.55, 0.7, 1.0, 1.0])  # the default: Schaul et al.'s 0.4 -> 1, over 100k env steps
+    agent = make_agent(per_beta={"name": "linear", "start": 0.5, "end": 1.0, "horizon": 40})
     np.testing.assert_allclose(agent.per_beta(np.array([0, 10, 20, 39, 40, 400])),
                                [0.5, 0.625, 0.75, 0.9875, 1.0, 1.0])
     # each step samples at its runs' own beta (run 1 is masked every other step) and learns with those weights
@@ -277,7 +278,7 @@ def test_a_prioritized_run_is_reproducible_and_resumes_bit_for_bit(tmp_path):
     """Through the runner, as tests/test_checkpoint.py does for DQN: same seed, same numbers;
     restored from a checkpoint, the same numbers again (no tolerance)."""
     cfg = make_cfg("agent=dqn", "agent.prioritized=true", "agent.hidden=[16,16]", "agent.buffer_size=300",
-                   "agent.per_beta_steps=500", "runner.runs=3", "runner.episodes=24", "schedule.horizon=400")
+                   "agent.per_beta.horizon=500", "runner.runs=3", "runner.episodes=24", "schedule.horizon=400")
     reference = runner_for(cfg).run()
     again = runner_for(cfg).run()
     np.testing.assert_array_equal(again.returns_RE, reference.returns_RE)
@@ -336,6 +337,6 @@ def test_two_processes_compute_exactly_what_one_does():
 
 def test_out_of_range_settings_are_refused_by_key():
     for override, key in (("agent.per_alpha=-0.1", "agent.per_alpha"), ("agent.per_beta=1.5", "agent.per_beta"),
-                          ("agent.per_eps=0", "agent.per_eps"), ("agent.per_beta_steps=0", "agent.per_beta_steps")):
+                          ("agent.per_eps=0", "agent.per_eps"), ("agent.per_beta.horizon=0", "agent.per_beta.horizon")):
         with pytest.raises(ConfigError, match=key):
             make_cfg("agent=dqn", "agent.prioritized=true", override)

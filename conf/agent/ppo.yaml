@@ -5,6 +5,3 @@
 defaults:
   - /schema/agent/ppo@_here_
   - _self_
-
-# the linear decays of the step size and clip range span the run's step budget (null: constant)
-decay_steps: ${runner.steps}

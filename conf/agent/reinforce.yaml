@@ -5,6 +5,3 @@
 defaults:
   - /schema/agent/reinforce@_here_
   - _self_
-
-# a linear decay of the step size spans the run's step budget when lr_end_fraction < 1 (null: constant)
-decay_steps: ${runner.steps}

@@ -7,7 +7,7 @@
 # early), keep the article's 2 x 128 network and one update per env step, and decay the step size
 # linearly to 0 over 150k updates. Each run stops learning at its first greedy check with 20 of 20
 # starts at 500 (runner.stop_learning_at), keeping the weights that scored. Its figures are in the
-# README (Figures).
+# docs/benchmarks.md.
 defaults:
   - override /env: cartpole
   - override /agent: dqn
@@ -17,10 +17,7 @@ agent:
   network:
     hidden: [128, 128]
   gamma: 0.99
-  lr: 2.3e-3
-  lr_schedule: linear
-  lr_end: 0.0
-  lr_horizon: 150000
+  lr: {name: linear, start: 2.3e-3, end: 0.0, horizon: 150000, unit: updates}
   buffer_size: 100000
   batch_size: 64
   target_update: steps

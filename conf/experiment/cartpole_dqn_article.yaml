@@ -8,8 +8,8 @@ defaults:
   - override /agent: dqn
   - override /schedule: constant
 
-# epsilon: the constant schedule's own 0.1 (setting schedule.value here would refuse
-# `experiment=cartpole_dqn_article schedule=linear`: a linear schedule has no value)
+# epsilon: the constant schedule's own 0.1 (setting schedule.start here would carry over
+# to `experiment=cartpole_dqn_article schedule=linear` as that schedule's start)
 
 runner:
   runs: 20

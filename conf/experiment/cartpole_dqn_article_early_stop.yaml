@@ -5,7 +5,7 @@
 # Every 50 episodes a run's agent plays 20 fresh starts at the training epsilon (0.1), so a check
 # scores it as its curve will play it; at CartPole-v1's reward threshold (a mean of 475) the run
 # stops learning, set back to the weights that scored, and plays on. The figures, beside the
-# article preset's, are in the README (Figures).
+# article preset's, are in docs/benchmarks.md.
 defaults:
   - cartpole_dqn_article
   - _self_

@@ -14,10 +14,9 @@ agent:
   n_epochs: 20
   gamma: 0.98
   gae_lambda: 0.8
-  lr: 1.0e-3
-  lr_end_fraction: 0.0
-  clip_range: 0.2
-  clip_end_fraction: 0.0
+  # both decayed linearly to 0 over the run's step budget (SB3's linear_schedule)
+  lr: {name: linear, start: 1.0e-3, end: 0.0, horizon: "${runner.steps}"}
+  clip_range: {name: linear, start: 0.2, end: 0.0, horizon: "${runner.steps}"}
   ent_coef: 0.0
 
 runner:

@@ -12,8 +12,7 @@ defaults:
 
 agent:
   n_steps: 32
-  lr: 3.0e-3
-  lr_end_fraction: 0.0
+  lr: {name: linear, start: 3.0e-3, end: 0.0, horizon: "${runner.steps}"}  # to 0 over the step budget
   max_grad_norm: null
   gamma: 0.99
   baseline: true

@@ -17,10 +17,7 @@ agent:
     hidden: [128, 128]
   double: true
   gamma: 0.99
-  lr: 5.0e-4
-  lr_schedule: linear
-  lr_end: 0.0
-  lr_horizon: 300000
+  lr: {name: linear, start: 5.0e-4, end: 0.0, horizon: 300000, unit: updates}
   buffer_size: 400000
   batch_size: 64
   target_update: steps

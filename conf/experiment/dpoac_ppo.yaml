@@ -16,8 +16,7 @@ agent:
   n_epochs: 20
   gamma: 0.99
   gae_lambda: 0.95
-  lr: 3.0e-4
-  lr_end_fraction: 0.0
+  lr: {name: linear, start: 3.0e-4, end: 0.0, horizon: "${runner.steps}"}  # to 0 over the step budget
   clip_range: 0.1
   ent_coef: 0.0
 

@@ -20,7 +20,7 @@ agent:
   gamma: 1.0  # episodic, undiscounted (Sutton and Barto's Mountain Car)
 
 schedule:
-  value: 0.0
+  start: 0.0  # a constant schedule holds its start
 
 runner:
   runs: 20

@@ -28,14 +28,14 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
 import torch
 
 from rl_lab.agents.policy import PolicyAgent, evaluate_actions, normalized, weighted_mean
 from rl_lab.agents.returns import gae
+from rl_lab.kit.optim import RMSprop
 
 
-def a2c_loss(net, obs, action, adv, ret, w, *, normalize: bool, vf_coef: float, ent_coef: float) -> torch.Tensor:
+def a2c_loss(net, obs, action, adv, ret, w, ent_coef=0.0, *, normalize: bool, vf_coef: float) -> torch.Tensor:
     """The A2C loss on each run's rollout (``w``: 1 for a transition, 0 for padding); the batch
     is every argument's last axis: ``(R, B)`` arguments give the ``(R,)`` losses, ``(B,)`` one run's."""
     logp, entropy_B, value = evaluate_actions(net, obs, action)
@@ -48,28 +48,6 @@ def a2c_loss(net, obs, action, adv, ret, w, *, normalize: bool, vf_coef: float, 
     return policy_loss + vf_coef * value_loss - ent_coef * entropy
 
 
-class RunRMSprop:
-    """R independent ``torch.optim.RMSprop`` (no momentum, not centered) on the rows of the
-    flat ``(R, P)`` parameters: ``v <- alpha v + (1 - alpha) g^2``, ``p <- p - lr g / (sqrt(v) + eps)``.
-    Elementwise, so one tensor holds every run; a run that does not step keeps ``p`` and ``v``."""
-
-    def __init__(self, *, params: torch.Tensor, grads: torch.Tensor, alpha: float, eps: float):
-        self.params, self.grads, self.alpha, self.eps = params, grads, alpha, eps
-        self.square_avg = torch.zeros_like(params)
-
-    def step(self, step_R: np.ndarray, lr_R: np.ndarray) -> None:
-        idx = np.flatnonzero(step_R)
-        if idx.size == 0:
-            return
-        sel = torch.as_tensor(idx, device=self.params.device)
-        g, v = self.grads.index_select(0, sel), self.square_avg.index_select(0, sel)
-        v.mul_(self.alpha).addcmul_(g, g, value=1 - self.alpha)
-        lr = torch.as_tensor(lr_R[idx], dtype=self.params.dtype, device=self.params.device).unsqueeze(1)
-        p = self.params.index_select(0, sel).addcdiv_(g * lr, v.sqrt().add_(self.eps), value=-1.0)
-        self.square_avg.index_copy_(0, sel, v)
-        self.params.index_copy_(0, sel, p)
-
-
 class A2C(PolicyAgent):
     """Advantage actor-critic over a categorical policy (Discrete actions) or a diagonal Gaussian
     one (Box); see the module docstring."""
@@ -77,7 +55,7 @@ class A2C(PolicyAgent):
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
         cfg = self.config
-        self.rmsprop = (RunRMSprop(params=self.params, grads=self.grads, alpha=cfg.rms_alpha, eps=cfg.rms_eps)
+        self.rmsprop = (RMSprop(self.params, grads=self.grads, lr=cfg.lr, alpha=cfg.rms_alpha, eps=cfg.rms_eps)
                         if cfg.optimizer == "rmsprop" else None)
 
     def update(self) -> None:
@@ -90,10 +68,10 @@ class A2C(PolicyAgent):
         w = ro["valid"].float()
 
         def loss(net, *args):
-            return a2c_loss(net, *args, normalize=cfg.normalize_advantage, vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
+            return a2c_loss(net, *args, normalize=cfg.normalize_advantage, vf_coef=cfg.vf_coef)
 
-        args = (ro["obs"], ro["action"], adv.reshape(R, M), ret.reshape(R, M), w)
-        step_R, lr_R = (w.sum(dim=1) > 0).cpu().numpy(), self.step_size(cfg.lr, cfg.lr_end_fraction)
+        args = (ro["obs"], ro["action"], adv.reshape(R, M), ret.reshape(R, M), w, self.per_run("ent_coef"))
+        step_R, lr_R = (w.sum(dim=1) > 0).cpu().numpy(), self.scheduled("lr")
         self.gradient_step(loss, args, step_R, lr_R, optimizer=self.rmsprop)
 
     def state_dict(self) -> dict[str, Any]:

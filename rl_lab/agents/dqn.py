@@ -66,8 +66,7 @@ proportional): each run's priorities are a row of one batched sum tree
 runs and minibatch, a loop over the tree's levels only). A minibatch is Schaul's
 stratified draw, from a fourth child stream per run (the other three are as without
 it); each sample's loss is weighted by w_i = (N P(i))^-beta / max_batch w, beta
-annealed from ``agent.per_beta`` to 1 over ``agent.per_beta_steps`` env steps of
-the run; the step's TD errors (computed with the loss, before the Adam step) set
+the schedule ``agent.per_beta`` over the run's env steps (Schaul et al.: 0.4 -> 1); the step's TD errors (computed with the loss, before the Adam step) set
 the samples' new priorities (|delta| + eps)^alpha, and a stored transition gets the
 run's largest priority so far. The weights and TD errors pass through two ``(R, B)``
 tensors of the learner, so ``agent.workers`` computes the same numbers. Without it
@@ -85,12 +84,13 @@ from torch import nn
 
 from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, mlp_parameters, require_discrete
 from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, network_target
-from rl_lab.agents.replay import PrioritizedReplay, annealed_beta
+from rl_lab.agents.replay import PrioritizedReplay
 from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stack_module
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.agents.workers import UpdatePool, update_workers
 from rl_lab.config import DQNConfig
 from rl_lab.numerics import flush_denormals
+from rl_lab.schedules import make_schedule
 
 COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
 SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
@@ -333,6 +333,8 @@ class DQN(ValueBasedAgent):
         self.n_actions = require_discrete(action_space, "dqn")
         self.n_obs = int(np.prod(observation_space.shape))
         self.cfg = config
+        self._lr_schedule = make_schedule(config.lr, "agent.lr")
+        self._beta_schedule = make_schedule(config.per_beta, "agent.per_beta")
         R, C, O = num_runs, config.buffer_size, self.n_obs  # memory: checked before (memory_bytes)
         module = q_module(config, O, self.n_actions)
         try:
@@ -425,11 +427,8 @@ class DQN(ValueBasedAgent):
         return self.learner.losses(s, a, r, s2, term, runs=runs)
 
     def _lr(self, t_R: np.ndarray) -> np.ndarray:
-        """Step size at each run's update number t (0-based)."""
-        c = self.cfg
-        if c.lr_schedule == "linear":
-            return c.lr + (c.lr_end - c.lr) * np.minimum(t_R / c.lr_horizon, 1.0)
-        return np.full(t_R.shape, c.lr)
+        """Step size at each run's update number t (0-based), or at its env steps (``agent.lr.unit``)."""
+        return self._lr_schedule(t_R if self._lr_schedule.unit == "updates" else self.env_steps_R)
 
     def _count_step(self, active_R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """This update's step sizes and Adam step counts; advances the active runs' counts
@@ -478,9 +477,8 @@ class DQN(ValueBasedAgent):
             self._sync_target(mask_R & (self.env_steps_R % self.cfg.target_every == 0))
 
     def per_beta(self, env_steps_R: np.ndarray) -> np.ndarray:
-        """Prioritized replay's beta after ``env_steps_R`` transitions of each run:
-        ``agent.per_beta`` annealed linearly to 1 over ``agent.per_beta_steps``."""
-        return annealed_beta(self.cfg.per_beta, self.cfg.per_beta_steps, env_steps_R)
+        """Prioritized replay's beta after ``env_steps_R`` transitions of each run (``agent.per_beta``)."""
+        return self._beta_schedule(env_steps_R)
 
     def _update(self, u_RB: np.ndarray, active_R: np.ndarray) -> None:
         if self.per is None:

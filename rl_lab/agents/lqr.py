@@ -11,7 +11,7 @@ control of a double inverted pendulum on a cart") weights
 it unsnapped, clipped to ``[-force_max, force_max]``, for the continuous env
 (``force_levels=None``). :class:`LQRAgent` is the same controller as rl-lab's
 ``agent=lqr``, on either action space. How often it balances at each force
-setting: ``python benchmarks/bench_dpoac.py`` (figures in the README).
+setting: ``python benchmarks/bench_dpoac.py`` (figures in docs/benchmarks.md).
 
 >>> from rl_lab.envs.dpoac import DPOACEnv
 >>> env = DPOACEnv()

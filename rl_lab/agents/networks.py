@@ -46,7 +46,7 @@ class NarrowLinear(torch.autograd.Function):
     forward as ``baddbmm``, with autograd's backward of it except for dW: computed as
     ``(dZ^T x)^T`` where autograd computes ``x^T dZ``. For a head of 1 or 2 outputs the
     batched matrix product is several times faster that way round, an (O x B)(B x I) product
-    instead of (I x B)(B x O) (README, Figures: the PPO rows), and on the machine measured there
+    instead of (I x B)(B x O) (docs/benchmarks.md: the PPO rows), and on the machine measured there
     it gave the same bits for every shape tried with O <= 3 (not for O = 4 to 8, hence
     :data:`NARROW_HEAD`). It sums in the kernel's order for that orientation, so another CPU
     may round dW's last bit differently. dX and db are autograd's own operations, except that

@@ -72,6 +72,7 @@ from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, 
                                    sub_params)
 from rl_lab.agents.workers import job_cores, update_workers
 from rl_lab.kit.distributions import entropy, gaussian_split, log_prob
+from rl_lab.schedules import make_schedule
 
 
 LOG_STD_INIT = 0.0  # Stable-Baselines3's log_std_init: every std starts at 1
@@ -367,6 +368,7 @@ class PolicyAgent(Agent):
         # one uniform per rollout cell per epoch; their argsort is the epoch's order
         self._shuffle_u = UniformStreams([ch[2] for ch in children], per_step=cfg.n_steps * envs_per_run, block=64)
         self.env_steps_R = np.zeros(self.num_runs, dtype=np.int64)  # transitions learned from (the schedules' n)
+        self._schedules: dict[str, Any] = {}  # agent.<key> -> its Schedule (:meth:`scheduled`)
         self.updates = 0
         self._new_rollout()
 
@@ -535,14 +537,17 @@ class PolicyAgent(Agent):
         flat.update(value=value * valid, next_value=next_value * valid, logp=logp)
         return flat
 
-    def step_size(self, initial: float, final_fraction: float = 0.0) -> np.ndarray:
-        """A linear decay from ``initial`` to ``initial * final_fraction`` over
-        ``agent.decay_steps`` transitions of each run (Stable-Baselines3's linear_schedule
-        on the progress remaining); constant when decay_steps is null."""
-        if self.config.decay_steps is None:
-            return np.full(self.num_runs, initial)
-        remaining = np.clip(1.0 - self.env_steps_R / self.config.decay_steps, 0.0, 1.0)
-        return initial * (final_fraction + (1.0 - final_fraction) * remaining)
+    def scheduled(self, key: str) -> np.ndarray:
+        """Each run's value of the scheduled setting ``agent.<key>`` (a number or a schedule,
+        rl_lab/schedules.py) at its env steps so far."""
+        if key not in self._schedules:
+            self._schedules[key] = make_schedule(getattr(self.config, key), f"agent.{key}")
+        return self._schedules[key](self.env_steps_R)
+
+    def per_run(self, key: str) -> torch.Tensor:
+        """:meth:`scheduled` as a ``(R,)`` float32 tensor on the agent's device: a loss argument
+        that is one value per run (each run's own entropy weight, clip range)."""
+        return torch.as_tensor(self.scheduled(key), dtype=torch.float32, device=self.device)
 
     def gradient_step(self, loss_fn, args_R: tuple[torch.Tensor, ...], step_R: np.ndarray, lr_R: np.ndarray,
                       optimizer: Any = None) -> dict[str, torch.Tensor]:

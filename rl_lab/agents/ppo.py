@@ -13,9 +13,9 @@ then ``n_epochs`` passes over the rollout in shuffled minibatches of
 
 with r = pi(a|s) / pi_old(a|s), A normalised over the minibatch when
 ``normalize_advantage``, and the value loss optionally clipped around the
-rollout's values (``clip_range_vf``). Step size and clip range decay linearly
-to ``lr_end_fraction`` / ``clip_end_fraction`` of their start over
-``decay_steps`` transitions (SB3's ``linear_schedule``). With ``target_kl``, a
+rollout's values (``clip_range_vf``). Step size and clip range are each a number
+or a schedule over the run's env steps (``agent.lr``, ``agent.clip_range``; SB3's
+``linear_schedule`` is ``{name: linear, start: ..., end: 0.0, horizon: <steps>}``). With ``target_kl``, a
 run whose approximate KL divergence from the rollout's policy,
 mean((r - 1) - log r), passes 1.5 target_kl on a minibatch takes no step on it
 and ends its update there (SB3's rule; CleanRL checks once per epoch). Every
@@ -50,11 +50,11 @@ from rl_lab.agents.workers import UpdatePool
 from rl_lab.agents.returns import gae
 
 
-def ppo_terms(net, obs, action, logp_old, adv, ret, value_old, w, clip, *, normalize: bool, clip_vf: float | None,
-              vf_coef: float, ent_coef: float) -> dict[str, torch.Tensor]:
+def ppo_terms(net, obs, action, logp_old, adv, ret, value_old, w, clip, ent_coef=0.0, *, normalize: bool,
+              clip_vf: float | None, vf_coef: float) -> dict[str, torch.Tensor]:
     """The PPO loss on one minibatch per run (``w``: 1 for a transition, 0 for padding), with its
     parts and the approximate KL divergence of the new policy from the rollout's. Every argument
-    has the batch as its last axis (``obs``: second to last), and ``clip`` one value per run:
+    has the batch as its last axis (``obs``: second to last), ``clip`` and ``ent_coef`` one value per run:
     ``(R, B)`` arguments give ``(R,)`` terms, one per run, ``(B,)`` one run's."""
     logp, entropy_B, value = evaluate_actions(net, obs, action)
     n = w.sum(-1).clamp(min=1.0)
@@ -94,8 +94,7 @@ class PPO(PolicyAgent):
 
     def _terms(self, net, *args):
         cfg = self.config
-        return ppo_terms(net, *args, normalize=cfg.normalize_advantage, clip_vf=cfg.clip_range_vf,
-                         vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
+        return ppo_terms(net, *args, normalize=cfg.normalize_advantage, clip_vf=cfg.clip_range_vf, vf_coef=cfg.vf_coef)
 
     def _kl_passed(self, terms: dict[str, torch.Tensor]) -> np.ndarray:
         # SB3: a minibatch whose KL before its step passes 1.5 target_kl is not stepped on, and
@@ -118,17 +117,16 @@ class PPO(PolicyAgent):
         grid = lambda x: x.reshape(R, T, E)  # noqa: E731 - the (R, T E) cells as the (R, T, E) grid
         adv, ret = gae(grid(ro["reward"].float()), grid(ro["value"]), grid(ro["next_value"]), grid(ro["terminated"]),
                        grid(ro["ended"]), gamma=cfg.gamma, lam=cfg.gae_lambda)
-        # ppo_terms' arguments in its order: the minibatch's cells, then the clip range per run
+        # ppo_terms' arguments in its order: the minibatch's cells, then the clip range and entropy weight per run
         sources = {"obs": ro["obs"], "action": ro["action"], "logp": ro["logp"], "adv": adv.reshape(R, M),
                    "ret": ret.reshape(R, M), "value": ro["value"], "w": ro["valid"].float()}
-        clip = {"clip": torch.as_tensor(self.step_size(cfg.clip_range, cfg.clip_end_fraction), dtype=torch.float32,
-                                        device=self.device)}
+        clip = {key: self.per_run(key) for key in ("clip_range", "ent_coef")}
         batch = min(cfg.batch_size, M)
         if self.workers > 1 and self._pool is None:  # shared copies, then the helpers that see them
             self.learner.share(sources, clip)
             self._pool = UpdatePool(self.learner, num_runs=R, workers=self.workers, batch_size=batch, name="ppo")
         self.learner.load(sources, clip)
-        lr_R = self.step_size(cfg.lr, cfg.lr_end_fraction)
+        lr_R = self.scheduled("lr")
         valid_RM = self.buf["valid"].reshape(R, M)
         going_R = np.ones(R, dtype=bool)  # false once a run's KL passed 1.5 target_kl: its update ends there
         no_t = np.zeros(R)

@@ -109,8 +109,8 @@ def episode_cells(valid_RTE: np.ndarray, ended_RTE: np.ndarray) -> tuple[np.ndar
     return finished, valid_RTE & (next_end == T)
 
 
-def reinforce_loss(net, obs, action, ret, w, *, baseline: bool, normalize: bool, vf_coef: float,
-                   ent_coef: float) -> torch.Tensor:
+def reinforce_loss(net, obs, action, ret, w, ent_coef=0.0, *, baseline: bool, normalize: bool,
+                   vf_coef: float) -> torch.Tensor:
     """The REINFORCE loss on each run's learnable cells (``w``: 1 for a cell of a finished
     episode, 0 for padding). The batch is every argument's last axis (``obs``: second to
     last): ``(R, B)`` arguments give the ``(R,)`` losses, ``(B,)`` one run's."""
@@ -180,11 +180,11 @@ class REINFORCE(PolicyAgent):
 
         def loss(net, *args):
             return reinforce_loss(net, *args, baseline=cfg.baseline, normalize=cfg.normalize_returns,
-                                  vf_coef=cfg.vf_coef, ent_coef=cfg.ent_coef)
+                                  vf_coef=cfg.vf_coef)
 
         step_R = (b["w"].sum(dim=1) > 0).cpu().numpy()  # a run with no finished episode takes no step
-        self.gradient_step(loss, (b["obs"], b["action"], b["ret"], b["w"]), step_R,
-                           self.step_size(cfg.lr, cfg.lr_end_fraction))
+        self.gradient_step(loss, (b["obs"], b["action"], b["ret"], b["w"], self.per_run("ent_coef")), step_R,
+                           self.scheduled("lr"))
 
     # ------------------------------------------------------------ state
     def checkpoint_state(self) -> dict[str, Any]:

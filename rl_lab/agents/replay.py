@@ -9,7 +9,7 @@ Schaul, Quan, Antonoglou and Silver 2016, "Prioritized Experience Replay"
 with N the run's filled slots, a new transition stored at the largest priority
 the run has had so far (1 before any), the priorities of a minibatch's
 transitions set from the TD errors of the learning step that used them, and
-beta annealed linearly from its start to 1 (:func:`annealed_beta`).
+beta a schedule over the run's env steps (``agent.per_beta``, rl_lab/schedules.py).
 
 **Layout.** The trees of all R runs are the rows of one float64 ``(R, 2 P)``
 array, P the capacity rounded up to a power of two: node 1 is a run's total,
@@ -37,11 +37,6 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-
-
-def annealed_beta(beta0: float, steps: int, n_R: np.ndarray) -> np.ndarray:
-    """beta after ``n_R`` env steps of each run: beta0 + (1 - beta0) min(n / steps, 1)."""
-    return beta0 + (1.0 - beta0) * np.minimum(np.asarray(n_R, dtype=np.float64) / steps, 1.0)
 
 
 class PrioritizedReplay:

@@ -53,12 +53,12 @@ class SAC(OffPolicyAgent):
         self.actor_p = self.actor.init_flat(self.stream(0))
         self.critic_p = self.critics.init_flat(self.stream(1))
         self.target_p = self.critic_p.clone()
-        self.actor_opt = Adam(self.actor_p, lr=cfg.lr, net=self.actor)
-        self.critic_opt = Adam(self.critic_p, lr=cfg.lr, net=self.critics)
+        self.actor_opt = Adam(self.actor_p, lr=cfg.lr, clock=self.clock, net=self.actor)
+        self.critic_opt = Adam(self.critic_p, lr=cfg.lr, clock=self.clock, net=self.critics)
         self.auto_alpha = cfg.ent_coef == "auto"
         alpha0 = cfg.ent_coef_init if self.auto_alpha else float(cfg.ent_coef)
         self.log_alpha = torch.full((R, 1), math.log(alpha0), device=self.device)
-        self.alpha_opt = Adam(self.log_alpha, lr=cfg.lr)
+        self.alpha_opt = Adam(self.log_alpha, lr=cfg.lr, clock=self.clock)
         self.target_entropy = -float(A) if cfg.target_entropy is None else float(cfg.target_entropy)
         self.views = {name: net.views(p) for name, net, p in
                       (("actor", self.actor, self.actor_p), ("critic", self.critics, self.critic_p),

@@ -50,8 +50,8 @@ class TD3(OffPolicyAgent):
                            n=cfg.n_critics), num_runs=R, device=self.device)
         self.actor_p, self.critic_p = self.actor.init_flat(self.stream(0)), self.critics.init_flat(self.stream(1))
         self.actor_target_p, self.critic_target_p = self.actor_p.clone(), self.critic_p.clone()
-        self.actor_opt = Adam(self.actor_p, lr=cfg.lr, net=self.actor)
-        self.critic_opt = Adam(self.critic_p, lr=cfg.lr, net=self.critics)
+        self.actor_opt = Adam(self.actor_p, lr=cfg.lr, clock=self.clock, net=self.actor)
+        self.critic_opt = Adam(self.critic_p, lr=cfg.lr, clock=self.clock, net=self.critics)
         self.views = {name: net.views(p) for name, net, p in
                       (("actor", self.actor, self.actor_p), ("actor_target", self.actor, self.actor_target_p),
                        ("critic", self.critics, self.critic_p), ("critic_target", self.critics, self.critic_target_p))}

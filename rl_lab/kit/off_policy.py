@@ -90,6 +90,10 @@ class OffPolicyAgent(Agent):
         self._acted: tuple[np.ndarray, np.ndarray] | None = None  # (env actions, the policy's [-1, 1] actions)
 
     # ------------------------------------------------------------ streams and units
+    def clock(self) -> np.ndarray:
+        """Each run's env steps so far: the counter of a schedule in unit ``steps``."""
+        return self.env_steps_R
+
     def stream(self, i: int) -> list[np.random.Generator]:
         """Child generator ``i`` (< ``n_streams``) of every run: an algorithm's own stream."""
         return [c[2 + i] for c in self._children]

@@ -88,7 +88,7 @@ closed-loop episode within 1e-4 of a DOP853 reference (``rtol = atol =
 pointwise bound exists for any pair of integrators: a difference in the last
 digits eventually flips one push, and the trajectories part (both stay
 balanced). ``python benchmarks/bench_dpoac.py --accuracy`` prints the
-deviations and the energy drift of free swinging; the README's DPOAC section
+deviations and the energy drift of free swinging; docs/guide/environments.md's DPOAC section
 lists them.
 """
 
