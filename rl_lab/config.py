@@ -612,6 +612,12 @@ class SACConfig(OffPolicyActorCriticConfig):
     ent_coef_init: float = field(1.0, gt=0.0)  # alpha at the start with ent_coef=auto (SB3's "auto_1.0")
     target_entropy: Optional[float] = None  # the entropy alpha is tuned towards; null: -dim(A), as the paper
     target_update_interval: int = field(1, ge=1)  # gradient steps between Polyak updates of the target critics
+    # gSDE (Raffin et al. 2021, SB3's use_sde): explore by noise latent @ M, a state-dependent Gaussian
+    use_sde: bool = field(False, choices=(True, False))
+    # vector steps between redraws of the exploration matrices; -1 (or 0): only at each round of train_freq steps
+    sde_sample_freq: int = field(-1, ge=-1)
+    log_std_init: float = -3.0  # gSDE: the initial log std of M's entries (SB3's SAC actor default)
+    clip_mean: float = field(2.0, ge=0.0)  # gSDE: the mean clipped to [-clip_mean, clip_mean] before tanh (0: none)
 
     def check(self) -> list[tuple[str, str]]:
         ent = self.ent_coef

@@ -43,9 +43,12 @@ def test_squashed_gaussian_log_prob_is_torchs_tanh_transformed_normal():
     assert torch.isfinite(tail).all() and tail.item() > 40
 
 
-def plain_sac_step(actor, critics, target, log_alpha, b, z, *, gamma, tau, lr, target_entropy):
-    """One run's SB3 SAC gradient step, from the equations (torch.distributions for the policy)."""
+def plain_sac_step(actor, critics, target, log_alpha, b, z, *, gamma, tau, lr, target_entropy, policy=None):
+    """One run's SB3 SAC gradient step, from the equations (torch.distributions for the policy;
+    ``policy(actor, obs, noise) -> (action, logp)`` in place of the squashed diagonal Gaussian)."""
     def sample(obs, noise):
+        if policy is not None:
+            return policy(actor, obs, noise)
         mean, log_std = actor(obs).chunk(2, dim=-1)
         std = log_std.clamp(-20, 2).exp()
         u = mean + std * noise
