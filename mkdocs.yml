@@ -55,6 +55,7 @@ nav:
       - Callbacks: guide/callbacks.md
       - Environments: guide/environments.md
       - Agents: guide/agents.md
+      - The algorithm kit: guide/kit.md
       - Plugins: guide/plugins.md
   - Reference:
       - Configuration: reference/configuration.md

@@ -9,7 +9,7 @@
    env steps; env steps per second summed over runs. Run in a fresh process
    per core count (1 and 2; the CLI gives a lone job all cores): on 1 core
    one process; on 2 the default ``agent.workers`` shares the gradient step
-   with a helper process, half the runs each (rl_lab/agents/workers.py).
+   with a helper process, half the runs each (rl_lab/batched/workers.py).
    The helper's start is inside the measured time.
 3. The ratio, and the update step's achieved GFLOP/s (learn() on a full replay
    buffer, FLOPs counted from the layer sizes) against the machine's measured
@@ -33,7 +33,7 @@
                                    [--command-episodes 300]
 
 ``--backprop`` times ``agent.backprop=auto`` (the preset's ReLU MLP on the
-hand-written batched forward/backward, rl_lab/agents/stacked.py ReluMLPStack)
+hand-written batched forward/backward, rl_lab/batched/stacked.py ReluMLPStack)
 and ``agent.backprop=autograd`` (the generic torch.func path every other
 network takes) in the same call.
 """

@@ -1,6 +1,6 @@
 """What one numpy ufunc costs at the batch sizes of a few runs, by the kind of its operands.
 
-rl_lab/numerics.py makes an expression's constants arrays of the shape they meet; this prints
+rl_lab/batched/numerics.py makes an expression's constants arrays of the shape they meet; this prints
 why: the same multiplication with a second operand of the same shape and dtype (the
 reference, measured in the same invocation), a Python float, a per-dimension row that
 broadcasts, and an operand of another dtype, each as a ratio to the reference.

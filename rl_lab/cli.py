@@ -189,7 +189,7 @@ def limit_threads(requested: int | None, cap: int | None = None) -> int:
     """
     threads = job_threads(requested)
     # the cores before the cap: agents that use them as processes (agent.workers) read it
-    os.environ["RL_LAB_JOB_CORES"] = str(threads)  # rl_lab.agents.workers.JOB_CORES_ENV (not imported: torch)
+    os.environ["RL_LAB_JOB_CORES"] = str(threads)  # rl_lab.batched.workers.JOB_CORES_ENV (not imported: torch)
     if requested is None and cap is not None:
         threads = min(threads, cap)
     for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):

@@ -446,7 +446,7 @@ class DQNConfig(AgentConfig):
     adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default)
     buffer_size: int = field(10_000, ge=1)  # replay capacity per run (the article: 10,000)
     batch_size: int = field(32, ge=1)  # minibatch per gradient step; updates start once the buffer holds one
-    # prioritized replay (Schaul et al. 2016, proportional; rl_lab/agents/replay.py): P(i) ~ (|delta_i| + eps)^alpha,
+    # prioritized replay (Schaul et al. 2016, proportional; rl_lab/kit/prioritized.py): P(i) ~ (|delta_i| + eps)^alpha,
     # each sample's loss weighted by (N P(i))^-beta / the minibatch's largest
     prioritized: bool = False  # prioritized replay on; false: uniform sampling (the article's)
     per_alpha: float = field(0.6, ge=0.0)  # prioritized: priority exponent alpha (0: uniform); Schaul et al.: 0.6
@@ -459,7 +459,7 @@ class DQNConfig(AgentConfig):
     target_every: int = field(20, ge=1)  # the article: every 20 episodes
     tau: float = field(1.0, gt=0.0, le=1.0)  # 1: copy; < 1: soft (Polyak) update target <- tau online + (1-tau) target
     device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of networks and replay (the env stays numpy)
-    # processes sharing the gradient step, each with its share of the runs (rl_lab/agents/workers.py);
+    # processes sharing the gradient step, each with its share of the runs (rl_lab/batched/workers.py);
     # null: the job's threads (a lone CLI job: all cores) with >= 4 runs each, on CPU; 1: this process only
     workers: Optional[int] = field(None, ge=1)
 
@@ -487,7 +487,7 @@ class DQNConfig(AgentConfig):
 
 @dataclass
 class PolicyConfig(AgentConfig):
-    """What the policy-gradient agents share (rl_lab/agents/policy.py); defaults are Stable-Baselines3's."""
+    """What the policy-gradient agents share (rl_lab/kit/on_policy.py); defaults are Stable-Baselines3's."""
 
     # actor and critic, each a Hydra `_target_` module built with n_inputs and n_outputs filled in
     # (the critic's n_outputs is 1); SB3's default policy: 2 x 64 tanh
@@ -529,7 +529,7 @@ class PPOConfig(PolicyConfig):
     clip_range_vf: Optional[float] = field(None, gt=0.0)  # clip the value around the rollout's (null: no clip)
     # a run's update stops at the first minibatch whose approximate KL passes 1.5 target_kl, as SB3 (null: never)
     target_kl: Optional[float] = field(None, gt=0.0)
-    # processes sharing each minibatch's gradient step, each with its share of the runs (rl_lab/agents/workers.py);
+    # processes sharing each minibatch's gradient step, each with its share of the runs (rl_lab/batched/workers.py);
     # null: the job's cores (a lone CLI job: all) with >= 4 runs each, on CPU; 1: this process only
     workers: Optional[int] = field(None, ge=1)
 

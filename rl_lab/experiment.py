@@ -221,7 +221,7 @@ def with_shard_count(cfg: RLLabConfig) -> RLLabConfig:
     """The config with ``runner.shards`` as a number (``null``: auto, see :func:`rl_lab.shards.shard_count`)."""
     cores = None
     if cfg.runner.shards is None:  # only auto needs the job's cores (torch's count outside the CLI)
-        from rl_lab.agents.workers import job_cores
+        from rl_lab.batched.workers import job_cores
 
         cores = job_cores()
     shards, why = shard_count(cfg, cores)

@@ -72,7 +72,7 @@ def test_a2c_learns_batch_invariant_and_resumes_bit_identically(tmp_path):
 
 
 def test_a_shared_trunk_is_one_network_with_the_value_as_its_last_output(tmp_path):
-    from rl_lab.agents.policy import SharedActorCritic
+    from rl_lab.kit.actor_critic import SharedActorCritic
     from rl_lab.saving import save_agents
 
     built = small("agent.share_trunk=true", runs=2)

@@ -1,4 +1,4 @@
-"""agent.workers: helper processes that share DQN's gradient step (rl_lab/agents/workers.py).
+"""agent.workers: helper processes that share DQN's gradient step (rl_lab/batched/workers.py).
 
 The numbers must not depend on how many processes computed them; a helper's
 failure must surface in the main process; bad settings are refused by key."""
@@ -88,7 +88,7 @@ class RowCounter:
 def test_the_pool_runs_any_run_range_step_handed_to_its_forked_helpers():
     """workers.py knows no agent: the learner object itself reaches the forked helper, whose
     writes to its shared tensors are seen here, and the losses of its share come back."""
-    from rl_lab.agents.workers import UpdatePool
+    from rl_lab.batched.workers import UpdatePool
 
     R, B = 6, 3
     alone, shared = RowCounter(R), RowCounter(R)

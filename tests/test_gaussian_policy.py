@@ -15,7 +15,8 @@ from gymnasium.vector import SyncVectorEnv
 
 from rl_lab.agents.a2c import A2C
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, require_discrete
-from rl_lab.agents.policy import ActorCritic, PolicyAgent, evaluate_actions, policy_output
+from rl_lab.kit.actor_critic import ActorCritic, policy_output
+from rl_lab.kit.on_policy import OnPolicyAgent, evaluate_actions
 from rl_lab.agents.ppo import PPO
 from rl_lab.agents.reinforce import REINFORCE
 from rl_lab.config import A2CConfig, PPOConfig, ReinforceConfig
@@ -149,7 +150,7 @@ def test_the_env_steps_clipped_actions_and_the_loss_sees_the_unclipped_sample():
     update, loss_fn = agent.update, agent.learner.loss_fn
 
     def recording_update():
-        rollout = {k: v.copy() for k, v in agent.buf.items()}
+        rollout = {k: v.copy() for k, v in agent.rollout.data.items()}
         seen.append({"buf": rollout, "ro": agent.rollout_tensors(), "params": agent.params.clone(), "args": []})
         update()
 
@@ -309,7 +310,7 @@ def test_each_agent_runs_on_pendulum_with_finite_numbers(name, cfg, one_torch_th
 # ------------------------------------------------------------------ spaces
 def test_the_spaces_a_policy_agent_accepts():
     assert Agent.action_spaces == ("discrete",)
-    assert PolicyAgent.action_spaces == PPO.action_spaces == ("discrete", "box")
+    assert OnPolicyAgent.action_spaces == PPO.action_spaces == ("discrete", "box")
     with pytest.raises(ValueError, match=r"acts in Discrete and 1-D Box action spaces; env's action space is Box"):
         box_agent(space=gymnasium.spaces.Box(-1.0, 1.0, (2, 2), np.float32))
     with pytest.raises(ValueError, match="infinite bounds"):
@@ -329,7 +330,7 @@ def test_a_box_rollout_stores_what_learn_got():
     action = np.array([[[3.0, -4.0], [0.5, 0.25]], [[-1.5, 9.0], [0.0, 1.0]]], np.float32)
     one = np.ones((2, 2), bool)
     agent.learn(Transitions(obs, action, np.zeros((2, 2)), obs, ~one, ~one, one))
-    np.testing.assert_array_equal(agent.buf["action"][:, 0], action)
+    np.testing.assert_array_equal(agent.rollout.data["action"][:, 0], action)
 
 
 def test_scale_actions_maps_the_policys_unit_box_onto_the_envs_bounds():
@@ -346,4 +347,4 @@ def test_scale_actions_maps_the_policys_unit_box_onto_the_envs_bounds():
     np.testing.assert_allclose(a_scaled, 30.0 * a_plain, rtol=1e-6)
     np.testing.assert_allclose(scaled.greedy(obs), 30.0 * plain.greedy(obs), rtol=1e-6)
     scaled.learn(Transitions(obs, a_scaled, np.ones(2), obs, np.zeros(2, bool), np.zeros(2, bool), np.ones(2, bool)))
-    np.testing.assert_allclose(scaled.buf["action"][:, 0, 0], a_plain, rtol=1e-6)
+    np.testing.assert_allclose(scaled.rollout.data["action"][:, 0, 0], a_plain, rtol=1e-6)

@@ -1,4 +1,4 @@
-"""Prioritized experience replay (agent.prioritized; rl_lab/agents/replay.py): probabilities,
+"""Prioritized experience replay (agent.prioritized; rl_lab/kit/prioritized.py): probabilities,
 importance weights, priority updates, max priority, beta annealing, sampling frequencies,
 reproducibility and resume, per-run independence, agent.workers."""
 
@@ -12,7 +12,7 @@ from scipy import stats
 
 from rl_lab.agents.base import Transitions
 from rl_lab.agents.dqn import DQN
-from rl_lab.agents.replay import PrioritizedReplay
+from rl_lab.kit.prioritized import PrioritizedReplay
 from rl_lab.config import ConfigError, DQNConfig
 from rl_lab.experiment import build
 from rl_lab.runner import Runner

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from rl_lab.agents.policy import ActorCritic
+from rl_lab.kit.actor_critic import ActorCritic
 from rl_lab.agents.ppo import ppo_loss
 from rl_lab.experiment import build
 from rl_lab.runner import Runner

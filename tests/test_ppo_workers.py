@@ -1,5 +1,5 @@
 """agent.workers for PPO: each minibatch's gradient step shared between processes by runs
-(rl_lab/agents/policy.py MinibatchStep, rl_lab/agents/workers.py UpdatePool).
+(rl_lab/kit/on_policy.py MinibatchStep, rl_lab/batched/workers.py UpdatePool).
 
 The numbers must not depend on how the runs are split, a one-run share included (a
 batch of one run rounds otherwise), nor on whether a helper computed them."""

@@ -214,3 +214,9 @@ def test_with_and_without_baseline_both_learn(baseline, one_torch_thread):
     assert moved == baseline  # the critic is trained only as a baseline
     actor = built.agent.torch_state_dict(0)
     assert any(k.startswith("actor.") for k in actor)
+
+
+def test_a_packed_batch_is_padded_in_whole_blocks():
+    from rl_lab.batched.numerics import PACK, padded_length
+
+    assert PACK == 64 and [padded_length(m) for m in (1, 64, 65, 130)] == [64, 64, 128, 192]

@@ -30,7 +30,7 @@ def runner_bytes(built, episodes):
     (("agent=tabular_q",), lambda a: a.q_RSA.nbytes + a._explore._buf.nbytes),
     (("agent=dqn", "agent.workers=1"),
      lambda a: a.replay.nbytes + a._sample._buf.nbytes + sum(t.nbytes for t in (a.online, a.target, a.adam_m, a.adam_v, a.grad))),
-    (("agent=ppo",), lambda a: sum(v.nbytes for v in a.buf.values()) + a._shuffle_u._buf.nbytes
+    (("agent=ppo",), lambda a: sum(v.nbytes for v in a.rollout.data.values()) + a._shuffle_u._buf.nbytes
      + sum(t.nbytes for t in (a.params, a.grads, a.exp_avg, a.exp_avg_sq))),
 ])
 def test_the_estimate_covers_the_big_arrays_and_is_near_them(overrides, arrays):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from rl_lab.agents.returns import discounted_returns, gae, n_step_targets
+from rl_lab.kit.returns import discounted_returns, gae, n_step_targets
 
 GAMMA, LAM = 0.9, 0.8
 

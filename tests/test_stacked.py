@@ -1,4 +1,4 @@
-"""The batched layer (rl_lab/agents/stacked.py): R runs of any nn.Module against R plain
+"""The batched layer (rl_lab/batched/stacked.py): R runs of any nn.Module against R plain
 modules with R plain torch.optim.Adam, per-run init, clipping and state, and the
 hand-written ReLU MLP path against the generic one."""
 
@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from rl_lab.agents.networks import MLP, QNetwork, build_network
-from rl_lab.agents.stacked import ReluMLPStack, StackedAdam, StackedModule, clip_grad_norm_, stack_module
+from rl_lab.batched.stacked import ReluMLPStack, StackedAdam, StackedModule, clip_grad_norm_, stack_module
 from rl_lab.config import ConfigError
 
 R = 3
@@ -326,8 +326,8 @@ class TanhMLPByVmap(MLP):
 
 
 def test_stacked_forward_is_used_for_exactly_the_classes_that_define_it():
-    from rl_lab.agents.policy import ActorCritic
-    from rl_lab.agents.stacked import has_stacked_forward
+    from rl_lab.kit.actor_critic import ActorCritic
+    from rl_lab.batched.stacked import has_stacked_forward
 
     assert has_stacked_forward(MLP(4, 2, hidden=[8]))
     assert not has_stacked_forward(TanhMLPByVmap(4, 2, hidden=[8]))  # its forward is not MLP's

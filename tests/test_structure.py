@@ -48,4 +48,5 @@ def test_the_layers_point_one_way():
         assert "rl_lab.runner" not in graph[m], m
     assert not {n for n in graph["rl_lab.tracking"] if n.startswith(("rl_lab.callbacks", "rl_lab.runner"))}
     for m in (m for m in mods if m.startswith("rl_lab.kit.")):
-        assert not {n for n in graph[m] if n in ("rl_lab.agents.sac", "rl_lab.agents.td3", "rl_lab.runner")}, m
+        algorithms = {f"rl_lab.agents.{a}" for a in ("sac", "td3", "dqn", "ppo", "a2c", "reinforce")}
+        assert not {n for n in graph[m] if n in algorithms | {"rl_lab.runner"}}, m

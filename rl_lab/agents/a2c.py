@@ -21,7 +21,7 @@ Adam (``agent.optimizer=adam``).
 The policy is categorical over a ``Discrete`` space and, over a ``Box``, a
 diagonal Gaussian with a learned state-independent log-std, ``log pi`` being
 that of the unclipped sample (the runner clips what it steps the env with;
-:mod:`rl_lab.agents.policy`), as SB3's A2C on Box actions.
+:mod:`rl_lab.kit.on_policy`), as SB3's A2C on Box actions.
 """
 
 from __future__ import annotations
@@ -30,8 +30,8 @@ from typing import Any
 
 import torch
 
-from rl_lab.agents.policy import PolicyAgent, evaluate_actions, normalized, weighted_mean
-from rl_lab.agents.returns import gae
+from rl_lab.kit.on_policy import OnPolicyAgent, evaluate_actions, normalized, weighted_mean
+from rl_lab.kit.returns import gae
 from rl_lab.kit.optim import RMSprop
 
 
@@ -48,7 +48,7 @@ def a2c_loss(net, obs, action, adv, ret, w, ent_coef=0.0, *, normalize: bool, vf
     return policy_loss + vf_coef * value_loss - ent_coef * entropy
 
 
-class A2C(PolicyAgent):
+class A2C(OnPolicyAgent):
     """Advantage actor-critic over a categorical policy (Discrete actions) or a diagonal Gaussian
     one (Box); see the module docstring."""
 

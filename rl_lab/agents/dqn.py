@@ -25,7 +25,7 @@ plus a Huber loss, soft (Polyak) target updates and a linear step-size decay.
 (``agent.network``, a Hydra ``_target_``; the default is the article's 2 x 128
 ReLU :class:`~rl_lab.agents.networks.MLP`). The agent keeps R copies of its
 parameters in one flat ``(R, P)`` tensor on the batched layer of
-:mod:`rl_lab.agents.stacked`, so a step costs a handful of kernels whatever R
+:mod:`rl_lab.batched.stacked`, so a step costs a handful of kernels whatever R
 is. A plain ReLU MLP runs the layer's hand-written batched forward and
 backward (``ReluMLPStack``, one ``baddbmm`` per layer); any other network runs
 ``torch.func`` (vmap over the runs + grad) with the same numbers up to float
@@ -38,9 +38,9 @@ parameters, moments and step count bit for bit. ``agent.max_grad_norm`` clips
 each run's gradient norm on its own.
 
 **Processes.** :class:`Learner` is the gradient step for a range of runs (the
-``step`` that :class:`rl_lab.agents.workers.RunRangeStep` asks for). With
+``step`` that :class:`rl_lab.batched.workers.RunRangeStep` asks for). With
 ``agent.workers`` > 1 its tensors live in shared memory and the forked helper
-processes of :class:`rl_lab.agents.workers.UpdatePool` run it on their share
+processes of :class:`rl_lab.batched.workers.UpdatePool` run it on their share
 of the runs at the same time as this one; the numbers do not change. A run
 whose loss is not finite takes no step and is reported (``DivergenceError``);
 the other runs step as usual, so no run's trajectory depends on another's
@@ -62,7 +62,7 @@ at 32 of up to 10,000 the difference is a duplicate in ~5% of batches).
 
 **Prioritized replay** (``agent.prioritized``; Schaul et al. 2016, https://arxiv.org/abs/1511.05952,
 proportional): each run's priorities are a row of one batched sum tree
-(:class:`rl_lab.agents.replay.PrioritizedReplay`, numpy float64, vectorised over
+(:class:`rl_lab.kit.prioritized.PrioritizedReplay`, numpy float64, vectorised over
 runs and minibatch, a loop over the tree's levels only). A minibatch is Schaul's
 stratified draw, from a fourth child stream per run (the other three are as without
 it); each sample's loss is weighted by w_i = (N P(i))^-beta / max_batch w, beta
@@ -84,12 +84,14 @@ from torch import nn
 
 from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, mlp_parameters, require_discrete
 from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, network_target
-from rl_lab.agents.replay import PrioritizedReplay
-from rl_lab.agents.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stack_module
 from rl_lab.agents.value_based import ValueBasedAgent
-from rl_lab.agents.workers import UpdatePool, update_workers
+from rl_lab.batched.numerics import flush_denormals
+from rl_lab.batched.regression import q_regression
+from rl_lab.batched.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stack_module
+from rl_lab.batched.workers import UpdatePool, update_workers
 from rl_lab.config import DQNConfig
-from rl_lab.numerics import flush_denormals
+from rl_lab.kit.prioritized import PrioritizedReplay
+from rl_lab.kit.target import hard_copy_, polyak_
 from rl_lab.schedules import make_schedule
 
 COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
@@ -122,7 +124,7 @@ class Learner:
     """DQN's gradient step for a range of runs, on the agent's ``(R, ...)`` tensors:
     parameters, Adam's moments and step counts, and the replay buffer. It holds no
     counters of its own (the agent passes each step's step sizes and Adam's t), so it
-    is a :class:`rl_lab.agents.workers.RunRangeStep`: a forked helper process
+    is a :class:`rl_lab.batched.workers.RunRangeStep`: a forked helper process
     (``agent.workers``) runs this same object on the same tensors in shared memory
     for its share of the runs."""
 
@@ -162,15 +164,6 @@ class Learner:
             q_next = q_next_RBA.max(dim=-1).values
         return r + self.cfg.gamma * (1.0 - term) * q_next
 
-    @staticmethod
-    def td_error(q_RBA: torch.Tensor, a: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-        """Q(s, a) - y per sample, ``(R, B)``."""
-        return q_RBA.gather(-1, a.unsqueeze(-1)).squeeze(-1) - y
-
-    def td_loss(self, q_RBA: torch.Tensor, a: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Per-sample losses ``(R, B)`` of Q(s, a) against y, and their slope in Q(s, a)."""
-        return self.loss_of_td(self.td_error(q_RBA, a, y))
-
     def loss_of_td(self, td: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-sample losses of the TD errors ``td``, and their slope in Q(s, a)."""
         if self.cfg.loss == "huber":  # 0.5 td^2 within delta, delta (|td| - delta/2) beyond; slope clip(td)
@@ -184,29 +177,26 @@ class Learner:
         """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of
         those runs with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the
         stacked loss is the sum of the per-run means: no 1/R, no cross terms), each run's
-        clipped to ``agent.max_grad_norm`` if set.
+        clipped to ``agent.max_grad_norm`` if set (:func:`rl_lab.batched.regression.q_regression`).
 
         ``runs``: None for all R; a ``slice`` of rows (views, written in place); or
         indices, whose parameters are gathered and gradient rows scattered back.
         ``weights`` ``(n, B)`` (prioritized replay's importance weights): each run's loss is
         the mean of weight x per-sample loss, and the TD errors go to those runs' rows of
         ``per_td``."""
-        if weights is not None:
-            return self._weighted_losses(s, a, r, s2, term, runs, weights)
         with torch.no_grad():
             gathered, online, target, grad = self._rows(runs)
             y = self.targets(r, s2, term, online, target)
-            if self.net.hand:
-                loss_R = self._hand_losses(online, grad, s, a, y)
-            else:
-                def loss_fn(net, s_B, a_B, y_B):  # one run's mean TD loss; the stack vmaps it over runs
-                    return self.td_loss(net(s_B), a_B, y_B)[0].mean()
-
-                loss_R, _ = self.net.value_and_grad(online, loss_fn, s, a, y, grad_RP=grad)
+            loss_R, td = q_regression(self.net, online, grad, s, a, y, self.loss_of_td, weights)
             if self.cfg.max_grad_norm is not None:
                 clip_grad_norm_(self.net, grad, self.cfg.max_grad_norm)
             if gathered:
                 self.grad.index_copy_(0, runs, grad)
+            if td is not None:
+                if gathered:
+                    self.per_td.index_copy_(0, runs, td)
+                else:
+                    self.per_td[slice(None) if runs is None else runs] = td
             return loss_R
 
     def _rows(self, runs: slice | torch.Tensor | None):
@@ -231,45 +221,8 @@ class Learner:
             cache[(lo, hi)] = rows
         return cache[(lo, hi)]
 
-    def _weighted_losses(self, s, a, r, s2, term, runs, weights) -> torch.Tensor:
-        """:meth:`losses` with importance weights (a separate path, so the unweighted one stays as it was)."""
-        with torch.no_grad():
-            gathered, online, target, grad = self._rows(runs)
-            y = self.targets(r, s2, term, online, target)
-            if self.net.hand:
-                p = self.net.views(online)
-                q_RBA, hs = self.net.forward_cached(p, s)
-                td = self.td_error(q_RBA, a, y)
-                per_sample, dtd = self.loss_of_td(td)
-                dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (weights * dtd / s.shape[1]).unsqueeze(-1))
-                self.net.backward(p, hs, dq, self.net.views(grad))
-                loss_R = (weights * per_sample).mean(dim=1)
-            else:
-                def loss_fn(net, s_B, a_B, y_B, w_B):  # one run's weighted mean TD loss
-                    return (w_B * self.td_loss(net(s_B), a_B, y_B)[0]).mean()
-
-                loss_R, _ = self.net.value_and_grad(online, loss_fn, s, a, y, weights, grad_RP=grad)
-                td = self.td_error(self.net.forward(self.net.views(online), s), a, y)
-            if self.cfg.max_grad_norm is not None:
-                clip_grad_norm_(self.net, grad, self.cfg.max_grad_norm)
-            if gathered:
-                self.grad.index_copy_(0, runs, grad)
-                self.per_td.index_copy_(0, runs, td)
-            else:
-                self.per_td[slice(None) if runs is None else runs] = td
-            return loss_R
-
-    def _hand_losses(self, online, grad, s, a, y) -> torch.Tensor:
-        # d loss / d Q(s, a) by hand, then ReluMLPStack.backward (no autograd graph)
-        p = self.net.views(online)
-        q_RBA, hs = self.net.forward_cached(p, s)
-        per_sample, dtd = self.td_loss(q_RBA, a, y)
-        dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / s.shape[1]).unsqueeze(-1))
-        self.net.backward(p, hs, dq, self.net.views(grad))
-        return per_sample.mean(dim=1)
-
     def adam(self, lo: int, hi: int, step_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray) -> None:
-        """One Adam step (:class:`rl_lab.agents.stacked.StackedAdam`) for the runs of
+        """One Adam step (:class:`rl_lab.batched.stacked.StackedAdam`) for the runs of
         ``[lo, hi)`` where ``step_R``, at step sizes ``lr_R``, reaching step counts
         ``t_R``; the others keep their parameters, moments and step counts bit for bit."""
         self.optimizer.step(step_R, lr_R, t_R, lo=lo, hi=hi)
@@ -353,7 +306,7 @@ class DQN(ValueBasedAgent):
         self.replay = torch.zeros(R * C, self.width, device=self.device)
         tensors = {name: getattr(self, name) for name in Learner.TENSORS}
         self.per, self._per_sample = None, None
-        if config.prioritized:  # the priorities (rl_lab/agents/replay.py), their stream, the step's weights and TD errors
+        if config.prioritized:  # the priorities (rl_lab/kit/prioritized.py), their stream, the step's weights and TD errors
             self.per = PrioritizedReplay(R, C, alpha=config.per_alpha, eps=config.per_eps)
             self._per_sample = UniformStreams([ch[3] for ch in children], per_step=config.batch_size, block=SAMPLE_BLOCK)
             tensors |= {name: torch.zeros(R, config.batch_size, device=self.device) for name in Learner.PER_TENSORS}
@@ -363,7 +316,7 @@ class DQN(ValueBasedAgent):
                 t.share_memory_()
         self.net.keep_views(self.online, self.target, self.grad)  # after share_memory_: views of the final storage
         self.learner = Learner(config, self.net, tensors)
-        self._pool = None  # the helper processes, started at the first update (rl_lab.agents.workers)
+        self._pool = None  # the helper processes, started at the first update (rl_lab.batched.workers)
         self._loss_R = np.full(R, np.nan)
         self.pos_R = np.zeros(R, dtype=np.int64)  # next slot to write
         self.size_R = np.zeros(R, dtype=np.int64)  # filled slots
@@ -450,12 +403,11 @@ class DQN(ValueBasedAgent):
     def _sync_target(self, runs_R: np.ndarray) -> None:
         if not runs_R.any():
             return
+        mask = torch.as_tensor(runs_R, device=self.device)
         if self.cfg.tau == 1.0:
-            idx = torch.as_tensor(np.flatnonzero(runs_R), device=self.device)
-            self.target.index_copy_(0, idx, self.online.index_select(0, idx))
-        else:  # Polyak: theta^- <- tau theta + (1 - tau) theta^-; weight 0 leaves a run as it is
-            w = torch.as_tensor((self.cfg.tau * runs_R).astype(np.float32)[:, None], device=self.device)
-            self.target.lerp_(self.online, w)
+            hard_copy_(self.target, self.online, mask)
+        else:  # Polyak: theta^- <- tau theta + (1 - tau) theta^-
+            polyak_(self.target, self.online, self.cfg.tau, mask)
 
     def learn(self, batch: Transitions) -> None:
         # drawn every call, whatever the masks: run k's stream position depends on its own steps only
@@ -471,7 +423,7 @@ class DQN(ValueBasedAgent):
         # the article: one gradient step per env step once the buffer holds a batch
         active_R = mask_R & (self.size_R >= self.cfg.batch_size)
         if active_R.any():
-            with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.numerics)
+            with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.batched.numerics)
                 self._update(u_RB, active_R)
         if self.cfg.target_update == "steps":
             self._sync_target(mask_R & (self.env_steps_R % self.cfg.target_every == 0))
@@ -484,7 +436,7 @@ class DQN(ValueBasedAgent):
         if self.per is None:
             # uniform indices over each run's filled slots, from that run's own stream
             idx_RB = np.minimum((u_RB * self.size_R[:, None]).astype(np.int64), np.maximum(self.size_R - 1, 0)[:, None])
-        else:  # proportional to the priorities, each sample's loss weighted (rl_lab/agents/replay.py)
+        else:  # proportional to the priorities, each sample's loss weighted (rl_lab/kit/prioritized.py)
             idx_RB, w_RB = self.per.sample(u_RB, self.size_R, self.per_beta(self.env_steps_R))
             self.learner.per_w.copy_(torch.as_tensor(w_RB.astype(np.float32), device=self.device))
         rows_RB = idx_RB + self._row0_R[:, None]

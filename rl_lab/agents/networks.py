@@ -3,7 +3,7 @@
 The network's author writes a plain module for one run: ``forward`` maps a
 batch of flattened observations ``(B, n_inputs)`` to ``(B, n_outputs)``.
 Running R of them at once is the agent's business
-(:class:`rl_lab.agents.stacked.StackedModule` stacks the parameters of R
+(:class:`rl_lab.batched.stacked.StackedModule` stacks the parameters of R
 copies on a leading run axis). An agent chooses its network in config through
 a Hydra ``_target_`` mapping (``agent.network``) and fills in the sizes it
 knows, ``n_inputs`` and ``n_outputs``, with :func:`build_network`; any
@@ -109,7 +109,7 @@ class MLP(nn.Module):
         return self.head(self.features(x))
 
     def stacked_forward(self, p: Mapping[str, torch.Tensor], x_RBI: torch.Tensor) -> torch.Tensor:
-        """R runs at once (:func:`rl_lab.agents.stacked.has_stacked_forward`): ``p`` holds
+        """R runs at once (:func:`rl_lab.batched.stacked.has_stacked_forward`): ``p`` holds
         each layer's weight as ``(R, in, out)`` and bias ``(R, out)``, so a layer is one
         ``baddbmm``; the same numbers as :meth:`forward` per run, without ``vmap``."""
         h = x_RBI

@@ -3,8 +3,8 @@ https://arxiv.org/abs/1707.06347) for all runs at once, as Stable-Baselines3 and
 CleanRL implement it.
 
 Each rollout (``n_steps`` vector steps of every run's E envs,
-:class:`~rl_lab.agents.policy.PolicyAgent`) gives GAE(lambda) advantages and
-value targets (:func:`rl_lab.agents.returns.gae`: a time-limit truncation
+:class:`~rl_lab.kit.on_policy.OnPolicyAgent`) gives GAE(lambda) advantages and
+value targets (:func:`rl_lab.kit.returns.gae`: a time-limit truncation
 bootstraps from the value of the final observation, a termination does not),
 then ``n_epochs`` passes over the rollout in shuffled minibatches of
 ``batch_size`` cells per run. A minibatch's loss per run is
@@ -20,14 +20,14 @@ run whose approximate KL divergence from the rollout's policy,
 mean((r - 1) - log r), passes 1.5 target_kl on a minibatch takes no step on it
 and ends its update there (SB3's rule; CleanRL checks once per epoch). Every
 run has its own gradient, clipping, Adam step and KL stop
-(:mod:`rl_lab.agents.stacked`); a minibatch cell that is not a transition has
+(:mod:`rl_lab.batched.stacked`); a minibatch cell that is not a transition has
 weight 0. The loss is written once for all runs: its arguments carry the run
 axis, and it reduces over the batch axis only.
 
-Each minibatch's step is one :class:`~rl_lab.agents.policy.MinibatchStep` over a
+Each minibatch's step is one :class:`~rl_lab.kit.on_policy.MinibatchStep` over a
 range of runs, so ``agent.workers`` processes can share it, each computing its
 share of the runs on the same tensors in shared memory
-(:mod:`rl_lab.agents.workers`; the default: the job's cores, 4 runs each at
+(:mod:`rl_lab.batched.workers`; the default: the job's cores, 4 runs each at
 least). The rollout, its returns, the shuffling and the target-KL bookkeeping
 stay in this process, and the numbers do not depend on the split (tested).
 
@@ -35,7 +35,7 @@ The policy is categorical over a ``Discrete`` space and, over a ``Box``, a
 diagonal Gaussian with a learned state-independent log-std (SB3's default for
 Box actions): pi(a|s) is then the density of the unclipped sample the rollout
 stores, the runner stepping the env with it clipped to the bounds
-(:mod:`rl_lab.agents.policy`).
+(:mod:`rl_lab.kit.on_policy`).
 """
 
 from __future__ import annotations
@@ -45,9 +45,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_lab.agents.policy import MinibatchStep, PolicyAgent, evaluate_actions, normalized, weighted_mean
-from rl_lab.agents.workers import UpdatePool
-from rl_lab.agents.returns import gae
+from rl_lab.kit.on_policy import MinibatchStep, OnPolicyAgent, evaluate_actions, normalized, weighted_mean
+from rl_lab.batched.workers import UpdatePool
+from rl_lab.kit.returns import gae
 
 
 def ppo_terms(net, obs, action, logp_old, adv, ret, value_old, w, clip, ent_coef=0.0, *, normalize: bool,
@@ -78,10 +78,10 @@ def ppo_loss(net, *args, **kwargs) -> torch.Tensor:
     return ppo_terms(net, *args, **kwargs)["loss"]
 
 
-class PPO(PolicyAgent):
+class PPO(OnPolicyAgent):
     """Clipped-surrogate PPO over a categorical policy (Discrete actions) or a diagonal Gaussian
     one (Box); see the module docstring. With ``agent.workers`` > 1 each minibatch's step is
-    shared between processes by runs (:class:`~rl_lab.agents.policy.MinibatchStep`)."""
+    shared between processes by runs (:class:`~rl_lab.kit.on_policy.MinibatchStep`)."""
 
     def __init__(self, **kwargs: Any):
         super().__init__(**kwargs)
@@ -127,7 +127,7 @@ class PPO(PolicyAgent):
             self._pool = UpdatePool(self.learner, num_runs=R, workers=self.workers, batch_size=batch, name="ppo")
         self.learner.load(sources, clip)
         lr_R = self.scheduled("lr")
-        valid_RM = self.buf["valid"].reshape(R, M)
+        valid_RM = self.rollout.data["valid"].reshape(R, M)
         going_R = np.ones(R, dtype=bool)  # false once a run's KL passed 1.5 target_kl: its update ends there
         no_t = np.zeros(R)
         for _ in range(cfg.n_epochs):

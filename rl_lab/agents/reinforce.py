@@ -21,21 +21,21 @@ baseline; it is fit to G by the MSE term and enters the policy term detached),
 without it ``b = 0`` and the critic is not trained. With
 ``agent.normalize_returns`` the policy's weight ``G - b`` is standardised over
 those steps, ``(x - mean) / (std + 1e-8)`` (std with Bessel's correction), per
-run. Adam per run (:class:`~rl_lab.agents.stacked.StackedAdam`), gradient
+run. Adam per run (:class:`~rl_lab.batched.stacked.StackedAdam`), gradient
 clipping per run, and the step size's linear decay are
-:class:`~rl_lab.agents.policy.PolicyAgent`'s, as are acting, greedy evaluation
+:class:`~rl_lab.kit.on_policy.OnPolicyAgent`'s, as are acting, greedy evaluation
 and the weights_only state_dicts; so is the policy, categorical over a
 ``Discrete`` space or a diagonal Gaussian with a state-independent log-std over
-a ``Box`` (``log pi`` of the unclipped sample; :mod:`rl_lab.agents.policy`).
+a ``Box`` (``log pi`` of the unclipped sample; :mod:`rl_lab.kit.on_policy`).
 
 **Whole episodes, no bootstrap.** Returns come from
-:func:`rl_lab.agents.returns.discounted_returns` without a bootstrap term. A
+:func:`rl_lab.kit.returns.discounted_returns` without a bootstrap term. A
 termination ends the sum. So does a time-limit truncation: the overview's G_t
 sums to the episode's end T and REINFORCE has no value estimate to continue
 it (the baseline is never bootstrapped from), so the steps before
 CartPole-v1's 500-step limit get the rewards up to the limit only; this is
 the textbook algorithm, not SB3/CleanRL's bootstrapped truncation of
-:mod:`rl_lab.agents.returns`' GAE.
+:mod:`rl_lab.kit.returns`' GAE.
 
 **Episodes across rollouts: the carry-over.** The base class fills a
 ``(R, T, E)`` grid of ``n_steps`` vector steps and calls :meth:`REINFORCE.update`.
@@ -65,12 +65,11 @@ parameters current when it ends, without an importance correction; a longer
 
 **Batched.** One computation over the runs: the end search is numpy over the
 whole grid, the returns a loop over time batched over R x E, the loss one
-expression over the run axis (:meth:`PolicyAgent.gradient_step`), Adam one
+expression over the run axis (:meth:`OnPolicyAgent.gradient_step`), Adam one
 call. A run's numbers depend on its seed only, not on R or its neighbours
-(tested bit for bit): the packed length M is the most any run has, rounded up
-to a multiple of ``PACK`` = 64, so the zero-weight padding a neighbour causes
-comes in whole blocks, which leave the vectorised sums' partial results as
-they are (unrounded, a run's last bits drift after some 50 updates).
+(tested bit for bit): the packed length M is the most any run has, padded
+(:func:`rl_lab.batched.numerics.padded_length`) so that the zero-weight padding a
+neighbour causes comes in whole blocks.
 """
 
 from __future__ import annotations
@@ -80,14 +79,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from rl_lab.agents.policy import PolicyAgent, evaluate_actions, normalized, weighted_mean
-from rl_lab.agents.returns import discounted_returns
+from rl_lab.batched.numerics import padded_length
+from rl_lab.kit.on_policy import OnPolicyAgent, evaluate_actions, normalized, weighted_mean
+from rl_lab.kit.returns import discounted_returns
 
 # the rollout entries a carried tail keeps (next_obs and terminated are not needed: no bootstrap, and
 # a carried cell is never an episode end)
 CARRIED = ("obs", "action", "reward", "ended", "valid")
-# the packed batch's length is a multiple of this (zero-weight padding in whole blocks of 64)
-PACK = 64
 
 
 def episode_cells(valid_RTE: np.ndarray, ended_RTE: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -125,7 +123,7 @@ def reinforce_loss(net, obs, action, ret, w, ent_coef=0.0, *, baseline: bool, no
     return loss - ent_coef * weighted_mean(entropy_B, w, n)
 
 
-class REINFORCE(PolicyAgent):
+class REINFORCE(OnPolicyAgent):
     """Monte-Carlo policy gradient over whole episodes, with a categorical policy (Discrete
     actions) or a diagonal Gaussian one (Box); see the module docstring."""
 
@@ -143,7 +141,7 @@ class REINFORCE(PolicyAgent):
 
     def episodes(self) -> dict[str, np.ndarray]:
         """The carried tails, then the rollout: ``(R, L + T, E, ...)`` in time order."""
-        return {k: np.concatenate([self.carry[k], self.buf[k]], axis=1) for k in CARRIED}
+        return {k: np.concatenate([self.carry[k], self.rollout.data[k]], axis=1) for k in CARRIED}
 
     def batch(self) -> tuple[dict[str, torch.Tensor], dict[str, np.ndarray]]:
         """The learnable cells of every run packed to ``(R, M, ...)`` tensors (``obs``,
@@ -156,7 +154,7 @@ class REINFORCE(PolicyAgent):
         learn = finished.reshape(R, -1)
         M = max(int(learn.sum(axis=1).max()), 1)
         order = np.argsort(~learn, axis=1, kind="stable")[:, :M]  # each run's learnable cells first, in time order
-        size = -(-M // PACK) * PACK
+        size = padded_length(M)
 
         def pick(x: np.ndarray) -> torch.Tensor:
             x = x.reshape(R, -1, *x.shape[3:])

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from rl_lab.agents.networks import build_network
-from rl_lab.agents.stacked import StackedModule
+from rl_lab.batched.stacked import StackedModule
 from rl_lab.config import SACConfig
 from rl_lab.kit.critics import Critics
 from rl_lab.kit.distributions import (ExplorationMatrices, StateDependentActor, clamped_log_std, squashed_gaussian,

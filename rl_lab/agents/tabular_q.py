@@ -21,7 +21,7 @@ import numpy as np
 from rl_lab.agents.base import Transitions, per_dimension, require_discrete
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.config import ConfigError, TabularQConfig
-from rl_lab.numerics import like
+from rl_lab.batched.numerics import like
 
 
 DEFAULT_BINS = 10  # per dimension, where neither agent.bins nor env.bins is given
@@ -69,7 +69,7 @@ class Discretizer:
 
     def _operands(self, shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
         """The grid's per-dimension numbers, as arrays of the observations' ``shape`` where that
-        is small (:func:`rl_lab.numerics.like`); the same values, so the same cells."""
+        is small (:func:`rl_lab.batched.numerics.like`); the same values, so the same cells."""
         got = self._by_shape.get(shape)
         if got is None:
             got = like((self.low, self.width, self._bins_f, np.zeros_like(self.low), self._last_f), shape)
@@ -100,7 +100,7 @@ class TabularQ(ValueBasedAgent):
             self.notes = [f"agent.bins: neither agent.bins nor env.bins is set, so a grid of {DEFAULT_BINS} bins per "
                           f"dimension ({self.discretize.n_states:,} states) over env.bounds; set agent.bins to change it"]
         self.alpha, self.gamma = config.alpha, config.gamma
-        # the update's numbers for a step where every run learns, one per run (rl_lab.numerics.like)
+        # the update's numbers for a step where every run learns, one per run (rl_lab.batched.numerics.like)
         self._every_run = like((np.zeros(1), np.array([config.gamma]), np.array([1.0 - config.alpha]),
                                 np.array([config.alpha])), (self.num_runs,))
         self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)

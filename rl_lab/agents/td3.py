@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from rl_lab.agents.networks import build_network
-from rl_lab.agents.stacked import StackedModule
+from rl_lab.batched.stacked import StackedModule
 from rl_lab.config import TD3Config
 from rl_lab.kit.critics import Critics
 from rl_lab.kit.off_policy import OffPolicyAgent

@@ -27,7 +27,7 @@ from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 from gymnasium.utils import seeding
 
 from rl_lab.config import CartPoleConfig
-from rl_lab.numerics import like
+from rl_lab.batched.numerics import like
 
 # the physics constants the step multiplies by (Gymnasium's CartPoleVectorEnv attributes)
 _CONSTANTS = ("gravity", "masspole", "total_mass", "length", "polemass_length", "tau", "x_threshold",
@@ -48,7 +48,7 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         super().__init__(num_envs=num_envs, **kwargs)  # Gymnasium's arguments and defaults
         self._kwargs = kwargs  # for side_by_side, a sibling with more sub-envs
         self._ones = np.ones(num_envs, np.float32)  # the reward of a step, copied (cheaper than made)
-        # Gymnasium's constants as arrays of one entry per sub-env (rl_lab.numerics: the same
+        # Gymnasium's constants as arrays of one entry per sub-env (rl_lab.batched.numerics: the same
         # values, so the same results, at a fraction of a scalar operand's cost per ufunc)
         per_env = like([np.array([float(getattr(self, name))]) for name in _CONSTANTS] + [np.array([4.0 / 3.0])],
                        (num_envs,))

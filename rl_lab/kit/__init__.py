@@ -12,13 +12,22 @@ Every piece holds R runs at once, run axis first, and keeps to one contract:
   ``torch.save`` and ``torch.load(weights_only=True)`` take as they are, and
   ``load_state_dict(state)`` continues exactly where it was (resume is bit-identical).
 
-The pieces: :mod:`rl_lab.kit.replay` (a replay buffer of any observation and action shape),
-:mod:`rl_lab.kit.target` (target networks: hard copies and Polyak averages),
-:mod:`rl_lab.kit.distributions` (categorical, diagonal Gaussian, tanh-squashed Gaussian),
-:mod:`rl_lab.kit.optim` (per-run Adam with its gradient buffer and moments, one gradient step
-of a loss), :mod:`rl_lab.kit.critics` (n Q-networks on (observation, action)) and
-:mod:`rl_lab.kit.off_policy` (collect, store, then ``update(batch) -> metrics``). The stacked
+The pieces:
+
+* buffers: :mod:`rl_lab.kit.replay` (a replay buffer of any observation and action shape,
+  n-step returns as an option), :mod:`rl_lab.kit.prioritized` (proportional prioritized replay's
+  per-run sum trees, probabilities and weights) and :mod:`rl_lab.kit.rollout` (the on-policy ``(R, T, E)``
+  grid), with :mod:`rl_lab.kit.returns` (GAE, n-step and Monte-Carlo returns of a rollout);
+* networks: :mod:`rl_lab.kit.actor_critic` (the on-policy actor-critic and its orthogonal
+  init), :mod:`rl_lab.kit.critics` (n Q-networks on (observation, action)),
+  :mod:`rl_lab.kit.target` (target networks: hard copies and Polyak averages),
+  :mod:`rl_lab.kit.distributions` (categorical, diagonal Gaussian, tanh-squashed Gaussian);
+* optimizers: :mod:`rl_lab.kit.optim` (per-run Adam, RMSprop and SGD with their gradient
+  buffers and state, a scheduled step size, one gradient step of a loss); the schedules
+  themselves are :mod:`rl_lab.schedules`;
+* the two bases: :mod:`rl_lab.kit.off_policy` (collect, store, then ``update(batch) ->
+  metrics``) and :mod:`rl_lab.kit.on_policy` (collect a rollout, then ``update()``). The stacked
 parameters themselves (R copies of any module, their forward and per-run gradients, Adam's
-arithmetic, clipping) are :mod:`rl_lab.agents.stacked`; the few-run numerics (constants as
-arrays, denormals) are :mod:`rl_lab.numerics`.
+arithmetic, clipping) are :mod:`rl_lab.batched.stacked`; the few-run numerics (constants as
+arrays, denormals) are :mod:`rl_lab.batched.numerics`.
 """

@@ -18,7 +18,7 @@ from typing import Callable, Mapping
 import torch
 from torch import nn
 
-from rl_lab.agents.stacked import stacked_call, sub_params
+from rl_lab.batched.stacked import stacked_call, sub_params
 
 
 class Critics(nn.Module):
@@ -34,5 +34,5 @@ class Critics(nn.Module):
         return torch.cat([getattr(self, name)(x) for name in self.names], dim=-1)
 
     def stacked_forward(self, p: Mapping[str, torch.Tensor], x_R: torch.Tensor) -> torch.Tensor:
-        """R runs at once: each critic's own stacked forward (rl_lab.agents.stacked.stacked_call)."""
+        """R runs at once: each critic's own stacked forward (rl_lab.batched.stacked.stacked_call)."""
         return torch.cat([stacked_call(getattr(self, name), sub_params(p, name), x_R) for name in self.names], dim=-1)

@@ -33,10 +33,10 @@ import torch
 from gymnasium import spaces
 
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams
-from rl_lab.agents.stacked import resolve_device
+from rl_lab.batched.stacked import resolve_device
 from rl_lab.config import ConfigError
 from rl_lab.kit.replay import ReplayBuffer
-from rl_lab.numerics import flush_denormals
+from rl_lab.batched.numerics import flush_denormals
 
 
 def _numpy(x: Any) -> np.ndarray:
@@ -177,7 +177,7 @@ class OffPolicyAgent(Agent):
                 sample = self.replay.sample(u_RB, n_step=self.config.n_step, gamma=self.config.gamma)
                 tensors = {k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
                            for k, v in sample.items()}
-                with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.numerics)
+                with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.batched.numerics)
                     terms = self.update(tensors, active_R)
                 self.metrics = {k: v.detach().cpu().numpy() for k, v in terms.items()}
             self.gradient_steps += 1

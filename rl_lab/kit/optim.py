@@ -6,7 +6,7 @@ its state. ``step(mask_R, lr=None)`` steps the runs in ``mask_R`` (the others ke
 parameters and state), at the step size of the optimizer's scheduled ``lr`` (a number or a
 schedule, rl_lab/schedules.py) unless one is given:
 
-* :class:`Adam` (Kingma and Ba 2015; :class:`rl_lab.agents.stacked.StackedAdam` does the
+* :class:`Adam` (Kingma and Ba 2015; :class:`rl_lab.batched.stacked.StackedAdam` does the
   arithmetic, bit for bit ``torch.optim.Adam`` per run), with :meth:`Adam.minimize`, the whole
   gradient step of an algorithm's loss: every run's loss and own gradient in one computation,
   the optional per-run clip, and the step for the runs that are learning and whose loss is finite;
@@ -21,7 +21,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rl_lab.agents.stacked import ADAM_BETAS, StackedAdam, StackedModule, clip_grad_norm_
+from rl_lab.batched.stacked import ADAM_BETAS, StackedAdam, StackedModule, clip_grad_norm_
 
 
 class Optimizer:

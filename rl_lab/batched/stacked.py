@@ -448,7 +448,7 @@ class StackedAdam:
     2-d parameter is stored transposed, so for a 2-d parameter whose size is neither a
     multiple of the CPU's float32 vector width (8 or 16) nor one more, those few
     elements can differ in the last bit. The tensors may be in shared memory: a helper process
-    stepping other rows of the same tensors (rl_lab/agents/workers.py) is independent.
+    stepping other rows of the same tensors (rl_lab/batched/workers.py) is independent.
     """
 
     def __init__(self, *, params: torch.Tensor, grads: torch.Tensor, exp_avg: torch.Tensor,

@@ -59,3 +59,16 @@ def flush_denormals() -> Iterator[None]:
     finally:
         if flushed:
             torch.set_flush_denormal(False)
+
+
+# a zero-weight-padded batch's length is a multiple of this (see padded_length)
+PACK = 64
+
+
+def padded_length(m: int, block: int = PACK) -> int:
+    """``m`` rounded up to a multiple of ``block``: the length of a batch of ``m`` cells (the
+    most any run has) padded with zero-weight cells. Vectorised sums add in blocks; padding in
+    whole blocks leaves a run's partial sums as they are, so its numbers do not depend on how
+    much padding its neighbours cause (unpadded, a REINFORCE run's last bits drifted after
+    some 50 updates)."""
+    return -(-m // block) * block

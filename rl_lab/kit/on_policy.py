@@ -1,17 +1,11 @@
-"""What the policy-gradient agents share: an actor-critic of any torch modules, stacked over
-the runs, acting by sampling its policy, and a rollout buffer of every run's envs.
+"""The on-policy base: an actor-critic stacked over the runs, acting by sampling its policy,
+a rollout buffer of every run's envs, and one gradient step of an algorithm's loss.
 
-The actor maps an observation to action logits (a categorical policy over a
-``Discrete`` space) or, over a 1-D ``Box`` of A dimensions, to the mean of a
-diagonal Gaussian whose log standard deviations are one learned parameter per
-dimension, independent of the state (``log_std``, initialised to 0:
-Stable-Baselines3's ``DiagGaussianDistribution`` with its default
-``log_std_init``); the critic maps it to a value. Each is a module built from
-``agent.network`` (a Hydra ``_target_``, :func:`rl_lab.agents.networks.build_network`)
-with the sizes filled in (with ``agent.share_trunk`` one module with both
-outputs, :class:`SharedActorCritic`), and both live in one :class:`ActorCritic` whose R
-copies are one :class:`~rl_lab.agents.stacked.StackedModule` (one flat
-``(R, P)`` tensor, one per-run Adam).
+An algorithm (:mod:`rl_lab.agents.ppo`, :mod:`~rl_lab.agents.a2c`, :mod:`~rl_lab.agents.reinforce`)
+derives from :class:`OnPolicyAgent` and writes :meth:`OnPolicyAgent.update`: its returns
+(:mod:`rl_lab.kit.returns`) and its loss, stepped by :meth:`OnPolicyAgent.gradient_step` (or,
+over shuffled minibatches and shared by processes, :class:`MinibatchStep`). The actor-critic
+is :mod:`rl_lab.kit.actor_critic`.
 
 **Acting.** Run k samples its action from its own stream, so a run's actions
 depend only on its seed. Discrete: one uniform ``u`` per call, and the action
@@ -39,43 +33,33 @@ every run in one ``act`` and one ``learn`` call per vector step, ``(R, E, ...)``
 arrays (:mod:`rl_lab.runner`); run k's uniforms (a Box: normals, A per env) are
 read E per step, in env order, so its actions are those of E calls of one. The forward pass and the
 loss run over the run axis without ``vmap`` where the networks allow it
-(:meth:`~rl_lab.agents.stacked.StackedModule.batched_value_and_grad`).
+(:meth:`~rl_lab.batched.stacked.StackedModule.batched_value_and_grad`).
 
-**The rollout.** The buffer is a ``(R, T, E)`` grid of those calls, filled for
-``n_steps`` vector steps, then the subclass's :meth:`PolicyAgent.update` runs on
+**The rollout.** The buffer (:class:`rl_lab.kit.rollout.RolloutBuffer`) is a ``(R, T, E)`` grid of those calls, filled for
+``n_steps`` vector steps, then the subclass's :meth:`OnPolicyAgent.update` runs on
 the whole grid and the buffer starts again. A cell that is not a transition (an autoreset step, a run
 past its budget or stopped learning) is kept with weight 0 and cuts the return
-recursions (:mod:`rl_lab.agents.returns`).
-
-**Initialisation** is orthogonal, as Stable-Baselines3's policies
-(``ortho_init``): each ``nn.Linear`` weight ``gain * Q`` from the QR
-decomposition of a normal matrix (Saxe et al. 2014, as
-``torch.nn.init.orthogonal_``), drawn from the run's own generator, biases 0,
-gain sqrt(2) in the trunks, 0.01 for the actor's output and 1 for the
-critic's; with ``agent.ortho_init=false`` PyTorch's defaults, from the same
-generator (:meth:`StackedModule.init_flat`). A Gaussian's log-stds start at 0
-either way (:class:`LogStd`, SB3's ``log_std_init``).
+recursions (:mod:`rl_lab.kit.returns`).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import gymnasium
 import numpy as np
 import torch
 from torch import nn
 
-from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, mlp_parameters, require_discrete
+from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, mlp_parameters
 from rl_lab.agents.networks import MLP, QNetwork, build_network
-from rl_lab.agents.stacked import (StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stacked_call,
-                                   sub_params)
-from rl_lab.agents.workers import job_cores, update_workers
+from rl_lab.batched.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device
+from rl_lab.batched.workers import job_cores, update_workers
+from rl_lab.kit.actor_critic import ActorCritic, SharedActorCritic, action_layout, orthogonal
 from rl_lab.kit.distributions import entropy, gaussian_split, log_prob
+from rl_lab.kit.rollout import RolloutBuffer
 from rl_lab.schedules import make_schedule
 
 
-LOG_STD_INIT = 0.0  # Stable-Baselines3's log_std_init: every std starts at 1
 def evaluate_actions(net, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Log-probabilities of ``action``, the policy's entropies and the values at ``obs``
     (SB3's ``evaluate_actions``), for the policy of ``net(obs) -> (out, value)``: a diagonal
@@ -103,112 +87,9 @@ def normalized(x: torch.Tensor, w: torch.Tensor, n: torch.Tensor) -> torch.Tenso
     return (x - mean) / (std + 1e-8)
 
 
-class LogStd(nn.Module):
-    """A Gaussian policy's log standard deviations: one parameter per action dimension, the
-    same in every state (SB3's ``DiagGaussianDistribution``: ``nn.Parameter(ones(A) * log_std_init)``).
-    A module of its own so that :meth:`StackedModule.init_flat` initialises it per run
-    through :meth:`reset_parameters` (every run's to :data:`LOG_STD_INIT`) and leaves the
-    networks' numpy draws as they are."""
-
-    def __init__(self, n: int):
-        super().__init__()
-        self.log_std = nn.Parameter(torch.full((n,), LOG_STD_INIT))
-
-    def reset_parameters(self) -> None:
-        with torch.no_grad():
-            self.log_std.fill_(LOG_STD_INIT)
-
-
-def policy_output(x: torch.Tensor, log_std: torch.Tensor | None) -> torch.Tensor:
-    """The policy's output from the actor's: its logits as they are (``log_std`` None), or the
-    Gaussian's ``[mean, log_std]``, the log-stds (``(A,)``, or ``(R, A)`` for ``(R, ...)``
-    means) broadcast over the batch axes."""
-    if log_std is None:
-        return x
-    shape = (*log_std.shape[:-1], *(1,) * (x.ndim - log_std.ndim), log_std.shape[-1])
-    return torch.cat([x, log_std.reshape(shape).expand_as(x)], dim=-1)
-
-
-class ActorCritic(nn.Module):
-    """One run's policy and value, two networks: ``forward(x) -> (logits (B, A), value (B,))``;
-    with ``log_std_dims = A`` (a Box) the actor's A outputs are a Gaussian's mean and
-    ``forward`` gives ``[mean, log_std]`` ``(B, 2A)`` (:class:`LogStd`, entry ``dist.log_std``)."""
-
-    def __init__(self, actor: nn.Module, critic: nn.Module, *, log_std_dims: int = 0):
-        super().__init__()
-        self.actor, self.critic = actor, critic
-        self.dist = LogStd(log_std_dims) if log_std_dims else None  # a categorical policy has none
-
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        return policy_output(self.actor(x), _log_std(self)), self.critic(x).squeeze(-1)
-
-    def stacked_forward(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """R runs at once: each network through its own ``stacked_forward`` or ``vmap``."""
-        return self.policy(p, x_R), stacked_call(self.critic, sub_params(p, "critic"), x_R).squeeze(-1)
-
-    def policy(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> torch.Tensor:
-        """The policy's output alone (acting needs no value)."""
-        return policy_output(stacked_call(self.actor, sub_params(p, "actor"), x_R), p.get("dist.log_std"))
-
-
-class SharedActorCritic(nn.Module):
-    """One run's policy and value from one network with ``A + 1`` outputs (``agent.share_trunk``):
-    its trunk is shared and its output layer holds the actor's ``A`` logits (a Box: the
-    Gaussian's means, with ``log_std_dims = A`` as :class:`ActorCritic`) and the critic's
-    value, which is the same as two linear heads on shared features (Stable-Baselines3's
-    ``share_features_extractor``, Mnih et al. 2016's A3C network)."""
-
-    def __init__(self, body: nn.Module, *, log_std_dims: int = 0):
-        super().__init__()
-        self.body = body
-        self.dist = LogStd(log_std_dims) if log_std_dims else None
-
-    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.body(x)
-        return policy_output(out[..., :-1], _log_std(self)), out[..., -1]
-
-    def stacked_forward(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = stacked_call(self.body, sub_params(p, "body"), x_R)
-        return policy_output(out[..., :-1], p.get("dist.log_std")), out[..., -1]
-
-    def policy(self, p: dict[str, torch.Tensor], x_R: torch.Tensor) -> torch.Tensor:
-        return self.stacked_forward(p, x_R)[0]
-
-
-def _log_std(module: nn.Module) -> torch.Tensor | None:
-    return None if module.dist is None else module.dist.log_std
-
-
-def action_layout(space: gymnasium.Space, agent: str) -> tuple[int, tuple[int, ...]]:
-    """The actor's outputs and one action's shape: ``(n, ())`` for ``Discrete(n)``, ``(A, (A,))``
-    for a ``Box`` of shape ``(A,)`` with finite bounds (the runner clips to them); a clear
-    error for any other space."""
-    if isinstance(space, gymnasium.spaces.Box):
-        if len(space.shape) != 1:
-            raise ValueError(f"agent {agent!r} acts in Discrete and 1-D Box action spaces; "
-                             f"env's action space is {space}, of shape {space.shape}")
-        if not (np.isfinite(space.low).all() and np.isfinite(space.high).all()):
-            raise ValueError(f"agent {agent!r} clips its Gaussian actions to the Box's bounds; "
-                             f"env's action space {space} has infinite bounds")
-        return int(space.shape[0]), (int(space.shape[0]),)
-    if not isinstance(space, gymnasium.spaces.Discrete):
-        raise ValueError(f"agent {agent!r} acts in Discrete and 1-D Box action spaces; env's action space is {space}")
-    return require_discrete(space, agent), ()
-
-
-def orthogonal(rng: np.random.Generator, shape: tuple[int, int], gain: float) -> np.ndarray:
-    """``gain * Q`` of a normal matrix's QR decomposition, signs fixed by R's diagonal
-    (the recipe of ``torch.nn.init.orthogonal_``), from ``rng``."""
-    rows, cols = shape
-    a = rng.normal(size=(max(rows, cols), min(rows, cols)))
-    q, r = np.linalg.qr(a)
-    q *= np.sign(np.diag(r))
-    return gain * (q if rows >= cols else q.T)[:rows, :cols]
-
-
 class MinibatchStep:
     """One gradient step of a policy agent on minibatches of its rollout, for a range of runs:
-    a :class:`rl_lab.agents.workers.RunRangeStep`, so that helper processes
+    a :class:`rl_lab.batched.workers.RunRangeStep`, so that helper processes
     (``agent.workers``) compute their share of the runs on the same shared tensors.
 
     ``sources`` are the rollout's ``(R, M, ...)`` tensors that ``loss_fn(net, *minibatch,
@@ -220,7 +101,7 @@ class MinibatchStep:
     reports. Everything per run (gradient, clipping, Adam) is that run's own, so a range's
     numbers are those of the whole stack's rows (tested with helpers and without)."""
 
-    flush_denormal = False  # a helper computes as this process does (rl_lab.agents.workers)
+    flush_denormal = False  # a helper computes as this process does (rl_lab.batched.workers)
 
     def __init__(self, *, net: StackedModule, params: torch.Tensor, grads: torch.Tensor, adam: StackedAdam,
                  loss_fn, max_grad_norm: float | None, veto=None):
@@ -299,7 +180,7 @@ class MinibatchStep:
         loss_R[lo:hi] = np.where(active[lo:hi], loss_np, np.nan)
 
 
-class PolicyAgent(Agent):
+class OnPolicyAgent(Agent):
     """Base of ``reinforce``, ``a2c`` and ``ppo`` (see the module docstring); subclasses
     implement :meth:`update` on the filled rollout."""
 
@@ -353,7 +234,7 @@ class PolicyAgent(Agent):
         if self.workers > 1:
             for t in state.values():
                 t.share_memory_()
-        self._pool = None  # the helper processes, started at the first update (rl_lab.agents.workers)
+        self._pool = None  # the helper processes, started at the first update (rl_lab.batched.workers)
         self.param_views = self.net.views(self.params)  # the params change in place only: views stay valid
         self.adam = StackedAdam(params=self.params, grads=self.grads, exp_avg=self.exp_avg, exp_avg_sq=self.exp_avg_sq,
                                 steps=self.adam_steps, offsets=self.net.offsets, eps=cfg.adam_eps)
@@ -370,7 +251,9 @@ class PolicyAgent(Agent):
         self.env_steps_R = np.zeros(self.num_runs, dtype=np.int64)  # transitions learned from (the schedules' n)
         self._schedules: dict[str, Any] = {}  # agent.<key> -> its Schedule (:meth:`scheduled`)
         self.updates = 0
-        self._new_rollout()
+        self.rollout = RolloutBuffer(num_runs=self.num_runs, n_steps=cfg.n_steps, envs_per_run=envs_per_run,
+                                     obs_size=self.n_obs, action_shape=self.action_shape,
+                                     action_dtype=self.action_dtype)
 
     # ------------------------------------------------------------ set-up
     def _template(self) -> nn.Module:
@@ -412,15 +295,6 @@ class PolicyAgent(Agent):
                 a, b = cols[f"{name}.bias"]
                 out[k, a:b] = 0.0
         return torch.as_tensor(out, dtype=flat.dtype, device=self.device)
-
-    def _new_rollout(self) -> None:
-        R, T, E, O = self.num_runs, self.config.n_steps, self.envs_per_run, self.n_obs
-        self.buf = {"obs": np.zeros((R, T, E, O), np.float32), "next_obs": np.zeros((R, T, E, O), np.float32),
-                    "action": np.zeros((R, T, E, *self.action_shape), self.action_dtype),
-                    "reward": np.zeros((R, T, E)),
-                    "terminated": np.zeros((R, T, E), bool), "ended": np.ones((R, T, E), bool),
-                    "valid": np.zeros((R, T, E), bool)}
-        self.t = 0
 
     # ------------------------------------------------------------ acting
     def _logits(self, obs: np.ndarray) -> torch.Tensor:
@@ -499,25 +373,19 @@ class PolicyAgent(Agent):
     # ------------------------------------------------------------ learning
     def learn(self, batch: Transitions) -> None:
         """One vector step of every env of every run (``(R, E, ...)`` arrays, or ``(R, ...)``
-        with one env per run) into the rollout's column t; the update when it is full."""
-        b, t, R, E = self.buf, self.t, self.num_runs, self.envs_per_run
+        with one env per run) into the rollout's next column; the update when it is full."""
+        R, E = self.num_runs, self.envs_per_run
         valid = np.asarray(batch.mask_R, dtype=bool).reshape(R, E)
         term, trunc = (np.asarray(x, dtype=bool).reshape(R, E) for x in (batch.terminated_R, batch.truncated_R))
-        b["obs"][:, t] = np.asarray(batch.obs_RO).reshape(R, E, -1)
-        b["next_obs"][:, t] = np.asarray(batch.next_obs_RO).reshape(R, E, -1)
         # a Box's unclipped sample, in the policy's units
-        b["action"][:, t] = self._from_env(np.asarray(batch.action_R)).reshape(R, E, *self.action_shape)
-        b["reward"][:, t] = np.where(valid, np.asarray(batch.reward_R).reshape(R, E), 0.0)
-        b["terminated"][:, t] = term & valid
-        b["ended"][:, t] = term | trunc | ~valid
-        b["valid"][:, t] = valid
+        self.rollout.add(obs=batch.obs_RO, next_obs=batch.next_obs_RO, action=self._from_env(np.asarray(batch.action_R)),
+                         reward=batch.reward_R, terminated=term, truncated=trunc, valid=valid)
         self.env_steps_R += valid.sum(axis=1)
-        self.t += 1
-        if self.t == self.config.n_steps:
-            if b["valid"].any():
+        if self.rollout.full:
+            if self.rollout.data["valid"].any():
                 self.update()
                 self.updates += 1
-            self._new_rollout()
+            self.rollout.reset()
 
     def update(self) -> None:
         raise NotImplementedError
@@ -526,8 +394,7 @@ class PolicyAgent(Agent):
         """The buffer as ``(R, T E, ...)`` tensors (time-major within a run), plus the
         values, next values and log-probabilities of the taken actions under the
         current (acting) parameters (a Box: of the unclipped samples the rollout stores)."""
-        R = self.num_runs
-        flat = {k: torch.as_tensor(v.reshape(R, -1, *v.shape[3:]), device=self.device) for k, v in self.buf.items()}
+        flat = self.rollout.flat(self.device)
         with torch.no_grad():
             p = self.param_views
             logits, value = self.net.run_forward(p, flat["obs"])
@@ -599,13 +466,11 @@ class PolicyAgent(Agent):
 
     def checkpoint_state(self) -> dict[str, Any]:
         """:meth:`state_dict` plus the rollout in progress: a resumed run continues exactly."""
-        return {**self.state_dict(), "rollout": {k: v.copy() for k, v in self.buf.items()},
-                "rollout_pos": self.t, "updates": self.updates}
+        return {**self.state_dict(), **self.rollout.state_dict(), "updates": self.updates}
 
     def load_checkpoint_state(self, state: dict[str, Any]) -> None:
         self.load_state_dict(state)
-        self.buf = {k: np.array(v) for k, v in state["rollout"].items()}
-        self.t = int(state["rollout_pos"])
+        self.rollout.load_state_dict(state)
         self.updates = int(state["updates"])
 
     def torch_state_dict(self, k: int) -> dict[str, torch.Tensor]:
