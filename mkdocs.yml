@@ -40,6 +40,8 @@ nav:
       - Quickstart: getting-started/quickstart.md
       - Runs, seeds and budgets: getting-started/concepts.md
   - Tutorials:
+      - PPO against DQN, 20 seeds: tutorials/ppo-vs-dqn.md
+      - Tune an agent with Optuna: tutorials/tune-with-optuna.md
       - Write a plugin agent: writing-a-plugin.md
   - Guide:
       - Configuration and presets: guide/configuration.md
