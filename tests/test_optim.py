@@ -61,3 +61,18 @@ def test_a_schedule_over_env_steps_reads_the_clock():
     opt = SGD(torch.zeros(2, 1), lr={"name": "linear", "start": 0.1, "end": 0.0, "horizon": 100, "unit": "steps"},
               clock=lambda: env_steps)
     np.testing.assert_allclose(opt.step_size(), [0.1, 0.05])
+
+
+@pytest.mark.parametrize("make", [lambda p: Adam(p, lr=1e-2), lambda p: RMSprop(p, lr=1e-2), lambda p: SGD(p, lr=1e-2)])
+def test_a_range_of_runs_steps_those_runs_only_and_as_the_whole_stack_would(make):
+    """A process's share of the runs (agent.workers): the runs [lo, hi) step exactly as in a
+    step of all runs; the others are untouched."""
+    g = torch.Generator().manual_seed(3)
+    start, grads = torch.randn(4, P, generator=g), torch.randn(4, P, generator=g)
+    whole, ranged = make(start.clone()), make(start.clone())
+    for opt in (whole, ranged):
+        opt.grads.copy_(grads)
+    whole.step(np.ones(4, bool))
+    ranged.step(np.ones(4, bool), lo=1, hi=3)
+    assert torch.equal(ranged.params[1:3], whole.params[1:3])
+    assert torch.equal(ranged.params[[0, 3]], start[[0, 3]]) and ranged.steps.tolist() == [0, 1, 1, 0]

@@ -31,8 +31,8 @@ backward (``ReluMLPStack``, one ``baddbmm`` per layer); any other network runs
 ``torch.func`` (vmap over the runs + grad) with the same numbers up to float
 rounding (``agent.backprop=autograd`` forces that path). The stacked loss is
 the *sum* of the per-run mean losses, so run k's gradient is exactly its own
-loss's gradient (no 1/R, no cross terms). Adam is ``StackedAdam``: R
-independent Adams with per-run step counts and step sizes, so a run that does
+loss's gradient (no 1/R, no cross terms). Adam is the kit's (:class:`rl_lab.kit.optim.Adam`):
+R independent Adams with per-run step counts and step sizes, so a run that does
 not update at a step (masked, or its buffer not yet holding a batch) keeps its
 parameters, moments and step count bit for bit. ``agent.max_grad_norm`` clips
 each run's gradient norm on its own.
@@ -87,9 +87,10 @@ from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, n
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.batched.numerics import flush_denormals
 from rl_lab.batched.regression import q_regression
-from rl_lab.batched.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device, stack_module
+from rl_lab.batched.stacked import StackedModule, clip_grad_norm_, resolve_device, stack_module
 from rl_lab.batched.workers import UpdatePool, update_workers
 from rl_lab.config import DQNConfig
+from rl_lab.kit.optim import Adam
 from rl_lab.kit.prioritized import PrioritizedReplay
 from rl_lab.kit.target import hard_copy_, polyak_
 from rl_lab.schedules import make_schedule
@@ -133,15 +134,13 @@ class Learner:
     # TD errors (written by the step), (R, B) each; shared memory with agent.workers like the rest
     PER_TENSORS = ("per_w", "per_td")
 
-    def __init__(self, cfg: DQNConfig, net: StackedModule, tensors: dict[str, torch.Tensor]):
-        self.cfg, self.net = cfg, net
+    def __init__(self, cfg: DQNConfig, net: StackedModule, tensors: dict[str, torch.Tensor], optimizer: Adam):
+        self.cfg, self.net, self.optimizer = cfg, net, optimizer
         for name in self.TENSORS:
             setattr(self, name, tensors[name])
         self.per_w, self.per_td = (tensors.get(name) for name in self.PER_TENSORS)  # None without agent.prioritized
         self.width = self.replay.shape[1]
         self.n_obs = (self.width - 3) // 2
-        self.optimizer = StackedAdam(params=self.online, grads=self.grad, exp_avg=self.adam_m, exp_avg_sq=self.adam_v,
-                                     steps=self.adam_t, offsets=net.offsets, eps=cfg.adam_eps)
 
     @property
     def fused(self) -> bool:
@@ -222,10 +221,10 @@ class Learner:
         return cache[(lo, hi)]
 
     def adam(self, lo: int, hi: int, step_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray) -> None:
-        """One Adam step (:class:`rl_lab.batched.stacked.StackedAdam`) for the runs of
-        ``[lo, hi)`` where ``step_R``, at step sizes ``lr_R``, reaching step counts
-        ``t_R``; the others keep their parameters, moments and step counts bit for bit."""
-        self.optimizer.step(step_R, lr_R, t_R, lo=lo, hi=hi)
+        """One Adam step (:class:`rl_lab.kit.optim.Adam`) for the runs of ``[lo, hi)`` where
+        ``step_R``, at step sizes ``lr_R``; their step counts go up by one (to ``t_R``, the
+        agent's count); the others keep their parameters, moments and step counts bit for bit."""
+        self.optimizer.step(step_R, lr_R, lo, hi)
 
     def step(self, lo: int, hi: int, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
              t_R: np.ndarray, loss_R: np.ndarray) -> None:
@@ -296,10 +295,11 @@ class DQN(ValueBasedAgent):
         except ValueError as exc:  # a module the stack cannot hold or initialise per run
             raise NetworkError(f"agent.network: {exc}") from exc
         self.target = self.online.clone()  # theta^- starts as theta
-        self.adam_m = self.net.zeros()
-        self.adam_v = self.net.zeros()
-        self.adam_t = torch.zeros(R, device=self.device)  # Adam's step count t per run (written by StackedAdam)
-        self.grad = self.net.zeros()  # d(sum of per-run losses)/d(online), filled each update
+        # per-run Adam (rl_lab.kit.optim): moments, step counts t and the gradient buffer, d(sum of
+        # per-run losses)/d(online), filled each update
+        self.adam = Adam(self.online, lr=config.lr, net=self.net, eps=config.adam_eps)
+        self.adam_m, self.adam_v, self.adam_t, self.grad = (self.adam.exp_avg, self.adam.exp_avg_sq, self.adam.steps,
+                                                            self.adam.grads)
         self._sample = UniformStreams([ch[2] for ch in children], per_step=config.batch_size, block=SAMPLE_BLOCK)
         # replay rows: [s (O), a, r, s' (O), terminated]
         self.width = 2 * O + 3
@@ -315,7 +315,7 @@ class DQN(ValueBasedAgent):
             for t in tensors.values():  # before any view of them is taken
                 t.share_memory_()
         self.net.keep_views(self.online, self.target, self.grad)  # after share_memory_: views of the final storage
-        self.learner = Learner(config, self.net, tensors)
+        self.learner = Learner(config, self.net, tensors, self.adam)
         self._pool = None  # the helper processes, started at the first update (rl_lab.batched.workers)
         self._loss_R = np.full(R, np.nan)
         self.pos_R = np.zeros(R, dtype=np.int64)  # next slot to write

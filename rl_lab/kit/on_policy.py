@@ -52,10 +52,11 @@ from torch import nn
 
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, mlp_parameters
 from rl_lab.agents.networks import MLP, QNetwork, build_network
-from rl_lab.batched.stacked import StackedAdam, StackedModule, clip_grad_norm_, resolve_device
+from rl_lab.batched.stacked import StackedModule, clip_grad_norm_, resolve_device
 from rl_lab.batched.workers import job_cores, update_workers
 from rl_lab.kit.actor_critic import ActorCritic, SharedActorCritic, action_layout, orthogonal
 from rl_lab.kit.distributions import entropy, gaussian_split, log_prob
+from rl_lab.kit.optim import Adam, Optimizer
 from rl_lab.kit.rollout import RolloutBuffer
 from rl_lab.schedules import make_schedule
 
@@ -103,7 +104,7 @@ class MinibatchStep:
 
     flush_denormal = False  # a helper computes as this process does (rl_lab.batched.workers)
 
-    def __init__(self, *, net: StackedModule, params: torch.Tensor, grads: torch.Tensor, adam: StackedAdam,
+    def __init__(self, *, net: StackedModule, params: torch.Tensor, grads: torch.Tensor, adam: Optimizer,
                  loss_fn, max_grad_norm: float | None, veto=None):
         self.net, self.params, self.grads, self.adam = net, params, grads, adam
         self.loss_fn, self.max_grad_norm, self.veto = loss_fn, max_grad_norm, veto
@@ -176,7 +177,7 @@ class MinibatchStep:
             self.grads[lo].copy_(grads[0])
         loss_np = loss.cpu().numpy()
         step[lo:hi] &= np.isfinite(loss_np)
-        self.adam.step(step, np.asarray(lr_R, dtype=np.float64), None, lo, hi)
+        self.adam.step(step, np.asarray(lr_R, dtype=np.float64), lo, hi)
         loss_R[lo:hi] = np.where(active[lo:hi], loss_np, np.nan)
 
 
@@ -223,8 +224,10 @@ class OnPolicyAgent(Agent):
         # independent child streams per run: weights, actions, minibatch shuffling
         children = [rng.spawn(3) for rng in self.rngs]
         self.params = self._init_params([ch[0] for ch in children])
-        self.grads, self.exp_avg, self.exp_avg_sq = (self.net.zeros() for _ in range(3))
-        self.adam_steps = torch.zeros(self.num_runs, device=self.device)
+        # per-run Adam (rl_lab.kit.optim): the gradient buffer, moments and step counts it owns
+        self.adam = Adam(self.params, lr=cfg.lr, net=self.net, eps=cfg.adam_eps, clock=lambda: self.env_steps_R)
+        self.grads, self.exp_avg, self.exp_avg_sq, self.adam_steps = (
+            self.adam.grads, self.adam.exp_avg, self.adam.exp_avg_sq, self.adam.steps)
         # agent.workers (PPO): processes sharing each minibatch step; their tensors in shared memory
         # before any view of them is taken
         state = {"params": self.params, "grads": self.grads, "adam_m": self.exp_avg, "adam_v": self.exp_avg_sq,
@@ -236,8 +239,6 @@ class OnPolicyAgent(Agent):
                 t.share_memory_()
         self._pool = None  # the helper processes, started at the first update (rl_lab.batched.workers)
         self.param_views = self.net.views(self.params)  # the params change in place only: views stay valid
-        self.adam = StackedAdam(params=self.params, grads=self.grads, exp_avg=self.exp_avg, exp_avg_sq=self.exp_avg_sq,
-                                steps=self.adam_steps, offsets=self.net.offsets, eps=cfg.adam_eps)
         # one uniform per env per vector step, env-major within a step: E calls of one read each
         # (a Box: A standard normals per env)
         if self.continuous:

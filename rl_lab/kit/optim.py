@@ -45,12 +45,19 @@ class Optimizer:
             return self.lr
         return self.schedule(self.steps.cpu().numpy() if self.schedule.unit == "updates" else self.clock())
 
-    def step(self, mask_R: np.ndarray, lr: np.ndarray | float | None = None) -> None:
-        """One step of the runs in ``mask_R`` from :attr:`grads`; the others keep everything."""
+    def step(self, mask_R: np.ndarray, lr: np.ndarray | float | None = None, lo: int = 0,
+             hi: int | None = None) -> None:
+        """One step of the runs in ``mask_R`` from :attr:`grads`; the others keep everything.
+        ``[lo, hi)``: only those runs are touched (a process's share of the runs, ``agent.workers``)."""
         mask_R = np.asarray(mask_R, dtype=bool)
-        self._step(mask_R, self.step_size() if lr is None else lr)
+        if lo != 0 or (hi is not None and hi != mask_R.shape[0]):
+            mask_R = mask_R.copy()
+            mask_R[:lo] = False
+            if hi is not None:
+                mask_R[hi:] = False
+        self._step(mask_R, self.step_size() if lr is None else lr, lo, hi)
 
-    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float) -> None:
+    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float, lo: int, hi: int | None) -> None:
         raise NotImplementedError
 
 
@@ -65,7 +72,7 @@ class RMSprop(Optimizer):
         self.alpha, self.eps = alpha, eps
         self.square_avg = torch.zeros_like(params)
 
-    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float) -> None:
+    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float, lo: int, hi: int | None) -> None:
         idx = np.flatnonzero(mask_R)
         if idx.size == 0:
             return
@@ -90,7 +97,7 @@ class RMSprop(Optimizer):
 class SGD(Optimizer):
     """``p <- p - lr g`` per run."""
 
-    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float) -> None:
+    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float, lo: int, hi: int | None) -> None:
         idx = np.flatnonzero(mask_R)
         if idx.size == 0:
             return
@@ -122,14 +129,32 @@ class Adam(Optimizer):
                  betas: tuple[float, float] = ADAM_BETAS, grads: torch.Tensor | None = None,
                  clock: Callable[[], np.ndarray] | None = None):
         super().__init__(params, lr=lr, grads=grads, clock=clock)
-        self.net = net
+        self.net, self.betas, self.eps = net, betas, eps
         self.exp_avg, self.exp_avg_sq = (torch.zeros_like(params) for _ in range(2))
-        offsets = net.offsets if net is not None else [0, params.shape[1]]
-        self._adam = StackedAdam(params=params, grads=self.grads, exp_avg=self.exp_avg, exp_avg_sq=self.exp_avg_sq,
-                                 steps=self.steps, offsets=offsets, betas=betas, eps=eps)
+        # the arithmetic's per-row views, built at the first step: an agent may first move its
+        # tensors to shared memory (agent.workers), and a view taken before would not follow
+        self._adam: StackedAdam | None = None
 
-    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float) -> None:
-        self._adam.step(mask_R, lr)  # it counts the steps
+    @property
+    def fused(self) -> bool:
+        """Whether the step runs torch's fused kernel (False: torch's single-tensor operations)."""
+        return self.kernel.fused
+
+    @fused.setter
+    def fused(self, value: bool) -> None:
+        self.kernel.fused = value
+
+    @property
+    def kernel(self) -> StackedAdam:
+        if self._adam is None:
+            offsets = self.net.offsets if self.net is not None else [0, self.params.shape[1]]
+            self._adam = StackedAdam(params=self.params, grads=self.grads, exp_avg=self.exp_avg,
+                                     exp_avg_sq=self.exp_avg_sq, steps=self.steps, offsets=offsets,
+                                     betas=self.betas, eps=self.eps)
+        return self._adam
+
+    def _step(self, mask_R: np.ndarray, lr: np.ndarray | float, lo: int, hi: int | None) -> None:
+        self.kernel.step(mask_R, lr, None, lo, hi)  # it counts the steps
 
     def minimize(self, loss_fn: Callable[..., Any], *args_R: torch.Tensor, mask_R: np.ndarray,
                  max_grad_norm: float | None = None) -> dict[str, torch.Tensor]:
