@@ -15,7 +15,7 @@ Every piece holds R runs at once, run axis first, and keeps to one contract:
 The pieces:
 
 * buffers: :mod:`rl_lab.kit.replay` (a replay buffer of any observation and action shape,
-  n-step returns as an option), :mod:`rl_lab.kit.prioritized` (proportional prioritized replay's
+  n-step returns and prioritized replay as options), :mod:`rl_lab.kit.prioritized` (proportional prioritized replay's
   per-run sum trees, probabilities and weights) and :mod:`rl_lab.kit.rollout` (the on-policy ``(R, T, E)``
   grid), with :mod:`rl_lab.kit.returns` (GAE, n-step and Monte-Carlo returns of a rollout);
 * networks: :mod:`rl_lab.kit.actor_critic` (the on-policy actor-critic and its orthogonal

@@ -12,6 +12,12 @@ episode (a termination, or a truncation, after which the target bootstraps from 
 was cut in) and at the run's newest transition. Every minibatch carries ``discount`` (g for
 n = 1), so a target is ``r + discount (1 - d) V(s')`` either way.
 
+**Prioritized replay** (``prioritized={"alpha": ..., "eps": ...}``; Schaul et al. 2016,
+proportional, :mod:`rl_lab.kit.prioritized`): the slots are drawn by each run's sum tree
+instead, ``sample(u, beta_R=...)`` adds each sample's importance ``weight`` and its ``slot``,
+a new transition gets the run's largest priority so far, and the algorithm hands the
+minibatch's TD errors back with :meth:`ReplayBuffer.update_priorities`.
+
 >>> import numpy as np
 >>> buf = ReplayBuffer(num_runs=2, capacity=3, obs_shape=(1,), action_shape=(2,))
 >>> for t in range(4):  # run 1 stores every step, run 0 every other
@@ -30,17 +36,21 @@ from typing import Any
 
 import numpy as np
 
+from rl_lab.kit.prioritized import PrioritizedReplay
+
 FIELDS = ("obs", "action", "reward", "next_obs", "terminated", "ended")
 
 
 class ReplayBuffer:
     """``(R, capacity, ...)`` arrays of observations, actions, rewards, next observations,
     termination flags and episode ends (terminated or truncated); ``pos_R`` the next slot and
-    ``size_R`` the filled slots of each run."""
+    ``size_R`` the filled slots of each run; ``per`` the priorities with ``prioritized``."""
 
     def __init__(self, *, num_runs: int, capacity: int, obs_shape: tuple[int, ...], action_shape: tuple[int, ...] = (),
-                 action_dtype: Any = np.float32, obs_dtype: Any = np.float32):
+                 action_dtype: Any = np.float32, obs_dtype: Any = np.float32, prioritized: dict[str, float] | None = None):
         R, C = num_runs, capacity
+        self.per = None if prioritized is None else PrioritizedReplay(R, C, alpha=prioritized["alpha"],
+                                                                       eps=prioritized["eps"])
         self.num_runs, self.capacity = R, C
         self.obs = np.zeros((R, C, *obs_shape), obs_dtype)
         self.next_obs = np.zeros((R, C, *obs_shape), obs_dtype)
@@ -66,6 +76,8 @@ class ReplayBuffer:
         if runs.size == 0:
             return
         slots = self.pos_R[runs]
+        if self.per is not None:  # the run's largest priority so far
+            self.per.add(runs, slots)
         ended = terminated if ended is None else ended
         for name, value in zip(FIELDS, (obs, action, reward, next_obs, terminated, ended)):
             getattr(self, name)[runs, slots] = np.asarray(value)[runs]
@@ -78,10 +90,22 @@ class ReplayBuffer:
         size = np.maximum(self.size_R, 1)[:, None]
         return np.minimum((u_RB * size).astype(np.int64), size - 1)
 
-    def sample(self, u_RB: np.ndarray, *, n_step: int = 1, gamma: float = 1.0) -> dict[str, np.ndarray]:
+    def sample(self, u_RB: np.ndarray, *, n_step: int = 1, gamma: float = 1.0,
+               beta_R: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """A minibatch of B transitions per run (:meth:`slots`), each field ``(R, B, ...)``, with
-        n-step returns and their ``discount`` (see the module docstring)."""
-        return self.gather(self.slots(u_RB), n_step=n_step, gamma=gamma)
+        n-step returns and their ``discount`` (see the module docstring); prioritized: drawn by
+        the priorities, with ``weight`` (importance, exponent ``beta_R``) and ``slot``."""
+        if self.per is None:
+            return self.gather(self.slots(u_RB), n_step=n_step, gamma=gamma)
+        slots, w = self.per.sample(u_RB, self.size_R, np.asarray(beta_R, dtype=np.float64))
+        return {**self.gather(slots, n_step=n_step, gamma=gamma), "weight": w.astype(np.float32), "slot": slots}
+
+    def update_priorities(self, slots_RB: np.ndarray, td_abs_RB: np.ndarray, mask_R: np.ndarray | None = None) -> None:
+        """Prioritized: the sampled slots' new priorities (|delta| + eps)^alpha, for the runs in
+        ``mask_R`` (None: all)."""
+        runs = np.arange(self.num_runs) if mask_R is None else np.flatnonzero(mask_R)
+        if runs.size:
+            self.per.update(runs, np.asarray(slots_RB)[runs], np.abs(np.asarray(td_abs_RB))[runs])
 
     def gather(self, slots_RB: np.ndarray, *, n_step: int = 1, gamma: float = 1.0) -> dict[str, np.ndarray]:
         rows = np.arange(self.num_runs)[:, None]
@@ -109,8 +133,11 @@ class ReplayBuffer:
         """The filled part of every run's ring (the slots below the largest ``size_R``) and
         the positions: a resumed buffer samples what this one would."""
         used = int(self.size_R.max(initial=0))
-        return {**{name: getattr(self, name)[:, :used].copy() for name in FIELDS},
-                "pos_R": self.pos_R.copy(), "size_R": self.size_R.copy()}
+        state = {**{name: getattr(self, name)[:, :used].copy() for name in FIELDS},
+                 "pos_R": self.pos_R.copy(), "size_R": self.size_R.copy()}
+        if self.per is not None:
+            state["per"] = self.per.state_dict()
+        return state
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         used = np.asarray(state["obs"]).shape[1]
@@ -120,3 +147,7 @@ class ReplayBuffer:
             getattr(self, name)[:, :used] = np.asarray(state[name] if name in state else state["terminated"])
         self.pos_R[...] = np.asarray(state["pos_R"])
         self.size_R[...] = np.asarray(state["size_R"])
+        if self.per is not None:
+            if "per" not in state:
+                raise ValueError("replay: prioritized, but the saved buffer holds no priorities")
+            self.per.load_state_dict(state["per"])
