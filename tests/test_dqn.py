@@ -132,7 +132,7 @@ def test_compacted_update_of_the_active_runs_equals_the_full_stack(fused):
     assert torch.equal(compact.online[~torch.as_tensor(active)], untouched[~torch.as_tensor(active)])
     assert not torch.equal(compact.online[1], untouched[1])
     # through learn(): with one live run of four, compacted (a) and full-stack (b) agree
-    import rl_lab.agents.dqn as dqn_module
+    import rl_lab.batched.regression as dqn_module  # where the compaction rule lives
 
     a, b = make_agent(runs=4), make_agent(runs=4)
     rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)

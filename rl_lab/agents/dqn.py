@@ -37,7 +37,8 @@ not update at a step (masked, or its buffer not yet holding a batch) keeps its
 parameters, moments and step count bit for bit. ``agent.max_grad_norm`` clips
 each run's gradient norm on its own.
 
-**Processes.** :class:`Learner` is the gradient step for a range of runs (the
+**Processes.** :class:`Learner` (DQN's targets and loss on
+:class:`rl_lab.batched.regression.TDStep`) is the gradient step for a range of runs (the
 ``step`` that :class:`rl_lab.batched.workers.RunRangeStep` asks for). With
 ``agent.workers`` > 1 its tensors live in shared memory and the forked helper
 processes of :class:`rl_lab.batched.workers.UpdatePool` run it on their share
@@ -86,8 +87,8 @@ from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, mlp
 from rl_lab.agents.networks import MLP, QNetwork, NetworkError, build_network, network_target
 from rl_lab.agents.value_based import ValueBasedAgent
 from rl_lab.batched.numerics import flush_denormals
-from rl_lab.batched.regression import q_regression
-from rl_lab.batched.stacked import StackedModule, clip_grad_norm_, resolve_device, stack_module
+from rl_lab.batched.regression import TDStep
+from rl_lab.batched.stacked import StackedModule, resolve_device, stack_module
 from rl_lab.batched.workers import UpdatePool, update_workers
 from rl_lab.config import DQNConfig
 from rl_lab.kit.optim import Adam
@@ -95,7 +96,6 @@ from rl_lab.kit.prioritized import PrioritizedReplay
 from rl_lab.kit.target import hard_copy_, polyak_
 from rl_lab.schedules import make_schedule
 
-COMPACT_NUM, COMPACT_DEN = 3, 4  # an update computes only the active runs when under 3/4 of all are active
 SAMPLE_BLOCK = 512  # replay-index uniforms drawn per run at a time (R x 512 x batch doubles)
 
 
@@ -121,35 +121,14 @@ def dueling_mlp(*, n_inputs: int, n_outputs: int, **mlp_args: Any) -> QNetwork:
     return QNetwork(n_inputs, n_outputs, dueling=True, **mlp_args)
 
 
-class Learner:
-    """DQN's gradient step for a range of runs, on the agent's ``(R, ...)`` tensors:
-    parameters, Adam's moments and step counts, and the replay buffer. It holds no
-    counters of its own (the agent passes each step's step sizes and Adam's t), so it
-    is a :class:`rl_lab.batched.workers.RunRangeStep`: a forked helper process
-    (``agent.workers``) runs this same object on the same tensors in shared memory
-    for its share of the runs."""
-
-    TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t", "replay")
-    # agent.prioritized: the minibatch's importance weights (written by the agent before a step) and
-    # TD errors (written by the step), (R, B) each; shared memory with agent.workers like the rest
-    PER_TENSORS = ("per_w", "per_td")
+class Learner(TDStep):
+    """DQN's loss, on :class:`rl_lab.batched.regression.TDStep`'s gradient step for a range of
+    runs (the replay rows, the active runs, the per-run gradient and Adam, ``agent.workers``'
+    share): its targets and its per-sample loss of the TD errors."""
 
     def __init__(self, cfg: DQNConfig, net: StackedModule, tensors: dict[str, torch.Tensor], optimizer: Adam):
-        self.cfg, self.net, self.optimizer = cfg, net, optimizer
-        for name in self.TENSORS:
-            setattr(self, name, tensors[name])
-        self.per_w, self.per_td = (tensors.get(name) for name in self.PER_TENSORS)  # None without agent.prioritized
-        self.width = self.replay.shape[1]
-        self.n_obs = (self.width - 3) // 2
-
-    @property
-    def fused(self) -> bool:
-        """Whether Adam runs torch's fused kernel (False: torch's single-tensor operations)."""
-        return self.optimizer.fused
-
-    @fused.setter
-    def fused(self, value: bool) -> None:
-        self.optimizer.fused = value
+        super().__init__(net, tensors, optimizer, max_grad_norm=cfg.max_grad_norm)
+        self.cfg = cfg
 
     def targets(self, r, s2, term, online: torch.Tensor | None = None, target: torch.Tensor | None = None) -> torch.Tensor:
         """y = r + gamma (1 - terminated) max_a' Q(s', a'; theta^-)  (Double: the online argmax)."""
@@ -170,91 +149,6 @@ class Learner:
             abs_td = td.abs()
             return torch.where(abs_td < delta, 0.5 * td.square(), delta * (abs_td - 0.5 * delta)), td.clamp(-delta, delta)
         return td.square(), 2.0 * td  # the article's MSE, (y - Q(s, a))^2
-
-    def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None,
-               weights: torch.Tensor | None = None) -> torch.Tensor:
-        """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of
-        those runs with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the
-        stacked loss is the sum of the per-run means: no 1/R, no cross terms), each run's
-        clipped to ``agent.max_grad_norm`` if set (:func:`rl_lab.batched.regression.q_regression`).
-
-        ``runs``: None for all R; a ``slice`` of rows (views, written in place); or
-        indices, whose parameters are gathered and gradient rows scattered back.
-        ``weights`` ``(n, B)`` (prioritized replay's importance weights): each run's loss is
-        the mean of weight x per-sample loss, and the TD errors go to those runs' rows of
-        ``per_td``."""
-        with torch.no_grad():
-            gathered, online, target, grad = self._rows(runs)
-            y = self.targets(r, s2, term, online, target)
-            loss_R, td = q_regression(self.net, online, grad, s, a, y, self.loss_of_td, weights)
-            if self.cfg.max_grad_norm is not None:
-                clip_grad_norm_(self.net, grad, self.cfg.max_grad_norm)
-            if gathered:
-                self.grad.index_copy_(0, runs, grad)
-            if td is not None:
-                if gathered:
-                    self.per_td.index_copy_(0, runs, td)
-                else:
-                    self.per_td[slice(None) if runs is None else runs] = td
-            return loss_R
-
-    def _rows(self, runs: slice | torch.Tensor | None):
-        """Whether ``runs`` are gathered indices, and those runs' online, target and gradient
-        rows (views for None or a slice; copies, the gradient uninitialised, for indices)."""
-        gathered = isinstance(runs, torch.Tensor)
-        if runs is None:
-            return gathered, self.online, self.target, self.grad
-        if gathered:
-            online = self.online.index_select(0, runs)
-            return gathered, online, self.target.index_select(0, runs), torch.empty_like(online)
-        return gathered, *self._range_rows(runs.start, runs.stop)
-
-    def _range_rows(self, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """The online, target and gradient rows ``[lo, hi)`` as views, the same tensor objects for
-        the same range, so that their :meth:`StackedModule.views` are built once (a process's
-        share of the runs is the same range step after step)."""
-        cache = self.__dict__.setdefault("_ranges", {})
-        if (lo, hi) not in cache:
-            rows = (self.online[lo:hi], self.target[lo:hi], self.grad[lo:hi])
-            self.net.keep_views(*rows)
-            cache[(lo, hi)] = rows
-        return cache[(lo, hi)]
-
-    def adam(self, lo: int, hi: int, step_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray) -> None:
-        """One Adam step (:class:`rl_lab.kit.optim.Adam`) for the runs of ``[lo, hi)`` where
-        ``step_R``, at step sizes ``lr_R``; their step counts go up by one (to ``t_R``, the
-        agent's count); the others keep their parameters, moments and step counts bit for bit."""
-        self.optimizer.step(step_R, lr_R, lo, hi)
-
-    def step(self, lo: int, hi: int, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
-             t_R: np.ndarray, loss_R: np.ndarray) -> None:
-        """The gradient step of the active runs in ``[lo, hi)`` on the replay rows
-        ``rows_RB`` (global row numbers, one minibatch per run); writes their losses into
-        ``loss_R[lo:hi]`` (NaN where not computed). A run whose loss is not finite takes
-        no Adam step (the agent then reports it); the others are not held back by it."""
-        loss_R[lo:hi] = np.nan
-        act = active_R[lo:hi]
-        n = int(act.sum())
-        if n == 0:
-            return
-        B, O = rows_RB.shape[1], self.n_obs
-        # Runs finish at different times (a run of long episodes reaches E last): once a
-        # quarter of them are idle, only the active ones are computed, so the tail of an
-        # experiment costs what its live runs cost, not all R.
-        if n * COMPACT_DEN < (hi - lo) * COMPACT_NUM:
-            idx = lo + np.flatnonzero(act)
-            runs: slice | torch.Tensor = torch.as_tensor(idx, device=self.online.device)
-        else:
-            idx, runs = np.arange(lo, hi), slice(lo, hi)
-        rows = torch.as_tensor(rows_RB[idx].reshape(-1), device=self.online.device)
-        mb = self.replay.index_select(0, rows).view(-1, B, self.width)
-        weights = None
-        if self.per_w is not None:
-            weights = self.per_w.index_select(0, runs) if isinstance(runs, torch.Tensor) else self.per_w[runs]
-        loss = self.losses(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
-                           mb[..., 2 * O + 2], runs=runs, weights=weights).cpu().numpy()
-        loss_R[idx] = np.where(active_R[idx], loss, np.nan)
-        self.adam(lo, hi, active_R & np.isfinite(loss_R), lr_R, t_R)
 
 
 class DQN(ValueBasedAgent):

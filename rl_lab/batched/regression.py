@@ -11,17 +11,23 @@ network alone (the contract of :mod:`rl_lab.batched`, point 2):
   no autograd graph;
 * any other module: ``torch.func`` (``vmap`` of one run's loss, autograd), the reference path.
 
+:class:`TDStep` is the whole gradient step of a range of runs around it (DQN's
+:class:`~rl_lab.agents.dqn.Learner` adds only its targets and loss): the minibatch gathered
+from the packed replay rows, only the active runs computed once a quarter are idle, the
+gradient clipped per run, the Adam step of the runs whose loss is finite.
+
 Tests hold the two to each other (tests/test_dqn.py, tests/test_per.py) and each to itself bit
 for bit across R.
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Any, Callable
 
+import numpy as np
 import torch
 
-from rl_lab.batched.stacked import StackedModule
+from rl_lab.batched.stacked import StackedModule, clip_grad_norm_
 
 # the algorithm's loss of the TD errors: per-sample losses and their slope in Q(s, a)
 LossOfTD = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
@@ -61,3 +67,127 @@ def q_regression(net: StackedModule, params: torch.Tensor, grad: torch.Tensor, s
 
     loss_R, _ = net.value_and_grad(params, weighted_loss_fn, s, a, y, weights, grad_RP=grad)
     return loss_R, td_error(net.forward(net.views(params), s), a, y)
+
+# an update computes only the active runs when fewer than 3/4 of its range's runs are active
+COMPACT_NUM, COMPACT_DEN = 3, 4
+
+
+class TDStep:
+    """The gradient step of a value-based agent's TD regression for a range of runs ``[lo, hi)``,
+    on the agent's ``(R, ...)`` tensors: ``online`` and ``target`` parameters, ``grad``, Adam's
+    ``adam_m``, ``adam_v``, ``adam_t`` (the kit optimizer's own tensors), and the packed
+    ``replay`` rows ``[s (O), a, r, s' (O), terminated]``. It holds no counters of its own (the
+    agent passes each step's step sizes), so it is a :class:`rl_lab.batched.workers.RunRangeStep`:
+    a forked helper process (``agent.workers``) runs this same object on the same tensors in
+    shared memory for its share of the runs. The algorithm subclasses it with its
+    ``targets(r, s2, term, online, target)`` and ``loss_of_td(td) -> (per-sample loss, slope)``."""
+
+    TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t", "replay")
+    # agent.prioritized: the minibatch's importance weights (written by the agent before a step) and
+    # TD errors (written by the step), (R, B) each; shared memory with agent.workers like the rest
+    PER_TENSORS = ("per_w", "per_td")
+
+    def __init__(self, net: StackedModule, tensors: dict[str, torch.Tensor], optimizer: Any, *,
+                 max_grad_norm: float | None = None):
+        self.net, self.optimizer, self.max_grad_norm = net, optimizer, max_grad_norm
+        for name in self.TENSORS:
+            setattr(self, name, tensors[name])
+        self.per_w, self.per_td = (tensors.get(name) for name in self.PER_TENSORS)  # None without agent.prioritized
+        self.width = self.replay.shape[1]
+        self.n_obs = (self.width - 3) // 2
+
+    @property
+    def fused(self) -> bool:
+        """Whether Adam runs torch's fused kernel (False: torch's single-tensor operations)."""
+        return self.optimizer.fused
+
+    @fused.setter
+    def fused(self, value: bool) -> None:
+        self.optimizer.fused = value
+
+    def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None,
+               weights: torch.Tensor | None = None) -> torch.Tensor:
+        """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of
+        those runs with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the
+        stacked loss is the sum of the per-run means: no 1/R, no cross terms), each run's
+        clipped to ``max_grad_norm`` if set (:func:`q_regression`).
+
+        ``runs``: None for all R; a ``slice`` of rows (views, written in place); or
+        indices, whose parameters are gathered and gradient rows scattered back.
+        ``weights`` ``(n, B)`` (prioritized replay's importance weights): each run's loss is
+        the mean of weight x per-sample loss, and the TD errors go to those runs' rows of
+        ``per_td``."""
+        with torch.no_grad():
+            gathered, online, target, grad = self._rows(runs)
+            y = self.targets(r, s2, term, online, target)
+            loss_R, td = q_regression(self.net, online, grad, s, a, y, self.loss_of_td, weights)
+            if self.max_grad_norm is not None:
+                clip_grad_norm_(self.net, grad, self.max_grad_norm)
+            if gathered:
+                self.grad.index_copy_(0, runs, grad)
+            if td is not None:
+                if gathered:
+                    self.per_td.index_copy_(0, runs, td)
+                else:
+                    self.per_td[slice(None) if runs is None else runs] = td
+            return loss_R
+
+    def _rows(self, runs: slice | torch.Tensor | None):
+        """Whether ``runs`` are gathered indices, and those runs' online, target and gradient
+        rows (views for None or a slice; copies, the gradient uninitialised, for indices)."""
+        gathered = isinstance(runs, torch.Tensor)
+        if runs is None:
+            return gathered, self.online, self.target, self.grad
+        if gathered:
+            online = self.online.index_select(0, runs)
+            return gathered, online, self.target.index_select(0, runs), torch.empty_like(online)
+        return gathered, *self._range_rows(runs.start, runs.stop)
+
+    def _range_rows(self, lo: int, hi: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The online, target and gradient rows ``[lo, hi)`` as views, the same tensor objects for
+        the same range, so that their :meth:`StackedModule.views` are built once (a process's
+        share of the runs is the same range step after step)."""
+        cache = self.__dict__.setdefault("_ranges", {})
+        if (lo, hi) not in cache:
+            rows = (self.online[lo:hi], self.target[lo:hi], self.grad[lo:hi])
+            self.net.keep_views(*rows)
+            cache[(lo, hi)] = rows
+        return cache[(lo, hi)]
+
+    def adam(self, lo: int, hi: int, step_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray) -> None:
+        """One Adam step (the agent's :class:`rl_lab.kit.optim.Adam`) for the runs of ``[lo, hi)`` where
+        ``step_R``, at step sizes ``lr_R``; their step counts go up by one (to ``t_R``, the
+        agent's count); the others keep their parameters, moments and step counts bit for bit."""
+        self.optimizer.step(step_R, lr_R, lo, hi)
+
+    def step(self, lo: int, hi: int, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
+             t_R: np.ndarray, loss_R: np.ndarray) -> None:
+        """The gradient step of the active runs in ``[lo, hi)`` on the replay rows
+        ``rows_RB`` (global row numbers, one minibatch per run); writes their losses into
+        ``loss_R[lo:hi]`` (NaN where not computed). A run whose loss is not finite takes
+        no Adam step (the agent then reports it); the others are not held back by it."""
+        loss_R[lo:hi] = np.nan
+        act = active_R[lo:hi]
+        n = int(act.sum())
+        if n == 0:
+            return
+        B, O = rows_RB.shape[1], self.n_obs
+        # Runs finish at different times (a run of long episodes reaches E last): once a
+        # quarter of them are idle, only the active ones are computed, so the tail of an
+        # experiment costs what its live runs cost, not all R.
+        if n * COMPACT_DEN < (hi - lo) * COMPACT_NUM:
+            idx = lo + np.flatnonzero(act)
+            runs: slice | torch.Tensor = torch.as_tensor(idx, device=self.online.device)
+        else:
+            idx, runs = np.arange(lo, hi), slice(lo, hi)
+        rows = torch.as_tensor(rows_RB[idx].reshape(-1), device=self.online.device)
+        mb = self.replay.index_select(0, rows).view(-1, B, self.width)
+        weights = None
+        if self.per_w is not None:
+            weights = self.per_w.index_select(0, runs) if isinstance(runs, torch.Tensor) else self.per_w[runs]
+        loss = self.losses(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
+                           mb[..., 2 * O + 2], runs=runs, weights=weights).cpu().numpy()
+        loss_R[idx] = np.where(active_R[idx], loss, np.nan)
+        self.adam(lo, hi, active_R & np.isfinite(loss_R), lr_R, t_R)
+
+
