@@ -67,6 +67,17 @@ class CompareError(ValueError):
     pass
 
 
+def saved(fig, ax, path: Path) -> Path:
+    """A figure's grid and legend, laid out and written to ``path`` (the figure is closed)."""
+    import matplotlib.pyplot as plt
+
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
 def parse_args(argv: Sequence[str]) -> dict[str, Any]:
     args = dict(DEFAULTS)
     for item in argv:
@@ -448,12 +459,7 @@ def plot_profiles(profiles: dict[str, pd.DataFrame], path: Path, *, confidence: 
     ax.set_ylabel("fraction of runs with score > \N{GREEK SMALL LETTER TAU}")
     ax.set_ylim(-0.02, 1.02)
     ax.set_title(f"performance profiles with {confidence:.0%} stratified bootstrap CI")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return saved(fig, ax, path)
 
 
 def compare(args: dict[str, Any]) -> dict[str, Any]:
@@ -588,12 +594,7 @@ def plot_curves(curves: Sequence[tuple[str, pd.DataFrame]], path: Path, *, metri
     ax.set_xlabel(x_label)
     ax.set_ylabel(metric + (f" ({window}-point moving average)" if window > 1 else ""))
     ax.set_title(f"mean over runs with {confidence:.0%} bootstrap CI" if metric == "return_mean" else metric)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return saved(fig, ax, path)
 
 
 def main(argv: Sequence[str] | None = None) -> None:
