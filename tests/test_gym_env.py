@@ -8,6 +8,7 @@ import pytest
 
 from rl_lab import checkpoint as ckpt
 from rl_lab.envs.gym import SnapshotSyncVectorEnv, make_gym_vector
+from rl_lab.envs.pendulum import PendulumVectorEnv
 from rl_lab.experiment import build, solved_return, time_limit, train
 from rl_lab.runner import Runner
 from tests.conftest import RecordedCheckpoints, make_cfg
@@ -102,7 +103,8 @@ def test_restore_continues_bit_for_bit(env_id, agent, tmp_path, one_torch_thread
     reference = runner_for(cfg).run()
     checkpoints = RecordedCheckpoints(tmp_path, every=2)
     runner_for(cfg, callbacks=[checkpoints]).run()
-    assert isinstance(runner_for(cfg).env, SnapshotSyncVectorEnv)
+    # Pendulum-v1: rl-lab's batched env (rl_lab.envs.pendulum), its own snapshot; the others SyncVectorEnv's
+    assert isinstance(runner_for(cfg).env, PendulumVectorEnv if env_id == "Pendulum-v1" else SnapshotSyncVectorEnv)
     saved = ckpt.load_file(ckpt.save(tmp_path / "file", checkpoints.saved[1]))  # through the file format
     resumed = runner_for(cfg)
     resumed.restore(saved)
@@ -130,10 +132,10 @@ def test_async_vectorization_gives_the_sync_numbers():
 
 
 def test_env_kwargs_reach_gymnasium_make():
-    env = make_gym_vector("Pendulum-v1", 1, kwargs={"g": 3.0})
+    env = make_gym_vector("Pendulum-v1", 1, kwargs={"g": 3.0}, vectorization="sync")
     assert env.envs[0].unwrapped.g == 3.0
     cfg = make_cfg("env=gym", "env.id=Pendulum-v1", "+env.kwargs.g=3.0", "agent=ppo", "runner.runs=1")
-    assert build(cfg).env.envs[0].unwrapped.g == 3.0
+    assert build(cfg).env.g == 3.0  # rl-lab's batched Pendulum (env.vectorization=auto) takes them too
 
 
 def test_rl_lab_info_says_which_agents_fit_which_spaces():

@@ -5,14 +5,18 @@ autoreset, one RNG per sub-env (``reset(seed=[...])``), so that run k's numbers
 depend only on its seed, and, for checkpoints, a snapshot of every sub-env.
 This module builds one from the id's spec:
 
-* **native**: an id whose own vector env rl-lab trusts to seed each sub-env
-  (:data:`NATIVE`: CartPole-v1, rl-lab's per-run ``CartPoleVectorEnv``; or any
-  ``vector_entry_point`` class that sets ``per_sub_env_seeding = True``).
+* **native** (``env.vectorization=auto``, the default): an id whose own vector
+  env rl-lab trusts to seed each sub-env and steps all sub-envs as array
+  expressions (:data:`NATIVE`: CartPole-v1, rl-lab's per-run ``CartPoleVectorEnv``;
+  Pendulum-v1, :class:`rl_lab.envs.pendulum.PendulumVectorEnv`; or any
+  ``vector_entry_point`` class that sets ``per_sub_env_seeding = True``). rl-lab's
+  own equal ``gymnasium.make(id)`` sub-env by sub-env, bit for bit (tested).
   Gymnasium's own ``CartPoleVectorEnv`` draws every reset from one shared
   generator, so it is *not* used as it is.
-* **sync**: Gymnasium's ``SyncVectorEnv`` of ``gymnasium.make(id, **kwargs)``
-  sub-envs, stepped one after another in this process. Its ``reset(seed=[...])``
-  seeds each sub-env, and an autoreset continues that sub-env's own generator.
+* **sync** (``env.vectorization=sync``, and ``auto`` for other ids): Gymnasium's
+  ``SyncVectorEnv`` of ``gymnasium.make(id, **kwargs)`` sub-envs, stepped one
+  after another in this process. Its ``reset(seed=[...])`` seeds each sub-env,
+  and an autoreset continues that sub-env's own generator.
 * **async** (``env.vectorization=async``): Gymnasium's ``AsyncVectorEnv``, one
   process per sub-env, for envs slow enough to pay for the pipes. It cannot be
   snapshotted: it trains without checkpoints (the experiment says so).
@@ -47,7 +51,8 @@ from rl_lab.config import ConfigError, GymEnvConfig, gymnasium_spec
 from rl_lab.registry import load_entry_point
 
 # ids whose rl-lab vector env steps all sub-envs as one array expression with per-sub-env RNGs
-NATIVE: dict[str, str] = {"CartPole-v1": "rl_lab.envs.cartpole:PerRunCartPoleVectorEnv"}
+NATIVE: dict[str, str] = {"CartPole-v1": "rl_lab.envs.cartpole:PerRunCartPoleVectorEnv",
+                          "Pendulum-v1": "rl_lab.envs.pendulum:PendulumVectorEnv"}
 # Gymnasium packages whose envs keep their whole state in plain attributes
 SNAPSHOT_MODULES = ("gymnasium.envs.classic_control", "gymnasium.envs.toy_text")
 # attributes of rendering, not of the dynamics (pygame surfaces; a snapshot never restores a window)
