@@ -21,7 +21,8 @@ The pieces:
 * networks: :mod:`rl_lab.kit.actor_critic` (the on-policy actor-critic and its orthogonal
   init), :mod:`rl_lab.kit.critics` (n Q-networks on (observation, action)),
   :mod:`rl_lab.kit.target` (target networks: hard copies and Polyak averages),
-  :mod:`rl_lab.kit.distributions` (categorical, diagonal Gaussian, tanh-squashed Gaussian);
+  :mod:`rl_lab.kit.distributions` (categorical, diagonal Gaussian, tanh-squashed Gaussian,
+  the state-dependent gSDE Gaussian);
 * optimizers: :mod:`rl_lab.kit.optim` (per-run Adam, RMSprop and SGD with their gradient
   buffers and state, a scheduled step size, one gradient step of a loss); the schedules
   themselves are :mod:`rl_lab.schedules`;
