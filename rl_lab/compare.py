@@ -216,6 +216,17 @@ def _pandas3_arch_compat():
         _decorators.deprecate_kwarg = original
 
 
+def require_rliable() -> None:
+    """A CompareError naming the extra when rliable is not installed, without importing it
+    (its import, arch and statsmodels, takes seconds: an error in the arguments or the runs
+    should not wait for it)."""
+    import importlib.util
+
+    if importlib.util.find_spec("rliable") is None:
+        raise CompareError("the aggregate views (IQM, performance profiles, probability of improvement) need "
+                           f"rliable (not installed): pip install 'rl-lab[{EXTRA}]', or give aggregates=false")
+
+
 def load_rliable() -> tuple[Any, Any]:
     """rliable's ``library`` and ``metrics`` modules; missing: a CompareError naming the extra."""
     try:
@@ -467,7 +478,7 @@ def compare(args: dict[str, Any]) -> dict[str, Any]:
 
     with_aggregates = args["aggregates"].lower() in TRUE
     if with_aggregates:
-        load_rliable()  # a missing extra is one line before any work
+        require_rliable()  # a missing extra is one line before any work (the import itself waits)
     client = RetryingClient(prepare_uri(args["tracking_uri"]))
     parents = find_parents(client, args["experiment"], args)
     out = Path(args["out"] or f"outputs/compare/{time.strftime('%Y-%m-%d/%H-%M-%S')}")

@@ -149,33 +149,26 @@ def assert_same_state(got, want, path="state"):
 @pytest.mark.parametrize("agent,env", PAIRS)
 def test_agent_state_dict_round_trips_exactly(agent, env):
     """numpy arrays or torch tensors, whatever the agent keeps: a fresh agent loaded with
-    a trained one's state has the same state and acts the same."""
-    overrides = ["runner.runs=2", "runner.episodes=2"]
-    built = build_or_skip(agent, env, overrides)
-    train(built, 2)
-    state = built.agent.state_dict()
-    built2 = build(cfg_for(agent, env, *overrides))
-    built2.agent.load_state_dict(state)
-    assert_same_state(built2.agent.state_dict(), state)
-    low, high = np.broadcast_arrays(*(np.nan_to_num(b, posinf=1.0, neginf=-1.0).clip(-1, 1) for b in
-                                      (built.env.single_observation_space.low, built.env.single_observation_space.high)))
-    obs = np.random.default_rng(0).uniform(low, high, size=(16, 2, *low.shape)).astype(np.float32)
-    for o in obs:
-        np.testing.assert_array_equal(built.agent.greedy(o), built2.agent.greedy(o))
-
-
-@pytest.mark.parametrize("agent,env", PAIRS)
-def test_agent_state_declares_its_per_run_entries(agent, env):
-    """The state_dict contract: every top-level array has the R rows (3 here, a count no layer or
-    buffer shares by chance), and a state put together from each run's rows is the state."""
+    a trained one's state has the same state and acts the same. And the state_dict contract:
+    every top-level array has the R rows (3 here, a count no layer or buffer shares by chance),
+    and a state put together from each run's rows is the state."""
     from rl_lab.agents.base import per_run_entries, run_rows, stack_rows
 
-    built = build_or_skip(agent, env, ["runner.runs=3", "runner.episodes=2"])
+    overrides = ["runner.runs=3", "runner.episodes=2"]
+    built = build_or_skip(agent, env, overrides)
     train(built, 2)
     state = built.agent.state_dict()
     names = per_run_entries(state, 3)  # raises StateLayoutError naming a shared top-level array
     assert names or not state or agent in ("random", "heuristic", "lqr"), "no per-run state"
     assert_same_state(stack_rows([run_rows(state, k, 3) for k in range(3)], state), state)
+    built2 = build(cfg_for(agent, env, *overrides))
+    built2.agent.load_state_dict(state)
+    assert_same_state(built2.agent.state_dict(), state)
+    low, high = np.broadcast_arrays(*(np.nan_to_num(b, posinf=1.0, neginf=-1.0).clip(-1, 1) for b in
+                                      (built.env.single_observation_space.low, built.env.single_observation_space.high)))
+    obs = np.random.default_rng(0).uniform(low, high, size=(16, 3, *low.shape)).astype(np.float32)
+    for o in obs:
+        np.testing.assert_array_equal(built.agent.greedy(o), built2.agent.greedy(o))
 
 
 @pytest.mark.parametrize("pair,reason", INCOMPATIBLE.items())
