@@ -94,6 +94,7 @@ def test_values_on_the_env_step_grid_against_hand_computed_ones():
     np.testing.assert_array_equal(aggregate.values_at_steps(back, grid), aggregate.values_at_steps(res, grid))
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_a_step_budget_experiment_in_mlflow_and_compared_by_steps(tmp_path):
     uri = copied_store(tmp_path / "m.db")
     reports = []

@@ -105,6 +105,7 @@ def guide_callback() -> str:
     return textwrap.dedent(code[0])
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_the_guides_callback_logs_to_the_mlflow_parent(tmp_path):
     (tmp_path / "my_callbacks.py").write_text(guide_callback())
     uri = copied_store(tmp_path / "mlflow.db")

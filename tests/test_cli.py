@@ -15,6 +15,7 @@ def all_runs(uri):
     return client.search_runs([e.experiment_id for e in exps]) if exps else []
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_runs_from_any_directory_with_default_store(tmp_path):
     """The default store, made where the command runs; the training process itself imports
     neither mlflow (its writer process does) nor torch (tabular Q does not need it)."""
@@ -97,6 +98,7 @@ def test_bad_input_fails_at_start_with_named_key_and_no_run(tmp_path, override, 
     assert not (tmp_path / "m.db").exists() or all_runs(uri) == []
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_multirun_groups_jobs_by_sweep(tmp_path):
     uri = copied_store(tmp_path / "m.db")
     proc = rl_lab_cli("-m", "runner.seed=0,1", "runner.runs=1", "runner.episodes=5", f"tracking.uri={uri}", cwd=tmp_path)

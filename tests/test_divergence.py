@@ -81,6 +81,7 @@ def test_stop_experiment_fails_everything_with_a_named_error(tmp_path, sqlite_ur
                for r in runs if "mlflow.parentRunId" in r.data.tags)
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_overflowing_learning_rate_is_caught_through_the_cli(tmp_path):
     uri = copied_store(tmp_path / "m.db")
     proc = rl_lab_cli("agent=linear_q", "agent.alpha=1.0", "runner.runs=2", "runner.episodes=60",

@@ -131,6 +131,7 @@ def test_guide_commands_match_its_snippets():
     assert "/schema/agent/sign_q@_here_" in files["src/rl_lab_signq/conf/agent/sign_q.yaml"]
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_guide_plugin_agent_and_env_run_into_mlflow(guide_site, tmp_path):
     uri = copied_store(tmp_path / "m.db")
     proc = run("rl-lab", "agent=sign_q", "env=corridor", "runner.runs=2", "runner.episodes=5",
@@ -183,6 +184,7 @@ def test_guide_env_trains_through_a_checkpoint(guide_site, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_broken_plugin_fails_with_one_line_and_the_rest_keeps_working(broken_site, guide_site, tmp_path):
     sites = [broken_site, guide_site]
     # the broken package ships no config option, so select its name through a built-in's option
@@ -257,6 +259,7 @@ print(json.dumps({
 """
 
 
+@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
 def test_guide_torch_agent_on_the_kit_reproduces_batch_invariant_and_resumes(guide_site, tmp_path):
     files = guide_files()
     lines = sum(len(files[f].splitlines()) for f in ("src/rl_lab_signq/esarsa.py",
