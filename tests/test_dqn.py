@@ -101,7 +101,7 @@ def test_fused_adam_and_fallback_agree_and_skip_inactive_runs(lr_schedule):
     lr = 5e-4 if lr_schedule == "constant" else {"name": "linear", "start": 5e-4, "end": 1e-4, "horizon": 3,
                                                   "unit": "updates"}
     agents = [make_agent(runs=3, lr=lr) for _ in range(2)]
-    agents[1].learner.fused = False
+    agents[1].adam.fused = False
     for step in range(4):
         active = np.array([True, step % 2 == 0, True])
         for agent in agents:
@@ -117,7 +117,7 @@ def test_compacted_update_of_the_active_runs_equals_the_full_stack(fused):
     their parameters move exactly as in the full-stack update, the others not at all."""
     full, compact = make_agent(runs=4, double=True), make_agent(runs=4, double=True)
     for agent in (full, compact):
-        agent.learner.fused = fused
+        agent.adam.fused = fused
         perturb_target(agent)
     active = np.array([False, True, False, False])  # 1 of 4 active: the compact path
     for step in range(3):

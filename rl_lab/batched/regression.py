@@ -96,15 +96,6 @@ class TDStep:
         self.width = self.replay.shape[1]
         self.n_obs = (self.width - 3) // 2
 
-    @property
-    def fused(self) -> bool:
-        """Whether Adam runs torch's fused kernel (False: torch's single-tensor operations)."""
-        return self.optimizer.fused
-
-    @fused.setter
-    def fused(self, value: bool) -> None:
-        self.optimizer.fused = value
-
     def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None,
                weights: torch.Tensor | None = None) -> torch.Tensor:
         """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of

@@ -17,9 +17,6 @@ from typing import Any
 import numpy as np
 import torch
 
-FIELDS = ("obs", "next_obs", "action", "reward", "terminated", "ended", "valid")
-
-
 class RolloutBuffer:
     """``data``: the grid's arrays by field, ``(R, T, E, ...)``; ``t``: the next column."""
 
