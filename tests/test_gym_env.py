@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rl_lab import checkpoint as ckpt
+from rl_lab.envs.classic import ClassicVectorEnv
 from rl_lab.envs.gym import SnapshotSyncVectorEnv, make_gym_vector
 from rl_lab.envs.pendulum import PendulumVectorEnv
 from rl_lab.experiment import build, solved_return, time_limit, train
@@ -92,19 +93,22 @@ def test_same_seed_same_numbers_and_a_run_does_not_depend_on_its_neighbours(agen
     assert not np.array_equal(greedy3[:, 0], greedy3[:, 1])
 
 
-@pytest.mark.parametrize("env_id,agent", [("Acrobot-v1", "dqn"), ("Pendulum-v1", "ppo"),
-                                          ("MountainCarContinuous-v0", "a2c"), ("MountainCar-v0", "tabular_q")])
-def test_restore_continues_bit_for_bit(env_id, agent, tmp_path, one_torch_thread):
-    """Physics state, TimeLimit counters and every sub-env's generator are in the checkpoint."""
+@pytest.mark.parametrize("env_id,agent,vectorization", [
+    ("Acrobot-v1", "dqn", "auto"), ("Pendulum-v1", "ppo", "auto"), ("MountainCarContinuous-v0", "a2c", "auto"),
+    ("MountainCar-v0", "tabular_q", "auto"), ("MountainCar-v0", "tabular_q", "sync")])
+def test_restore_continues_bit_for_bit(env_id, agent, vectorization, tmp_path, one_torch_thread):
+    """Physics state, TimeLimit counters and every sub-env's generator are in the checkpoint
+    (the batched envs' snapshots, and SyncVectorEnv's of Gymnasium's envs)."""
     extra = {"dqn": ["agent.hidden=[16]", "agent.batch_size=8"], "ppo": ["agent.n_steps=32", "agent.batch_size=16"],
              "a2c": [], "tabular_q": ["env.bins=[6]"]}[agent]
     cfg = make_cfg("env=gym", f"env.id={env_id}", f"agent={agent}", *extra, "runner.runs=2", "runner.episodes=6",
-                   "env.max_episode_steps=60", "schedule.horizon=200")
+                   "env.max_episode_steps=60", "schedule.horizon=200", f"env.vectorization={vectorization}")
     reference = runner_for(cfg).run()
     checkpoints = RecordedCheckpoints(tmp_path, every=2)
     runner_for(cfg, callbacks=[checkpoints]).run()
-    # Pendulum-v1: rl-lab's batched env (rl_lab.envs.pendulum), its own snapshot; the others SyncVectorEnv's
-    assert isinstance(runner_for(cfg).env, PendulumVectorEnv if env_id == "Pendulum-v1" else SnapshotSyncVectorEnv)
+    # auto: rl-lab's batched envs (rl_lab.envs.pendulum, .acrobot, .mountain_car), their own snapshots
+    assert isinstance(runner_for(cfg).env, SnapshotSyncVectorEnv if vectorization == "sync"
+                      else (ClassicVectorEnv, PendulumVectorEnv))
     saved = ckpt.load_file(ckpt.save(tmp_path / "file", checkpoints.saved[1]))  # through the file format
     resumed = runner_for(cfg)
     resumed.restore(saved)
@@ -125,7 +129,7 @@ def test_an_env_that_cannot_be_snapshotted_trains_without_checkpoints():
 
 def test_async_vectorization_gives_the_sync_numbers():
     base = [*ACROBOT, "agent=random", "runner.runs=2", "runner.episodes=2", "env.max_episode_steps=80"]
-    sync = train(build(make_cfg(*base)), 2)
+    sync = train(build(make_cfg(*base, "env.vectorization=sync")), 2)
     built = build(make_cfg(*base, "env.vectorization=async"))
     assert isinstance(built.env, gymnasium.vector.AsyncVectorEnv) and not hasattr(built.env, "get_state")
     np.testing.assert_array_equal(train(built, 2).returns_RE, sync.returns_RE)

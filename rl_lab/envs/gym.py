@@ -8,7 +8,9 @@ This module builds one from the id's spec:
 * **native** (``env.vectorization=auto``, the default): an id whose own vector
   env rl-lab trusts to seed each sub-env and steps all sub-envs as array
   expressions (:data:`NATIVE`: CartPole-v1, rl-lab's per-run ``CartPoleVectorEnv``;
-  Pendulum-v1, :class:`rl_lab.envs.pendulum.PendulumVectorEnv`; or any
+  Pendulum-v1, :class:`rl_lab.envs.pendulum.PendulumVectorEnv`; Acrobot-v1,
+  :class:`rl_lab.envs.acrobot.AcrobotVectorEnv`; MountainCar-v0 and
+  MountainCarContinuous-v0, :mod:`rl_lab.envs.mountain_car`; or any
   ``vector_entry_point`` class that sets ``per_sub_env_seeding = True``). rl-lab's
   own equal ``gymnasium.make(id)`` sub-env by sub-env, bit for bit (tested).
   Gymnasium's own ``CartPoleVectorEnv`` draws every reset from one shared
@@ -52,7 +54,10 @@ from rl_lab.registry import load_entry_point
 
 # ids whose rl-lab vector env steps all sub-envs as one array expression with per-sub-env RNGs
 NATIVE: dict[str, str] = {"CartPole-v1": "rl_lab.envs.cartpole:PerRunCartPoleVectorEnv",
-                          "Pendulum-v1": "rl_lab.envs.pendulum:PendulumVectorEnv"}
+                          "Pendulum-v1": "rl_lab.envs.pendulum:PendulumVectorEnv",
+                          "Acrobot-v1": "rl_lab.envs.acrobot:AcrobotVectorEnv",
+                          "MountainCar-v0": "rl_lab.envs.mountain_car:MountainCarVectorEnv",
+                          "MountainCarContinuous-v0": "rl_lab.envs.mountain_car:MountainCarContinuousVectorEnv"}
 # Gymnasium packages whose envs keep their whole state in plain attributes
 SNAPSHOT_MODULES = ("gymnasium.envs.classic_control", "gymnasium.envs.toy_text")
 # attributes of rendering, not of the dynamics (pygame surfaces; a snapshot never restores a window)
