@@ -329,8 +329,8 @@ class GymEnvConfig(EnvConfig):
     kwargs: dict[str, Any] = field(factory=dict)  # keyword arguments of gymnasium.make: +env.kwargs.g=9.81
     max_episode_steps: Optional[int] = field(None, ge=1)  # time limit; null: the spec's max_episode_steps
     reward_threshold: Optional[float] = None  # the "solved" return; null: the spec's reward_threshold
-    # auto: rl-lab's batched vector env where it has one (CartPole-v1, Pendulum-v1) or the id's own where
-    # it seeds each sub-env, else sync; sync:
+    # auto: rl-lab's batched vector env where it has one (CartPole-v1, Pendulum-v1, Acrobot-v1, MountainCar-v0,
+    # MountainCarContinuous-v0) or the id's own where it seeds each sub-env, else sync; sync:
     # gymnasium's SyncVectorEnv (one process, checkpointable for classic control); async: AsyncVectorEnv
     # (one process per sub-env, for slow envs; no checkpoints)
     vectorization: str = field("auto", choices=("auto", "sync", "async"))

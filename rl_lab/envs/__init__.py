@@ -2,8 +2,9 @@
 
 ``cartpole`` and ``dpoac`` are rl-lab's own vector envs; ``gym`` is any registered
 Gymnasium id through :mod:`rl_lab.envs.gym` (``env=gym env.id=Acrobot-v1``), batched
-where rl-lab has a batched env for the id (CartPole-v1, Pendulum-v1:
-:mod:`rl_lab.envs.pendulum`) unless ``env.vectorization=sync``.
+where rl-lab has a batched env for the id (CartPole-v1; Pendulum-v1,
+:mod:`rl_lab.envs.pendulum`; Acrobot-v1, :mod:`rl_lab.envs.acrobot`; MountainCar-v0 and
+MountainCarContinuous-v0, :mod:`rl_lab.envs.mountain_car`) unless ``env.vectorization=sync``.
 
 An env entry point is a factory ``make_vector(config, num_envs, render_mode=None) -> VectorEnv``
 returning a Gymnasium 1.x vector env with next-step autoreset and one RNG per
@@ -25,7 +26,8 @@ envs.register(
 envs.register(
     "gym",
     "rl_lab.envs.gym:make_vector",
-    description="any registered Gymnasium id: env=gym env.id=<id> (batched: CartPole-v1, Pendulum-v1; else sync)",
+    description="any registered Gymnasium id: env=gym env.id=<id> (batched: CartPole-v1, Pendulum-v1, Acrobot-v1, "
+                "MountainCar-v0, MountainCarContinuous-v0; else sync)",
 )
 envs.register(
     "dpoac",
