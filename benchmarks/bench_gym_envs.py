@@ -1,19 +1,22 @@
 """Env steps/s of rl-lab's batched classic-control envs against Gymnasium's SyncVectorEnv, printed.
 
-    python benchmarks/bench_gym_envs.py                      # Pendulum-v1, 160 sub-envs
-    python benchmarks/bench_gym_envs.py --ids Pendulum-v1 --num-envs 160 --seconds 2
+    python benchmarks/bench_gym_envs.py                      # the four ids below, 160 sub-envs
+    python benchmarks/bench_gym_envs.py --ids Acrobot-v1 --num-envs 160 --seconds 2
 
 For each id, in the same invocation and on the same random actions (the single action
 space's, seeded):
 
 * **batched**: ``env=gym env.id=<id>`` as rl-lab builds it (``env.vectorization=auto``:
-  rl-lab's batched vector env, e.g. :class:`rl_lab.envs.pendulum.PendulumVectorEnv`),
+  rl-lab's batched vector env: :class:`rl_lab.envs.acrobot.AcrobotVectorEnv`,
+  :class:`rl_lab.envs.mountain_car.MountainCarVectorEnv`,
+  :class:`rl_lab.envs.mountain_car.MountainCarContinuousVectorEnv`,
+  :class:`rl_lab.envs.pendulum.PendulumVectorEnv`),
 * **sync**: the same sub-envs through ``env.vectorization=sync`` (Gymnasium's
   ``SyncVectorEnv`` of ``gymnasium.make(id)`` sub-envs, rl-lab's snapshot subclass),
 
 each stepped for about ``--seconds`` (autoreset steps included: they cost a reset), the
 two timed alternately ``--repeats`` times and the best of each kept (the machine is shared).
-Issue 32's target: batched at least 10x sync at 160 sub-envs (aim 30x).
+Issue 32's target: batched at least 10x sync at 160 sub-envs for Acrobot and Pendulum (aim 30x).
 """
 
 from __future__ import annotations
@@ -27,6 +30,8 @@ import rl_lab  # noqa: F401  (registers the envs)
 from rl_lab.envs.gym import make_gym_vector
 
 from bench_common import machine
+
+IDS = ("Acrobot-v1", "MountainCar-v0", "MountainCarContinuous-v0", "Pendulum-v1")
 
 
 def rate(env_id: str, num_envs: int, vectorization: str, seconds: float, seed: int = 0) -> tuple[float, str]:
@@ -47,7 +52,7 @@ def rate(env_id: str, num_envs: int, vectorization: str, seconds: float, seed: i
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--ids", nargs="+", default=["Pendulum-v1"])
+    parser.add_argument("--ids", nargs="+", default=list(IDS))
     parser.add_argument("--num-envs", type=int, default=160, help="R x E sub-envs")
     parser.add_argument("--seconds", type=float, default=2.0, help="per measurement")
     parser.add_argument("--repeats", type=int, default=3)
