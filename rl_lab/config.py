@@ -423,70 +423,6 @@ class LQRConfig(AgentConfig):
 
 
 @dataclass
-class DQNConfig(AgentConfig):
-    """DQN (the CartPole article, "Introduction to Reinforcement Learning for Robot Developers"; options from
-    the overview, "Reinforcement Learning: An Evolution from Games to Real-World Impact", sec. 16)."""
-
-    name: str = "dqn"
-    # the Q-network, a Hydra `_target_` mapping: any importable torch.nn.Module class (or function returning one),
-    # built per run with n_inputs (observation size) and n_outputs (actions) filled in; the article: 2 x 128 ReLU
-    network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
-        "_target_": "rl_lab.agents.networks.MLP", "hidden": [128, 128], "activation": "relu"})
-    hidden: Optional[list[int]] = field(None, ge=1)  # shorthand for agent.network.hidden; null: agent.network's own
-    dueling: bool = False  # dueling head Q = V + A - mean_a A (Wang et al. 2016) on agent.network's MLP trunk
-    # auto: a plain ReLU MLP runs a hand-written batched forward/backward, any other network torch.func (vmap +
-    # autograd); autograd: torch.func always
-    backprop: str = field("auto", choices=("auto", "autograd"))
-    max_grad_norm: Optional[float] = field(None, gt=0.0)  # clip each run's gradient norm to this (null: no clipping)
-    double: bool = False  # Double DQN target: online argmax_a' evaluated by the target net (van Hasselt et al.)
-    loss: str = field("mse", choices=("mse", "huber"))  # TD loss per sample; the article: MSE
-    huber_delta: float = field(1.0, gt=0.0)  # loss=huber: quadratic within |delta|, linear beyond
-    gamma: float = field(0.98, ge=0.0, le=1.0)  # discount factor (the article: 0.98)
-    # Adam step size (the article: 5e-4): a number, or a schedule over the run's gradient updates or env steps
-    lr: Scheduled = field(5e-4, gt=0.0, units=("updates", "steps"))
-    adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default)
-    buffer_size: int = field(10_000, ge=1)  # replay capacity per run (the article: 10,000)
-    batch_size: int = field(32, ge=1)  # minibatch per gradient step; updates start once the buffer holds one
-    # prioritized replay (Schaul et al. 2016, proportional; rl_lab/kit/prioritized.py): P(i) ~ (|delta_i| + eps)^alpha,
-    # each sample's loss weighted by (N P(i))^-beta / the minibatch's largest
-    prioritized: bool = False  # prioritized replay on; false: uniform sampling (the article's)
-    per_alpha: float = field(0.6, ge=0.0)  # prioritized: priority exponent alpha (0: uniform); Schaul et al.: 0.6
-    # prioritized: the importance-weight exponent beta, a schedule (Schaul et al.: 0.4 -> 1) over the run's env steps
-    per_beta: Scheduled = field(factory=lambda: {"name": "linear", "start": 0.4, "end": 1.0, "horizon": 100_000,
-                                           "unit": "steps"}, ge=0.0, le=1.0, units=("steps",))
-    per_eps: float = field(1e-6, gt=0.0)  # prioritized: added to |delta| so that no priority is 0
-    # when the target net follows the online net: every `target_every` finished episodes or env steps of that run
-    target_update: str = field("episodes", choices=("episodes", "steps"))
-    target_every: int = field(20, ge=1)  # the article: every 20 episodes
-    tau: float = field(1.0, gt=0.0, le=1.0)  # 1: copy; < 1: soft (Polyak) update target <- tau online + (1-tau) target
-    device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of networks and replay (the env stays numpy)
-    # processes sharing the gradient step, each with its share of the runs (rl_lab/batched/workers.py);
-    # null: the job's threads (a lone CLI job: all cores) with >= 4 runs each, on CPU; 1: this process only
-    workers: Optional[int] = field(None, ge=1)
-
-    def network_spec(self) -> dict[str, Any]:
-        """``network`` with the ``hidden`` shorthand applied (what the agent instantiates)."""
-        spec = dict(self.network)
-        if self.hidden is not None:
-            spec["hidden"] = list(self.hidden)
-        return spec
-
-    def check(self) -> list[tuple[str, str]]:
-        target = self.network.get("_target_")
-        if not isinstance(target, str) or not target:
-            return [("network", "needs a _target_, an importable torch.nn.Module class "
-                                "(e.g. agent.network._target_=rl_lab.agents.networks.MLP)")]
-        if self.hidden is not None and "hidden" not in self.network:
-            return [("hidden", f"is a shorthand for agent.network.hidden, but agent.network ({target}) has no "
-                               "hidden; set that network's own arguments under agent.network")]
-        if self.batch_size > self.buffer_size:
-            return [("batch_size", f"{self.batch_size} is larger than agent.buffer_size={self.buffer_size}: minibatches "
-                                   "are drawn from a run's replay buffer, which would never hold one, so the agent would "
-                                   "never learn; use agent.batch_size <= agent.buffer_size")]
-        return []
-
-
-@dataclass
 class PolicyConfig(AgentConfig):
     """What the policy-gradient agents share (rl_lab/kit/on_policy.py); defaults are Stable-Baselines3's."""
 
@@ -589,6 +525,71 @@ class OffPolicyConfig(AgentConfig):
             spec = getattr(self, key, None)
             if spec is not None and not isinstance(spec.get("_target_"), str):
                 return [(key, f"needs a _target_ (e.g. agent.{key}._target_=rl_lab.agents.networks.MLP)")]
+        return []
+
+
+@dataclass
+class DQNConfig(OffPolicyConfig):
+    """DQN (the CartPole article, "Introduction to Reinforcement Learning for Robot Developers"; options from
+    the overview, "Reinforcement Learning: An Evolution from Games to Real-World Impact", sec. 16)."""
+
+    name: str = "dqn"
+    # the Q-network, a Hydra `_target_` mapping: any importable torch.nn.Module class (or function returning one),
+    # built per run with n_inputs (observation size) and n_outputs (actions) filled in; the article: 2 x 128 ReLU
+    network: dict[str, Any] = dataclasses.field(default_factory=lambda: {
+        "_target_": "rl_lab.agents.networks.MLP", "hidden": [128, 128], "activation": "relu"})
+    hidden: Optional[list[int]] = field(None, ge=1)  # shorthand for agent.network.hidden; null: agent.network's own
+    dueling: bool = False  # dueling head Q = V + A - mean_a A (Wang et al. 2016) on agent.network's MLP trunk
+    # auto: a plain ReLU MLP runs a hand-written batched forward/backward, any other network torch.func (vmap +
+    # autograd); autograd: torch.func always
+    backprop: str = field("auto", choices=("auto", "autograd"))
+    max_grad_norm: Optional[float] = field(None, gt=0.0)  # clip each run's gradient norm to this (null: no clipping)
+    double: bool = False  # Double DQN target: online argmax_a' evaluated by the target net (van Hasselt et al.)
+    loss: str = field("mse", choices=("mse", "huber"))  # TD loss per sample; the article: MSE
+    huber_delta: float = field(1.0, gt=0.0)  # loss=huber: quadratic within |delta|, linear beyond
+    gamma: float = field(0.98, ge=0.0, le=1.0)  # discount factor (the article: 0.98)
+    # Adam step size (the article: 5e-4): a number, or a schedule over the run's gradient updates or env steps
+    lr: Scheduled = field(5e-4, gt=0.0, units=("updates", "steps"))
+    adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default)
+    buffer_size: int = field(10_000, ge=1)  # replay capacity per run (the article: 10,000)
+    batch_size: int = field(32, ge=1)  # minibatch per gradient step
+    # transitions per run before the first update (epsilon explores meanwhile); null: agent.batch_size (the article)
+    learning_starts: Optional[int] = field(None, ge=0)
+    # prioritized replay (Schaul et al. 2016, proportional; rl_lab/kit/prioritized.py): P(i) ~ (|delta_i| + eps)^alpha,
+    # each sample's loss weighted by (N P(i))^-beta / the minibatch's largest
+    prioritized: bool = False  # prioritized replay on; false: uniform sampling (the article's)
+    per_alpha: float = field(0.6, ge=0.0)  # prioritized: priority exponent alpha (0: uniform); Schaul et al.: 0.6
+    # prioritized: the importance-weight exponent beta, a schedule (Schaul et al.: 0.4 -> 1) over the run's env steps
+    per_beta: Scheduled = field(factory=lambda: {"name": "linear", "start": 0.4, "end": 1.0, "horizon": 100_000,
+                                           "unit": "steps"}, ge=0.0, le=1.0, units=("steps",))
+    per_eps: float = field(1e-6, gt=0.0)  # prioritized: added to |delta| so that no priority is 0
+    # when the target net follows the online net: every `target_every` finished episodes or env steps of that run
+    target_update: str = field("episodes", choices=("episodes", "steps"))
+    target_every: int = field(20, ge=1)  # the article: every 20 episodes
+    tau: float = field(1.0, gt=0.0, le=1.0)  # 1: copy; < 1: soft (Polyak) update target <- tau online + (1-tau) target
+    device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of networks and replay (the env stays numpy)
+    # processes sharing the gradient step, each with its share of the runs (rl_lab/batched/workers.py);
+    # null: the job's threads (a lone CLI job: all cores) with >= 4 runs each, on CPU; 1: this process only
+    workers: Optional[int] = field(None, ge=1)
+
+    def network_spec(self) -> dict[str, Any]:
+        """``network`` with the ``hidden`` shorthand applied (what the agent instantiates)."""
+        spec = dict(self.network)
+        if self.hidden is not None:
+            spec["hidden"] = list(self.hidden)
+        return spec
+
+    def check(self) -> list[tuple[str, str]]:
+        if super().check():
+            return super().check()
+        target = self.network["_target_"]
+        if self.hidden is not None and "hidden" not in self.network:
+            return [("hidden", f"is a shorthand for agent.network.hidden, but agent.network ({target}) has no "
+                               "hidden; set that network's own arguments under agent.network")]
+        if self.batch_size > self.buffer_size:
+            return [("batch_size", f"{self.batch_size} is larger than agent.buffer_size={self.buffer_size}: minibatches "
+                                   "are drawn from a run's replay buffer, which would never hold one, so the agent would "
+                                   "never learn; use agent.batch_size <= agent.buffer_size")]
         return []
 
 

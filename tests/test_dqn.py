@@ -229,19 +229,52 @@ def test_terminal_transitions_do_not_bootstrap_truncated_ones_do():
     perturb_target(agent)
     mb = minibatch(2, 4)
     term = torch.tensor([[1.0, 1.0, 0.0, 0.0]] * 2)
-    y = agent._targets(mb["r"], mb["s2"], term)
+    y = agent.learner.targets(mb["r"], mb["s2"], term)
     q_next = agent.net.forward(agent.net.views(agent.target), mb["s2"]).max(-1).values
     torch.testing.assert_close(y[:, :2], mb["r"][:, :2])
     torch.testing.assert_close(y[:, 2:], mb["r"][:, 2:] + 0.5 * q_next[:, 2:])
     # the runner's flags reach the replay rows: terminated -> no bootstrap, truncated -> bootstrap
     rng = np.random.default_rng(0)
     agent.learn(transitions(rng, 2, terminated=[True, False], truncated=[False, True]))
-    flag = 2 * OBS + 2
-    assert agent.replay[0, flag].item() == 1.0  # run 0, slot 0: terminated
-    assert agent.replay[agent.cfg.buffer_size, flag].item() == 0.0  # run 1, slot 0: truncated only
+    assert agent.replay.terminated[0, 0]  # run 0, slot 0: terminated
+    assert not agent.replay.terminated[1, 0]  # run 1, slot 0: truncated only
 
 
 # ------------------------------------------------------------------ options
+def test_n_step_targets_discount_by_the_replays_gamma_to_the_m():
+    """agent.n_step (the off-policy base's): y = R_m + gamma^m (1 - d) max_a' Q'(s_m, a'), with the
+    replay's m-step return and its gamma^m, m <= n cut at episode ends (rl_lab/kit/replay.py)."""
+    agent = make_agent(runs=2, gamma=0.5, n_step=3)
+    perturb_target(agent)
+    mb = minibatch(2, 4)
+    d = torch.tensor([[0.125, 0.25, 0.5, 0.125]] * 2)
+    y = agent.learner.targets(mb["r"], mb["s2"], mb["term"], discount=d)
+    q_next = agent.net.forward(agent.net.views(agent.target), mb["s2"]).max(-1).values
+    torch.testing.assert_close(y, mb["r"] + d * (1 - mb["term"]) * q_next)
+    seen, losses = [], agent.learner.losses
+
+    def recording(*args, discount=None, **kwargs):
+        seen.append(discount)
+        return losses(*args, discount=discount, **kwargs)
+
+    agent.learner.losses = recording
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        agent.learn(transitions(rng, 2))
+    assert len(seen) == 30 - 3 and all(x is not None for x in seen)  # from the 4th step: the buffer holds a batch
+    assert set(torch.cat(seen).flatten().tolist()) == {0.5, 0.25, 0.125}  # ends cut some returns short
+    assert make_agent(n_step=1).learner.n_step == 1
+
+
+def test_learning_starts_defaults_to_the_batch_and_delays_the_first_update():
+    assert make_agent(batch_size=4).learning_starts == 4
+    agent = make_agent(learning_starts=10)
+    rng = np.random.default_rng(0)
+    for t in range(12):
+        agent.learn(transitions(rng, 2))
+        assert agent.updates_R.tolist() == [max(0, t - 8)] * 2  # 10 stored, then one update per step
+
+
 def test_double_dqn_uses_online_argmax_evaluated_by_target():
     vanilla = make_agent(runs=2, gamma=0.9)
     double = make_agent(runs=2, gamma=0.9, double=True)
@@ -252,9 +285,9 @@ def test_double_dqn_uses_online_argmax_evaluated_by_target():
     q_t = double.net.forward(double.net.views(double.target), mb["s2"])
     q_o = double.net.forward(double.net.views(double.online), mb["s2"])
     expected = mb["r"] + 0.9 * q_t.gather(-1, q_o.argmax(-1, keepdim=True)).squeeze(-1)
-    y_double = double._targets(mb["r"], mb["s2"], term)
+    y_double = double.learner.targets(mb["r"], mb["s2"], term)
     torch.testing.assert_close(y_double, expected)
-    y_vanilla = vanilla._targets(mb["r"], mb["s2"], term)
+    y_vanilla = vanilla.learner.targets(mb["r"], mb["s2"], term)
     torch.testing.assert_close(y_vanilla, mb["r"] + 0.9 * q_t.max(-1).values)
     assert (y_double < y_vanilla - 1e-6).any()  # the argmaxes disagree somewhere: the switch matters
 
@@ -295,8 +328,8 @@ def test_linear_learning_rate_schedule_decays_to_its_end():
         start = agent.online.clone()
         agent.update_minibatch(**mb, active_R=active)  # update 0: lr = 5e-4 for both
         assert not torch.equal(agent.online, start)
-    np.testing.assert_allclose(decay._lr(np.array([0, 1, 5])), [5e-4, 0.0, 0.0])
-    np.testing.assert_allclose(make_agent(lr=lr_decay(1e-4, 4))._lr(np.array([2])), [3e-4])
+    np.testing.assert_allclose(decay._lr_schedule(np.array([0, 1, 5])), [5e-4, 0.0, 0.0])
+    np.testing.assert_allclose(make_agent(lr=lr_decay(1e-4, 4))._lr_schedule(np.array([2])), [3e-4])
     before_c, before_d = const.online.clone(), decay.online.clone()
     for agent in (const, decay):
         agent.update_minibatch(**mb, active_R=active)  # update 1: lr = 0 for the decayed one
@@ -311,10 +344,10 @@ def test_masked_rows_neither_store_nor_learn():
     for _ in range(3):
         agent.learn(transitions(rng, 2))
     state = {k: v.clone() if hasattr(v, "clone") else v.copy() for k, v in agent.state_dict().items() if hasattr(v, "shape")}
-    size = agent.size_R.copy()
+    size = agent.replay.size_R.copy()
     agent.learn(transitions(rng, 2, mask=[True, False]))
     after = agent.state_dict()
-    assert agent.size_R.tolist() == [size[0] + 1, size[1]]
+    assert agent.replay.size_R.tolist() == [size[0] + 1, size[1]]
     assert agent.updates_R.tolist() == [state["updates_R"][0] + 1, state["updates_R"][1]]
     for key in ("trunk.0.weight", "head.bias", "adam_m.trunk.1.weight", "adam_v.head.weight"):
         np.testing.assert_array_equal(after[key][1], state[key][1])

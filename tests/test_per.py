@@ -41,13 +41,13 @@ def run_slice(batch, k):
 
 
 def record_rows(agent):
-    """Wraps the learner's step to keep each step's sampled global replay rows ``(R, B)``
-    and which runs were active."""
+    """Wraps the learner's step to keep each step's sampled replay slots ``(R, B)`` and which
+    runs were active."""
     rows, step = [], agent.learner.step
 
-    def recording(lo, hi, rows_RB, active_R, *args):
-        rows.append((np.array(rows_RB), np.array(active_R)))
-        return step(lo, hi, rows_RB, active_R, *args)
+    def recording(lo, hi, slots_RB, active_R, *args):
+        rows.append((np.array(slots_RB), np.array(active_R)))
+        return step(lo, hi, slots_RB, active_R, *args)
 
     agent.learner.step = recording
     return rows
@@ -130,15 +130,15 @@ def test_a_learning_step_sets_its_samples_priorities_to_their_new_td_errors(back
     nets = [(agent.module(k), agent.module(k, target=True)) for k in range(2)]
     agent.learn(transitions(rng, 2))
     w_RB = agent.learner.per_w.numpy().astype(np.float64)
-    O, C = OBS, agent.cfg.buffer_size
     for k, (net, tgt) in enumerate(nets):
-        mb = agent.replay[rows[-1][0][k]]
-        s, a, r, s2, term = mb[:, :O], mb[:, O].long(), mb[:, O + 1], mb[:, O + 2 : 2 * O + 2], mb[:, 2 * O + 2]
+        slots = rows[-1][0][k]
+        buf = agent.replay
+        s, a, r, s2 = (torch.from_numpy(x[k, slots]) for x in (buf.obs, buf.action, buf.reward, buf.next_obs))
+        term = torch.from_numpy(buf.terminated[k, slots]).float()
         with torch.no_grad():
             td = (net(s).gather(1, a[:, None]).squeeze(1) - (r + 0.9 * (1 - term) * tgt(s2).max(1).values)).double()
         p = (td.abs() + 1e-3) ** 0.7
-        slots = rows[-1][0][k] - k * C
-        np.testing.assert_allclose(agent.per.tree[k, agent.per.leaves + slots], p.numpy(), rtol=1e-5)
+        np.testing.assert_allclose(agent.replay.per.tree[k, agent.replay.per.leaves + slots], p.numpy(), rtol=1e-5)
         per_sample = td.square() if loss == "mse" else torch.where(td.abs() < 1, 0.5 * td.square(), td.abs() - 0.5)
         assert agent.last_loss_R[k] == pytest.approx(float((w_RB[k] * per_sample.numpy()).mean()), rel=1e-5)
         assert w_RB[k].max() == 1.0 and (w_RB[k] > 0).all()
@@ -185,34 +185,35 @@ def test_new_transitions_get_the_largest_priority_so_far():
     rng = np.random.default_rng(1)
     checked = 0
     for _ in range(30):
-        before, pos, steps = agent.per.max_R.copy(), agent.pos_R.copy(), len(rows)
+        per = agent.replay.per
+        before, pos, steps = per.max_R.copy(), agent.replay.pos_R.copy(), len(rows)
         agent.learn(transitions(rng, 2))
         for k in range(2):
-            if len(rows) > steps and (rows[-1][0][k] - k * agent.cfg.buffer_size == pos[k]).any():
+            if len(rows) > steps and (rows[-1][0][k] == pos[k]).any():
                 continue  # sampled in its own step: it has its TD error's priority
-            assert agent.per.tree[k, agent.per.leaves + pos[k]] == before[k]
+            assert per.tree[k, per.leaves + pos[k]] == before[k]
             checked += 1
     assert checked > 20
-    assert (agent.per.max_R > 1.0).all()
-    leaves = agent.per.tree[:, agent.per.leaves : agent.per.leaves + agent.cfg.buffer_size]
-    assert (agent.per.max_R >= leaves.max(axis=1)).all()
+    assert (per.max_R > 1.0).all()
+    leaves = per.tree[:, per.leaves : per.leaves + agent.cfg.buffer_size]
+    assert (per.max_R >= leaves.max(axis=1)).all()
 
 
 # ------------------------------------------------------------------ (4) beta
 def test_beta_anneals_linearly_to_one_over_the_runs_env_steps():
-    assert make_agent().per_beta(np.array([0, 25_000, 50_000, 100_000, 500_000])).tolist() == pytest.approx(
+    assert make_agent()._beta(np.array([0, 25_000, 50_000, 100_000, 500_000])).tolist() == pytest.approx(
         [0.4, 0.55, 0.7, 1.0, 1.0])  # the default: Schaul et al.'s 0.4 -> 1, over 100k env steps
     agent = make_agent(per_beta={"name": "linear", "start": 0.5, "end": 1.0, "horizon": 40})
-    np.testing.assert_allclose(agent.per_beta(np.array([0, 10, 20, 39, 40, 400])),
+    np.testing.assert_allclose(agent._beta(np.array([0, 10, 20, 39, 40, 400])),
                                [0.5, 0.625, 0.75, 0.9875, 1.0, 1.0])
     # each step samples at its runs' own beta (run 1 is masked every other step) and learns with those weights
-    calls, sample = [], agent.per.sample
+    calls, sample = [], agent.replay.per.sample
 
     def recording(u_RB, size_R, beta_R):
         calls.append((np.array(beta_R), *sample(u_RB, size_R, beta_R)))
         return calls[-1][1:]
 
-    agent.per.sample = recording
+    agent.replay.per.sample = recording
     rng = np.random.default_rng(2)
     for t in range(24):
         agent.learn(transitions(rng, 2, mask=[True, t % 2 == 0]))
@@ -253,17 +254,20 @@ def test_same_seed_same_numbers_and_agent_checkpoint_resumes_bit_for_bit():
         rng = np.random.default_rng(0)
         for _ in range(30):
             agent.learn(transitions(rng, 2))
-    assert torch.equal(a.online, b.online) and np.array_equal(a.per.tree, b.per.tree)
+    assert torch.equal(a.online, b.online) and np.array_equal(a.replay.per.tree, b.replay.per.tree)
     c = make_agent(seeds=(7, 8))
     c.load_checkpoint_state(a.checkpoint_state())
     for agent in (a, c):
         rng = np.random.default_rng(1)
         for _ in range(25):
             agent.learn(transitions(rng, 2))
-    for name in ("online", "target", "adam_m", "adam_v", "adam_t", "replay"):
+    for name in ("online", "target", "adam_m", "adam_v", "adam_t"):
         assert torch.equal(getattr(a, name), getattr(c, name)), name
-    np.testing.assert_array_equal(a.per.tree, c.per.tree)
-    np.testing.assert_array_equal(a.per.max_R, c.per.max_R)
+    for name, value in a.replay.state_dict().items():
+        if name != "per":
+            np.testing.assert_array_equal(value, c.replay.state_dict()[name], err_msg=name)
+    np.testing.assert_array_equal(a.replay.per.tree, c.replay.per.tree)
+    np.testing.assert_array_equal(a.replay.per.max_R, c.replay.per.max_R)
     with pytest.raises(ValueError, match="no priorities"):
         c.load_checkpoint_state(make_agent(prioritized=False).checkpoint_state())
 
@@ -284,7 +288,7 @@ def test_a_prioritized_run_is_reproducible_and_resumes_bit_for_bit(tmp_path):
     np.testing.assert_array_equal(again.returns_RE, reference.returns_RE)
     checkpoints = RecordedCheckpoints(tmp_path, every=8)
     runner_for(cfg, callbacks=[checkpoints]).run()
-    assert "per" in checkpoints.saved[0]["agent"]
+    assert "per" in checkpoints.saved[0]["agent"]["replay"]
     resumed = runner_for(cfg)
     resumed.restore(checkpoints.saved[0])
     assert resumed.episodes_R.min() == 8
@@ -311,12 +315,11 @@ def test_run_k_samples_the_same_slots_alone_and_in_a_stack():
         done = batch.mask_R & (rng.random(3) < 0.15)
         stacked.end_episodes(done)
         alone.end_episodes(done[1:2])
-    C = stacked.cfg.buffer_size
     # the stack steps whenever any run does; run 1's own steps are those where it was active
-    mine = np.array([rows[1] - C for rows, active in steps_3 if active[1]])
+    mine = np.array([rows[1] for rows, active in steps_3 if active[1]])
     assert len(mine) == len(steps_1) == stacked.updates_R[1] == alone.updates_R[0] > 80
     np.testing.assert_array_equal(mine, np.array([rows[0] for rows, _ in steps_1]))
-    np.testing.assert_array_equal(stacked.per.tree[1], alone.per.tree[0])
+    np.testing.assert_array_equal(stacked.replay.per.tree[1], alone.replay.per.tree[0])
     assert torch.equal(stacked.online[1], alone.online[0])
 
 
@@ -330,9 +333,10 @@ def test_two_processes_compute_exactly_what_one_does():
             agent.learn(transitions(rng, 4, mask=live & (rng.random(4) < 0.95)))
         agent.close()
     assert two.workers == 2
-    for name in ("online", "adam_v", "replay"):
+    for name in ("online", "adam_v"):
         assert torch.equal(getattr(one, name), getattr(two, name)), name
-    np.testing.assert_array_equal(one.per.tree, two.per.tree)
+    np.testing.assert_array_equal(one.replay.obs, two.replay.obs)
+    np.testing.assert_array_equal(one.replay.per.tree, two.replay.per.tree)
 
 
 def test_out_of_range_settings_are_refused_by_key():

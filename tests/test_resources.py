@@ -8,6 +8,7 @@ import pytest
 from rl_lab import registry
 from rl_lab.config import ConfigError
 from rl_lab.experiment import build, make_env, with_space_bounds
+from rl_lab.kit.replay import FIELDS
 from rl_lab.resources import check_memory, experiment_bytes
 from rl_lab.runner import Runner
 from tests.conftest import make_cfg
@@ -29,7 +30,7 @@ def runner_bytes(built, episodes):
 @pytest.mark.parametrize("overrides, arrays", [
     (("agent=tabular_q",), lambda a: a.q_RSA.nbytes + a._explore._buf.nbytes),
     (("agent=dqn", "agent.workers=1"),
-     lambda a: a.replay.nbytes + a._sample._buf.nbytes + sum(t.nbytes for t in (a.online, a.target, a.adam_m, a.adam_v, a.grad))),
+     lambda a: sum(getattr(a.replay, f).nbytes for f in FIELDS) + a._slots_u._buf.nbytes + a._explore._buf.nbytes + sum(t.nbytes for t in (a.online, a.target, a.adam_m, a.adam_v, a.grad))),
     (("agent=ppo",), lambda a: sum(v.nbytes for v in a.rollout.data.values()) + a._shuffle_u._buf.nbytes
      + sum(t.nbytes for t in (a.params, a.grads, a.exp_avg, a.exp_avg_sq))),
 ])

@@ -148,6 +148,11 @@ class QNetwork(MLP):
         return self.head(x)
 
 
+def dueling_mlp(*, n_inputs: int, n_outputs: int, **mlp_args: Any) -> QNetwork:
+    """The dueling :class:`QNetwork` on the trunk ``MLP(n_inputs, n_outputs, **mlp_args)`` would have."""
+    return QNetwork(n_inputs, n_outputs, dueling=True, **mlp_args)
+
+
 class NetworkError(ConfigError):
     """A network spec that does not build: one line naming the config key (the CLI prints it
     as ``rl-lab: error: ...``, before any training)."""
@@ -192,3 +197,17 @@ def build_network(spec: Mapping[str, Any], *, n_inputs: int, n_outputs: int, key
     if not isinstance(module, nn.Module):
         raise NetworkError(f"{key}: {call} returned {type(module).__name__}, not a torch.nn.Module")
     return module
+
+
+def q_network(spec: dict[str, Any], n_inputs: int, n_actions: int, *, dueling: bool = False) -> nn.Module:
+    """Run 0's Q-network: ``spec`` (``agent.network``) built with ``n_inputs``, ``n_outputs=n_actions``.
+    With ``dueling`` the network must be rl-lab's MLP, whose trunk then gets the dueling heads
+    (:class:`QNetwork`); a module of one's own that wants a dueling head has it in its forward."""
+    if not dueling:
+        return build_network(spec, n_inputs=n_inputs, n_outputs=n_actions)
+    target = network_target(spec)
+    if target not in (f"{__name__}.MLP", f"{__name__}.QNetwork"):
+        raise NetworkError(f"agent.dueling=true puts the dueling head on rl_lab.agents.networks.MLP; "
+                           f"agent.network._target_={target}: give that module its own dueling head (forward returns Q)")
+    args = {k: v for k, v in spec.items() if not k.startswith("_")}
+    return build_network({**args, "_target_": f"{__name__}.dueling_mlp"}, n_inputs=n_inputs, n_outputs=n_actions)

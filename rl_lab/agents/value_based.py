@@ -11,7 +11,8 @@ the ``(R, A)`` values of every run at its current observation, and gets
 * ``state_dict()`` / ``load_state_dict()``: the stream's position under the key
   ``"explore"`` (subclasses add their learned state and call ``super()``).
 
-Used by ``tabular_q``, ``linear_q``, ``dqn`` and the SARSA example plugin.
+Used by ``tabular_q``, ``linear_q`` and the SARSA example plugin; ``dqn`` (on the off-policy
+base) and the plugin guide's expected SARSA act with :func:`epsilon_greedy`.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ network alone (the contract of :mod:`rl_lab.batched`, point 2):
 
 :class:`TDStep` is the whole gradient step of a range of runs around it (DQN's
 :class:`~rl_lab.agents.dqn.Learner` adds only its targets and loss): the minibatch gathered
-from the packed replay rows, only the active runs computed once a quarter are idle, the
+from the agent's replay buffer (:class:`rl_lab.kit.replay.ReplayBuffer`), only the active runs computed once a quarter are idle, the
 gradient clipped per run, the Adam step of the runs whose loss is finite.
 
 Tests hold the two to each other (tests/test_dqn.py, tests/test_per.py) and each to itself bit
@@ -75,29 +75,28 @@ COMPACT_NUM, COMPACT_DEN = 3, 4
 class TDStep:
     """The gradient step of a value-based agent's TD regression for a range of runs ``[lo, hi)``,
     on the agent's ``(R, ...)`` tensors: ``online`` and ``target`` parameters, ``grad``, Adam's
-    ``adam_m``, ``adam_v``, ``adam_t`` (the kit optimizer's own tensors), and the packed
-    ``replay`` rows ``[s (O), a, r, s' (O), terminated]``. It holds no counters of its own (the
+    ``adam_m``, ``adam_v``, ``adam_t`` (the kit optimizer's own tensors), and the ``replay``
+    buffer (:class:`rl_lab.kit.replay.ReplayBuffer`, in shared memory with workers). It holds no counters of its own (the
     agent passes each step's step sizes), so it is a :class:`rl_lab.batched.workers.RunRangeStep`:
     a forked helper process (``agent.workers``) runs this same object on the same tensors in
     shared memory for its share of the runs. The algorithm subclasses it with its
     ``targets(r, s2, term, online, target)`` and ``loss_of_td(td) -> (per-sample loss, slope)``."""
 
-    TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t", "replay")
+    TENSORS = ("online", "target", "grad", "adam_m", "adam_v", "adam_t")
     # agent.prioritized: the minibatch's importance weights (written by the agent before a step) and
     # TD errors (written by the step), (R, B) each; shared memory with agent.workers like the rest
     PER_TENSORS = ("per_w", "per_td")
 
-    def __init__(self, net: StackedModule, tensors: dict[str, torch.Tensor], optimizer: Any, *,
-                 max_grad_norm: float | None = None):
-        self.net, self.optimizer, self.max_grad_norm = net, optimizer, max_grad_norm
+    def __init__(self, net: StackedModule, tensors: dict[str, torch.Tensor], optimizer: Any, replay: Any, *,
+                 max_grad_norm: float | None = None, n_step: int = 1, gamma: float = 1.0):
+        self.net, self.optimizer, self.replay, self.max_grad_norm = net, optimizer, replay, max_grad_norm
+        self.n_step, self.gamma = n_step, gamma  # the replay's n-step returns (rl_lab.kit.replay)
         for name in self.TENSORS:
             setattr(self, name, tensors[name])
         self.per_w, self.per_td = (tensors.get(name) for name in self.PER_TENSORS)  # None without agent.prioritized
-        self.width = self.replay.shape[1]
-        self.n_obs = (self.width - 3) // 2
 
     def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None,
-               weights: torch.Tensor | None = None) -> torch.Tensor:
+               weights: torch.Tensor | None = None, discount: torch.Tensor | None = None) -> torch.Tensor:
         """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of
         those runs with d(sum_k loss_k)/d(online), so row k is run k's own gradient (the
         stacked loss is the sum of the per-run means: no 1/R, no cross terms), each run's
@@ -107,10 +106,10 @@ class TDStep:
         indices, whose parameters are gathered and gradient rows scattered back.
         ``weights`` ``(n, B)`` (prioritized replay's importance weights): each run's loss is
         the mean of weight x per-sample loss, and the TD errors go to those runs' rows of
-        ``per_td``."""
+        ``per_td``. ``discount`` ``(n, B)``: each target's gamma^m (n-step returns; None: one-step)."""
         with torch.no_grad():
             gathered, online, target, grad = self._rows(runs)
-            y = self.targets(r, s2, term, online, target)
+            y = self.targets(r, s2, term, online, target, discount)
             loss_R, td = q_regression(self.net, online, grad, s, a, y, self.loss_of_td, weights)
             if self.max_grad_norm is not None:
                 clip_grad_norm_(self.net, grad, self.max_grad_norm)
@@ -151,10 +150,10 @@ class TDStep:
         agent's count); the others keep their parameters, moments and step counts bit for bit."""
         self.optimizer.step(step_R, lr_R, lo, hi)
 
-    def step(self, lo: int, hi: int, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
+    def step(self, lo: int, hi: int, slots_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray,
              t_R: np.ndarray, loss_R: np.ndarray) -> None:
-        """The gradient step of the active runs in ``[lo, hi)`` on the replay rows
-        ``rows_RB`` (global row numbers, one minibatch per run); writes their losses into
+        """The gradient step of the active runs in ``[lo, hi)`` on their replay slots
+        ``slots_RB`` (one minibatch per run); writes their losses into
         ``loss_R[lo:hi]`` (NaN where not computed). A run whose loss is not finite takes
         no Adam step (the agent then reports it); the others are not held back by it."""
         loss_R[lo:hi] = np.nan
@@ -162,7 +161,6 @@ class TDStep:
         n = int(act.sum())
         if n == 0:
             return
-        B, O = rows_RB.shape[1], self.n_obs
         # Runs finish at different times (a run of long episodes reaches E last): once a
         # quarter of them are idle, only the active ones are computed, so the tail of an
         # experiment costs what its live runs cost, not all R.
@@ -171,13 +169,13 @@ class TDStep:
             runs: slice | torch.Tensor = torch.as_tensor(idx, device=self.online.device)
         else:
             idx, runs = np.arange(lo, hi), slice(lo, hi)
-        rows = torch.as_tensor(rows_RB[idx].reshape(-1), device=self.online.device)
-        mb = self.replay.index_select(0, rows).view(-1, B, self.width)
+        mb = {k: torch.from_numpy(v).to(self.online.device) for k, v in
+              self.replay.gather(slots_RB[idx], runs=idx, n_step=self.n_step, gamma=self.gamma).items()}
         weights = None
         if self.per_w is not None:
             weights = self.per_w.index_select(0, runs) if isinstance(runs, torch.Tensor) else self.per_w[runs]
-        loss = self.losses(mb[..., :O], mb[..., O].long(), mb[..., O + 1], mb[..., O + 2 : 2 * O + 2],
-                           mb[..., 2 * O + 2], runs=runs, weights=weights).cpu().numpy()
+        loss = self.losses(mb["obs"], mb["action"], mb["reward"], mb["next_obs"], mb["terminated"].float(),
+                           runs=runs, weights=weights, discount=mb["discount"] if self.n_step > 1 else None).cpu().numpy()
         loss_R[idx] = np.where(active_R[idx], loss, np.nan)
         self.adam(lo, hi, active_R & np.isfinite(loss_R), lr_R, t_R)
 

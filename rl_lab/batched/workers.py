@@ -91,12 +91,13 @@ def job_cores() -> int:
 
 
 def update_workers(requested: int | None, num_runs: int, device: torch.device,
-                   tensors: dict[str, torch.Tensor], cores: int | None = None) -> int:
+                   tensors: dict[str, torch.Tensor], cores: int | None = None, extra_bytes: int = 0) -> int:
     """The number of processes for the gradient step on ``tensors`` (the state that would
     go to shared memory). ``None`` (auto): ``cores`` (default torch's thread count for this
     job: the CLI gives a lone job all cores, a parallel launcher's jobs a share), on CPU,
-    with at least AUTO_MIN_RUNS runs per process, if shared memory has room; else 1."""
-    need = _shared_bytes(tensors)
+    with at least AUTO_MIN_RUNS runs per process, if shared memory has room for them and
+    ``extra_bytes`` more (a replay buffer's arrays); else 1."""
+    need = _shared_bytes(tensors) + extra_bytes
     shm = shutil.disk_usage("/dev/shm").free if os.path.isdir("/dev/shm") else None
     if requested is None:
         n = min(torch.get_num_threads() if cores is None else cores, num_runs // AUTO_MIN_RUNS)

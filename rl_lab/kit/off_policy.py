@@ -13,12 +13,17 @@ What the base does:
   space's actions are indices, as they are.
 * **Epsilon.** An algorithm with ``uses_epsilon = True`` (a value-based one) gets the
   runner's epsilon schedule in ``policy_action``, and its transitions carry it.
-* **Warm-up.** Until a run has ``learning_starts`` transitions it acts uniformly at random
-  (SB3's ``_sample_action``) and does not learn.
+* **Warm-up.** Until a run has ``learning_starts`` transitions it does not learn, and acts
+  uniformly at random (SB3's ``_sample_action``) unless it explores by epsilon.
 * **Streams.** Each run's generator is split into children (:meth:`OffPolicyAgent.stream`):
-  the warm-up actions, the minibatch slots, and those the algorithm asks for. Every stream
-  is drawn at every call for every run, learning or not, so a run's draws never depend on the
-  other runs.
+  the warm-up actions, the minibatch slots, those the algorithm asks for (``n_streams``) and,
+  with ``agent.prioritized``, the stratified draws, in the order of :attr:`~OffPolicyAgent.stream_order`.
+  Every stream is drawn at every call for every run, learning or not, so a run's draws never
+  depend on the other runs.
+* **Prioritized replay** (``agent.prioritized``, an algorithm's config that has it: DQN's):
+  minibatches drawn by the replay's priorities carry ``weight`` and ``slot``
+  (:mod:`rl_lab.kit.replay`); the algorithm hands its TD errors back with
+  ``self.replay.update_priorities``.
 * **State.** ``state_dict`` holds the networks and optimizers the algorithm lists in
   :meth:`~OffPolicyAgent.tensors`, the counters and the streams; ``checkpoint_state`` adds
   the replay buffer, so a resumed run continues bit for bit.
@@ -37,6 +42,7 @@ from rl_lab.batched.stacked import resolve_device
 from rl_lab.config import ConfigError
 from rl_lab.kit.replay import ReplayBuffer
 from rl_lab.batched.numerics import flush_denormals
+from rl_lab.schedules import make_schedule
 
 
 def _numpy(x: Any) -> np.ndarray:
@@ -50,7 +56,10 @@ class OffPolicyAgent(Agent):
     uses_epsilon = False  # True: the runner's epsilon schedule reaches policy_action (a value-based agent)
     wants_envs_per_run = True
     steps_all_envs = True  # act, greedy and learn take every env of a run at once: (R, E, ...) arrays
-    n_streams = 0  # the algorithm's own child streams per run (weights, noise), after the base's two
+    n_streams = 0  # the algorithm's own child streams per run (weights, noise)
+    # the order each run's child streams are spawned in: the base's by name, the algorithm's own by
+    # number; an agent that explores by epsilon has no "warmup" (DQN keeps the order it had before the kit)
+    stream_order: tuple[str | int, ...] = ("warmup", "slots", "own", "prioritized")
 
     @classmethod
     def memory_bytes(cls, *, config: Any, observation_space: Any, action_space: Any, num_runs: int,
@@ -74,14 +83,22 @@ class OffPolicyAgent(Agent):
         self.device = resolve_device(cfg.device)
         if not self.discrete:
             self._low, self._high = (np.asarray(b, dtype=np.float64) for b in (space.low, space.high))
-        self._children = [rng.spawn(2 + self.n_streams) for rng in self.rngs]
+        order = [r for role in self.stream_order for r in (range(self.n_streams) if role == "own" else [role])]
+        children = [rng.spawn(len(order)) for rng in self.rngs]
+        self._children = {role: [c[i] for c in children] for i, role in enumerate(order)}
         # one act per env of a run, or (uses_epsilon: the runner acts env by env) one per call
         per_act = (1 if self.uses_epsilon else envs_per_run) * (1 if self.discrete else self.n_actions)
-        self._warmup_u = UniformStreams([c[0] for c in self._children], per_step=per_act, block=max(1, 4096 // per_act))
-        self._slots_u = UniformStreams([c[1] for c in self._children], per_step=cfg.batch_size,
-                                       block=max(1, 16384 // cfg.batch_size))
+        self._warmup_u = UniformStreams(self._children["warmup"], per_step=per_act,
+                                        block=max(1, 4096 // per_act)) if "warmup" in order else None
+        slot_streams = [UniformStreams(self._children[role], per_step=cfg.batch_size, block=max(1, 16384 // cfg.batch_size))
+                        for role in ("slots", "prioritized") if role == "slots" or getattr(cfg, "prioritized", False)]
+        self._slots_u, self._per_u = slot_streams[0], (slot_streams[1:] or [None])[0]
+        per = {"alpha": cfg.per_alpha, "eps": cfg.per_eps} if self._per_u is not None else None
+        self._beta = make_schedule(cfg.per_beta, "agent.per_beta") if per else None
         self.replay = ReplayBuffer(num_runs=self.num_runs, capacity=cfg.buffer_size, obs_shape=(self.n_obs,),
-                                   action_shape=self.action_shape, action_dtype=np.int64 if self.discrete else np.float32)
+                                   action_shape=self.action_shape, action_dtype=np.int64 if self.discrete else np.float32,
+                                   prioritized=per)
+        self.learning_starts = cfg.learning_starts
         self.env_steps_R = np.zeros(self.num_runs, dtype=np.int64)  # transitions stored, per run
         self.vector_steps = 0
         self.gradient_steps = 0
@@ -96,7 +113,7 @@ class OffPolicyAgent(Agent):
 
     def stream(self, i: int) -> list[np.random.Generator]:
         """Child generator ``i`` (< ``n_streams``) of every run: an algorithm's own stream."""
-        return [c[2 + i] for c in self._children]
+        return self._children[i]
 
     def normals(self, i: int, per_step: int) -> NormalStreams:
         return NormalStreams(self.stream(i), per_step=per_step, block=max(1, 16384 // per_step))
@@ -113,7 +130,8 @@ class OffPolicyAgent(Agent):
         return (2.0 * (np.asarray(a, dtype=np.float64) - self._low) / (self._high - self._low) - 1.0).astype(np.float32)
 
     def tensor(self, x: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+        x = np.asarray(x, dtype=np.float32)
+        return torch.as_tensor(x if x.flags.writeable else x.copy(), device=self.device)  # an env's buffer may be read-only
 
     def _by_run(self, obs: np.ndarray) -> np.ndarray:
         """``(R, ...)`` or ``(R, E, ...)`` observations as ``(R, B, O)``."""
@@ -137,10 +155,12 @@ class OffPolicyAgent(Agent):
         obs = self._by_run(obs_REO)
         with torch.no_grad():
             policy = np.asarray(_numpy(self.policy_action(self.tensor(obs), epsilon_R)))
-        u = self._warmup_u.next().reshape(policy.shape)
-        random = np.minimum((u * self.n_actions).astype(np.int64), self.n_actions - 1) if self.discrete else 2.0 * u - 1.0
-        warm = (self.env_steps_R < self.config.learning_starts).reshape(-1, *[1] * (policy.ndim - 1))
-        a = np.where(warm, random, policy).astype(self.replay.action.dtype)
+        a = policy.astype(self.replay.action.dtype)
+        if self._warmup_u is not None:
+            u = self._warmup_u.next().reshape(policy.shape)
+            random = np.minimum((u * self.n_actions).astype(np.int64), self.n_actions - 1) if self.discrete else 2.0 * u - 1.0
+            warm = (self.env_steps_R < self.learning_starts).reshape(-1, *[1] * (policy.ndim - 1))
+            a = np.where(warm, random, policy).astype(self.replay.action.dtype)
         env_a = self._shaped(self.to_env(a), obs_REO)
         self._acted = (env_a, a)
         return env_a
@@ -170,17 +190,26 @@ class OffPolicyAgent(Agent):
         self.vector_steps += 1
         if self.vector_steps % self.config.train_freq:
             return
-        active_R = mask.any(axis=1) & (self.env_steps_R >= self.config.learning_starts)
+        active_R = mask.any(axis=1) & (self.env_steps_R >= self.learning_starts)
         for _ in range(self.config.gradient_steps):
             u_RB = self._slots_u.next()  # drawn for every run, learning or not; gathered only if one learns
+            if self._per_u is not None:
+                u_RB = self._per_u.next()  # the stratified draws replace the uniform ones
             if active_R.any():
-                sample = self.replay.sample(u_RB, n_step=self.config.n_step, gamma=self.config.gamma)
-                tensors = {k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
-                           for k, v in sample.items()}
                 with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.batched.numerics)
-                    terms = self.update(tensors, active_R)
+                    terms = self.update(self.minibatch(u_RB), active_R)
                 self.metrics = {k: v.detach().cpu().numpy() for k, v in terms.items()}
             self.gradient_steps += 1
+
+    def minibatch(self, u_RB: np.ndarray) -> dict[str, Any]:
+        """The ``(R, B, ...)`` tensors of a minibatch drawn by the uniforms ``u_RB``
+        (prioritized: with ``weight`` and the replay ``slot`` of each sample)."""
+        beta_R = None if self._beta is None else self._beta(self.env_steps_R)
+        sample = self.replay.sample(u_RB, n_step=self.config.n_step, gamma=self.config.gamma, beta_R=beta_R)
+        slot = sample.pop("slot", None)
+        tensors = {k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
+                   for k, v in sample.items()}
+        return tensors if slot is None else {**tensors, "slot": slot}
 
     def update(self, batch: dict[str, torch.Tensor], active_R: np.ndarray) -> dict[str, torch.Tensor]:
         """One gradient step of the runs in ``active_R`` on ``(R, B, ...)`` minibatches
@@ -200,9 +229,13 @@ class OffPolicyAgent(Agent):
         out: dict[str, Any] = {}
         for name, value in self.tensors().items():
             out[name] = value.state_dict() if hasattr(value, "state_dict") else value.detach().cpu().clone()
+        streams = {f"{name}_stream": u.state_dict() for name, u in self._streams().items()}
         return {**out, "env_steps_R": self.env_steps_R.copy(), "vector_steps": self.vector_steps,
-                "gradient_steps": self.gradient_steps, "warmup_stream": self._warmup_u.state_dict(),
-                "slots_stream": self._slots_u.state_dict()}
+                "gradient_steps": self.gradient_steps, **streams}
+
+    def _streams(self) -> dict[str, UniformStreams]:
+        named = {"warmup": self._warmup_u, "slots": self._slots_u, "prioritized": self._per_u}
+        return {name: u for name, u in named.items() if u is not None}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         for name, value in self.tensors().items():
@@ -212,12 +245,12 @@ class OffPolicyAgent(Agent):
                 value.copy_(torch.as_tensor(state[name]))
         self.env_steps_R[...] = np.asarray(state["env_steps_R"])
         self.vector_steps, self.gradient_steps = int(state["vector_steps"]), int(state["gradient_steps"])
-        self._warmup_u.load_state_dict(state["warmup_stream"])
-        self._slots_u.load_state_dict(state["slots_stream"])
+        for name, u in self._streams().items():
+            u.load_state_dict(state[f"{name}_stream"])
 
     def checkpoint_state(self) -> dict[str, Any]:
         return {**self.state_dict(), "replay": self.replay.state_dict()}
 
     def load_checkpoint_state(self, state: dict[str, Any]) -> None:
+        self.replay.load_state_dict(state["replay"])  # first: it names what a checkpoint of other settings lacks
         self.load_state_dict(state)
-        self.replay.load_state_dict(state["replay"])

@@ -84,6 +84,16 @@ class ReplayBuffer:
         self.pos_R[runs] = (slots + 1) % self.capacity
         self.size_R[runs] = np.minimum(self.size_R[runs] + 1, self.capacity)
 
+    def share_memory(self) -> None:
+        """Moves the arrays into shared memory, contents kept: processes forked afterwards
+        (:mod:`rl_lab.batched.workers`) read what this one writes."""
+        import torch  # only the worker processes' path needs it
+
+        for name in FIELDS:
+            array = getattr(self, name)
+            shared = torch.from_numpy(array.copy()).share_memory_()
+            setattr(self, name, shared.numpy())
+
     def slots(self, u_RB: np.ndarray) -> np.ndarray:
         """``(R, B)`` slots drawn uniformly from each run's filled ones, ``int(u size)`` of the
         uniforms ``u_RB`` in [0, 1) (slot 0 for a run with nothing stored)."""
@@ -95,10 +105,17 @@ class ReplayBuffer:
         """A minibatch of B transitions per run (:meth:`slots`), each field ``(R, B, ...)``, with
         n-step returns and their ``discount`` (see the module docstring); prioritized: drawn by
         the priorities, with ``weight`` (importance, exponent ``beta_R``) and ``slot``."""
-        if self.per is None:
-            return self.gather(self.slots(u_RB), n_step=n_step, gamma=gamma)
-        slots, w = self.per.sample(u_RB, self.size_R, np.asarray(beta_R, dtype=np.float64))
+        slots, w = self.draw(u_RB, beta_R)
+        if w is None:
+            return self.gather(slots, n_step=n_step, gamma=gamma)
         return {**self.gather(slots, n_step=n_step, gamma=gamma), "weight": w.astype(np.float32), "slot": slots}
+
+    def draw(self, u_RB: np.ndarray, beta_R: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The ``(R, B)`` slots of a minibatch, uniform (:meth:`slots`) or, prioritized, by the
+        priorities with their importance weights (float64; None when uniform)."""
+        if self.per is None:
+            return self.slots(u_RB), None
+        return self.per.sample(u_RB, self.size_R, np.asarray(beta_R, dtype=np.float64))
 
     def update_priorities(self, slots_RB: np.ndarray, td_abs_RB: np.ndarray, mask_R: np.ndarray | None = None) -> None:
         """Prioritized: the sampled slots' new priorities (|delta| + eps)^alpha, for the runs in
@@ -107,14 +124,16 @@ class ReplayBuffer:
         if runs.size:
             self.per.update(runs, np.asarray(slots_RB)[runs], np.abs(np.asarray(td_abs_RB))[runs])
 
-    def gather(self, slots_RB: np.ndarray, *, n_step: int = 1, gamma: float = 1.0) -> dict[str, np.ndarray]:
-        rows = np.arange(self.num_runs)[:, None]
+    def gather(self, slots_RB: np.ndarray, *, n_step: int = 1, gamma: float = 1.0,
+               runs: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The transitions at ``slots_RB``, row k of it in run k's buffer (or in run ``runs[k]``'s)."""
+        rows = (np.arange(self.num_runs) if runs is None else np.asarray(runs))[:, None]
         out = {name: getattr(self, name)[rows, slots_RB] for name in FIELDS if name != "ended"}
         if n_step == 1:
             out["discount"] = np.full(slots_RB.shape, gamma, np.float32)
             return out
         # the transitions stored after slot i: up to the run's newest, pos - 1
-        after = (self.pos_R[:, None] - 1 - slots_RB) % self.capacity
+        after = (self.pos_R[rows] - 1 - slots_RB) % self.capacity
         going = np.ones(slots_RB.shape, bool)
         ret, discount, last = np.zeros(slots_RB.shape), np.ones(slots_RB.shape), slots_RB
         for k in range(n_step):
