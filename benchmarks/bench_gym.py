@@ -7,8 +7,9 @@ Three figures, env steps per second, measured in the same run:
 
 * **reference**: ``gymnasium.make(id)`` stepped one env at a time, in a plain
   Python loop with ``reset()`` at each episode end: what a user's own loop does;
-* **vector env**: rl-lab's vector env for the id (``rl_lab.envs.gym``: a
-  ``SyncVectorEnv`` with snapshots, for classic control) stepping R x E sub-envs
+* **vector env**: rl-lab's vector env for the id (``rl_lab.envs.gym`` under
+  ``env.vectorization=auto``: the batched env where rl-lab has one, as for
+  Acrobot-v1, else a ``SyncVectorEnv`` with snapshots) stepping R x E sub-envs
   together, the same random actions;
 * **rl-lab runner**: the whole training loop (``agent=random``: no learning),
   episode accounting and masks included, over the same sub-envs.
