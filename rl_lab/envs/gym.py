@@ -29,8 +29,10 @@ Acrobot, MountainCar, MountainCarContinuous, Pendulum, FrozenLake ...), and any
 env whose unwrapped class defines ``get_state()``/``set_state(state)`` itself.
 Their snapshot is every array/number attribute of each wrapper layer and of the
 unwrapped env (``TimeLimit``'s elapsed steps, the physics state, Pendulum's last
-torque) plus the generator's bit state. Other envs (Box2D, MuJoCo) hold state in
-C objects that cannot be captured this way: they get a plain ``SyncVectorEnv``.
+torque) plus the generator's bit state. MuJoCo envs (Hopper-v5, Ant-v5 ...) add
+their ``MjData``: its integration state (``mj_getState``) and derived arrays
+(:mod:`rl_lab.envs.mujoco_snapshot`). Other envs (Box2D) hold state in C objects
+that cannot be captured this way: they get a plain ``SyncVectorEnv``.
 
 >>> env = make_gym_vector("Acrobot-v1", num_envs=3)
 >>> obs, _ = env.reset(seed=[7, 8, 9])
@@ -50,6 +52,7 @@ import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
 
 from rl_lab.config import ConfigError, GymEnvConfig, gymnasium_spec
+from rl_lab.envs.mujoco_snapshot import mujoco_parts, mujoco_state, set_mujoco_state
 from rl_lab.registry import load_entry_point
 
 # ids whose rl-lab vector env steps all sub-envs as one array expression with per-sub-env RNGs
@@ -62,6 +65,8 @@ NATIVE: dict[str, str] = {"CartPole-v1": "rl_lab.envs.cartpole:PerRunCartPoleVec
 SNAPSHOT_MODULES = ("gymnasium.envs.classic_control", "gymnasium.envs.toy_text")
 # attributes of rendering, not of the dynamics (pygame surfaces; a snapshot never restores a window)
 _RENDER_ATTRS = frozenset({"screen", "clock", "surf", "viewer", "window", "render_mode", "isopen"})
+# Gymnasium's extras that rl-lab has one of too (pyproject.toml), pinned in constraints.txt
+_EXTRAS = ("mujoco",)
 _PLAIN = (np.ndarray, np.generic, int, float, bool, type(None))
 
 
@@ -75,7 +80,11 @@ def make_sub_env(env_id: str, kwargs: dict[str, Any], max_episode_steps: Optiona
     try:
         return gymnasium.make(env_id, **kwargs, **extra)
     except gymnasium.error.DependencyNotInstalled as exc:
-        raise ConfigError(f"env.id={env_id!r} needs a package that is not installed: {' '.join(str(exc).split())}") from None
+        hint = " ".join(str(exc).split())
+        extra = next((name for name in _EXTRAS if name in hint.lower()), None)
+        if extra is not None:  # the version rl-lab is tested with, not the newest Gymnasium's extra allows
+            hint += f"; or rl-lab's extra, pinned: pip install -c constraints.txt -e '.[{extra}]'"
+        raise ConfigError(f"env.id={env_id!r} needs a package that is not installed: {hint}") from None
     except ModuleNotFoundError as exc:
         raise ConfigError(f"env.id={env_id!r} needs a package that is not installed: {exc}") from None
     except TypeError as exc:
@@ -86,7 +95,7 @@ def snapshottable(env: gymnasium.Env) -> bool:
     """Whether :class:`SnapshotSyncVectorEnv` can capture ``env``'s whole state (module docstring)."""
     inner = env.unwrapped
     own = hasattr(inner, "get_state") and hasattr(inner, "set_state")
-    return own or type(inner).__module__.startswith(SNAPSHOT_MODULES)
+    return own or type(inner).__module__.startswith(SNAPSHOT_MODULES) or mujoco_parts(inner) is not None
 
 
 def _layers(env: gymnasium.Env) -> list[gymnasium.Env]:
@@ -123,11 +132,14 @@ def _restore(obj: Any, saved: dict[str, Any]) -> None:
 
 
 def env_state(env: gymnasium.Env) -> list[dict[str, Any]]:
-    """One sub-env's snapshot: its own ``get_state()`` for the unwrapped env if it has one."""
+    """One sub-env's snapshot: its own ``get_state()`` for the unwrapped env if it has one;
+    a MuJoCo env's ``MjData`` besides its attributes (:mod:`rl_lab.envs.mujoco_snapshot`)."""
     out = []
     for layer in _layers(env):
         if layer is env.unwrapped and hasattr(layer, "get_state"):
             out.append({"get_state": layer.get_state()})
+        elif layer is env.unwrapped and mujoco_parts(layer) is not None:
+            out.append({**_capture(layer), "mujoco": mujoco_state(*mujoco_parts(layer))})
         else:
             out.append(_capture(layer))
     return out
@@ -140,6 +152,9 @@ def set_env_state(env: gymnasium.Env, saved: list[dict[str, Any]]) -> None:
     for layer, state in zip(layers, saved):
         if "get_state" in state:
             layer.set_state(state["get_state"])
+        elif "mujoco" in state:
+            set_mujoco_state(*mujoco_parts(layer), state["mujoco"])
+            _restore(layer, {k: v for k, v in state.items() if k != "mujoco"})
         else:
             _restore(layer, state)
 

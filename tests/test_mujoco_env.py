@@ -1,0 +1,107 @@
+"""Gymnasium's MuJoCo envs through env=gym: training, the missing-package hint, and snapshots
+of each sub-env's MjData (rl_lab/envs/mujoco_snapshot.py) that resume bit for bit."""
+
+from __future__ import annotations
+
+import sys
+
+import gymnasium
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco", reason="the mujoco extra: pip install -c constraints.txt -e '.[mujoco]'")
+
+from rl_lab import checkpoint as ckpt  # noqa: E402
+from rl_lab.config import ConfigError  # noqa: E402
+from rl_lab.envs.gym import SnapshotSyncVectorEnv, env_state, make_gym_vector, make_sub_env, set_env_state  # noqa: E402
+from rl_lab.experiment import build  # noqa: E402
+from rl_lab.runner import Runner  # noqa: E402
+from tests.conftest import RecordedCheckpoints, make_cfg  # noqa: E402
+
+LOCOMOTION = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "HumanoidStandup-v5",
+              "Swimmer-v5"]
+
+
+@pytest.fixture(autouse=True)
+def _in_tmp_path(tmp_path, monkeypatch):
+    """MuJoCo appends its warnings (HalfCheetah's deprecated settotalmass) to MUJOCO_LOG.TXT in the
+    working directory: the test's own, not the checkout."""
+    monkeypatch.chdir(tmp_path)
+
+
+def trajectory(env: gymnasium.Env, actions) -> list[tuple]:
+    """Every step's (obs, reward, terminated, truncated), and the reset's obs after an episode ends."""
+    out = []
+    for a in actions:
+        obs, reward, term, trunc, _ = env.step(a)
+        out.append((obs.copy(), reward, term, trunc))
+        if term or trunc:
+            out.append((env.reset()[0].copy(),))
+    return out
+
+
+@pytest.mark.parametrize("env_id", [*LOCOMOTION, "Reacher-v5", "Pusher-v5", "InvertedDoublePendulum-v5"])
+def test_a_restored_sub_env_steps_bit_for_bit_as_the_original(env_id):
+    """Restored into a fresh env that has stepped elsewhere: the integration state, MjData's
+    derived arrays (Ant and Humanoid read body positions before simulating), TimeLimit's
+    counter and the generator the resets draw from. 300 steps cross episode ends."""
+    original = gymnasium.make(env_id, max_episode_steps=120)
+    original.reset(seed=3)
+    original.action_space.seed(0)
+    actions = [original.action_space.sample() for _ in range(330)]
+    trajectory(original, actions[:30])
+    saved = ckpt.from_safe(ckpt.to_safe(env_state(original)))  # as a checkpoint file holds it
+    expected = trajectory(original, actions[30:])
+
+    fresh = gymnasium.make(env_id, max_episode_steps=120)
+    fresh.reset(seed=99)
+    trajectory(fresh, actions[:7])
+    set_env_state(fresh, saved)
+    got = trajectory(fresh, actions[30:])
+    assert len(got) == len(expected) and any(len(x) == 1 for x in expected)  # an episode ended and reset
+    for step, (a, b) in enumerate(zip(expected, got)):
+        assert all(np.array_equal(x, y) for x, y in zip(a, b)), f"step {step}: {a} != {b}"
+
+
+def test_mujoco_ids_get_snapshots_and_train_with_checkpoints():
+    for env_id in LOCOMOTION:
+        env = make_gym_vector(env_id, 2)
+        assert isinstance(env, SnapshotSyncVectorEnv), env_id
+        obs, _ = env.reset(seed=[1, 2])
+        single, _ = gymnasium.make(env_id).reset(seed=2)
+        np.testing.assert_array_equal(obs[1], single)
+        env.step(env.action_space.sample())
+
+
+def test_restore_of_hopper_ppo_continues_bit_for_bit(tmp_path, one_torch_thread):
+    """Through rl-lab's checkpoint callback and file format, with a rollout in progress."""
+    cfg = make_cfg("env=gym", "env.id=Hopper-v5", "agent=ppo", "agent.n_steps=64", "agent.batch_size=32",
+                   "agent.n_epochs=2", "agent.network.hidden=[16]", "runner.runs=2", "runner.envs_per_run=2",
+                   "runner.steps=600", "runner.episodes=null", "env.max_episode_steps=80")
+
+    def runner(**kw):
+        built = build(cfg)
+        return Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=cfg.runner.episodes,
+                      steps=cfg.runner.steps, seeds=built.seeds, env_seeds=built.env_seeds, **kw)
+
+    reference = runner().run()
+    checkpoints = RecordedCheckpoints(tmp_path, every=5)
+    runner(callbacks=[checkpoints]).run()
+    saved = ckpt.load_file(ckpt.save(tmp_path / "file", checkpoints.saved[1]))
+    resumed = runner()
+    resumed.restore(saved)
+    assert 0 < resumed.episodes_R.min() < reference.returns_RE.shape[1]
+    result = resumed.run()
+    np.testing.assert_array_equal(result.returns_RE, reference.returns_RE)
+    np.testing.assert_array_equal(result.lengths_RE, reference.lengths_RE)
+
+
+def test_missing_mujoco_is_one_line_naming_the_id_and_the_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "mujoco", None)  # `import mujoco` raises ImportError
+    for name in [m for m in sys.modules if m.startswith("gymnasium.envs.mujoco")]:
+        monkeypatch.delitem(sys.modules, name)
+    with pytest.raises(ConfigError) as err:
+        make_sub_env("Hopper-v5", {}, None)
+    message = str(err.value)
+    assert message.startswith("env.id='Hopper-v5' needs a package that is not installed: MuJoCo is not installed")
+    assert "pip install -c constraints.txt -e '.[mujoco]'" in message and "\n" not in message
