@@ -45,6 +45,17 @@ def minibatch(R, B, seed=0, n_actions=2):
                 term=(torch.rand(R, B, generator=g) < 0.3).float())
 
 
+def update_minibatch(agent, s, a, r, s2, term, active_R, runs=None):
+    """One gradient step of the active runs on given minibatches ``(R, B, ...)`` (with ``runs``: of those
+    runs only), through the agent's own step-size, TD-step and Adam pieces; the losses (NaN where not computed)."""
+    lr_R, t_R = agent._count_step(active_R)
+    loss = np.full(agent.num_runs, np.nan)
+    sel = None if runs is None else torch.as_tensor(runs)
+    loss[slice(None) if runs is None else runs] = agent.learner.losses(s, a, r, s2, term, runs=sel).cpu().numpy()
+    agent.learner.adam(0, agent.num_runs, active_R & np.isfinite(loss), lr_R, t_R)
+    return agent._settle(active_R, loss)
+
+
 def perturb_target(agent, seed=1, scale=0.2):
     g = torch.Generator().manual_seed(seed)
     agent.target.add_(scale * torch.randn(agent.target.shape, generator=g))
@@ -70,7 +81,7 @@ def test_one_update_equals_hand_written_single_network_update(loss, double, duel
     mb = minibatch(R, B)
     nets = [agent.module(k) for k in range(R)]
     targets = [agent.module(k, target=True) for k in range(R)]
-    losses = agent.update_minibatch(**mb, active_R=np.ones(R, bool))
+    losses = update_minibatch(agent, **mb, active_R=np.ones(R, bool))
     grads = {n: v.detach().clone() for n, v in agent.net.module_views(agent.grad).items()}
     for k in range(R):
         net, tgt = nets[k], targets[k]
@@ -105,7 +116,7 @@ def test_fused_adam_and_fallback_agree_and_skip_inactive_runs(lr_schedule):
     for step in range(4):
         active = np.array([True, step % 2 == 0, True])
         for agent in agents:
-            agent.update_minibatch(**minibatch(3, 4, seed=step), active_R=active)
+            update_minibatch(agent, **minibatch(3, 4, seed=step), active_R=active)
     torch.testing.assert_close(agents[0].online, agents[1].online, rtol=1e-5, atol=1e-7)
     torch.testing.assert_close(agents[0].adam_v, agents[1].adam_v, rtol=1e-5, atol=1e-12)
     assert agents[0].updates_R.tolist() == agents[1].updates_R.tolist() == [4, 2, 4]
@@ -122,9 +133,9 @@ def test_compacted_update_of_the_active_runs_equals_the_full_stack(fused):
     active = np.array([False, True, False, False])  # 1 of 4 active: the compact path
     for step in range(3):
         mb = minibatch(4, 4, seed=step)
-        full.update_minibatch(**mb, active_R=active)
+        update_minibatch(full, **mb, active_R=active)
         runs = np.flatnonzero(active)
-        lost = compact.update_minibatch(**{k: v[runs] for k, v in mb.items()}, active_R=active, runs=runs)
+        lost = update_minibatch(compact, **{k: v[runs] for k, v in mb.items()}, active_R=active, runs=runs)
         assert np.isnan(lost[~active]).all() and np.isfinite(lost[active]).all()
     torch.testing.assert_close(compact.online, full.online, rtol=1e-6, atol=1e-7)
     torch.testing.assert_close(compact.adam_m, full.adam_m, rtol=1e-6, atol=1e-9)
@@ -311,8 +322,8 @@ def test_dueling_head_is_value_plus_centred_advantage():
 def test_huber_loss_differs_from_mse_on_large_errors():
     mb = minibatch(2, 8)
     mb["r"] = mb["r"] * 50  # TD errors far beyond delta
-    mse = make_agent(runs=2).update_minibatch(**mb, active_R=np.ones(2, bool))
-    huber = make_agent(runs=2, loss="huber").update_minibatch(**mb, active_R=np.ones(2, bool))
+    mse = update_minibatch(make_agent(runs=2), **mb, active_R=np.ones(2, bool))
+    huber = update_minibatch(make_agent(runs=2, loss="huber"), **mb, active_R=np.ones(2, bool))
     assert (huber < 0.2 * mse).all()
 
 
@@ -326,13 +337,13 @@ def test_linear_learning_rate_schedule_decays_to_its_end():
     const, decay = make_agent(runs=2), make_agent(runs=2, lr=lr_decay(0.0, 1))
     for agent in (const, decay):
         start = agent.online.clone()
-        agent.update_minibatch(**mb, active_R=active)  # update 0: lr = 5e-4 for both
+        update_minibatch(agent, **mb, active_R=active)  # update 0: lr = 5e-4 for both
         assert not torch.equal(agent.online, start)
     np.testing.assert_allclose(decay._lr_schedule(np.array([0, 1, 5])), [5e-4, 0.0, 0.0])
     np.testing.assert_allclose(make_agent(lr=lr_decay(1e-4, 4))._lr_schedule(np.array([2])), [3e-4])
     before_c, before_d = const.online.clone(), decay.online.clone()
     for agent in (const, decay):
-        agent.update_minibatch(**mb, active_R=active)  # update 1: lr = 0 for the decayed one
+        update_minibatch(agent, **mb, active_R=active)  # update 1: lr = 0 for the decayed one
     assert not torch.equal(const.online, before_c)
     assert torch.equal(decay.online, before_d)
 
@@ -509,7 +520,7 @@ def test_the_automatic_hand_path_equals_the_generic_path_on_a_fixed_batch(duelin
                                                                              backprop="autograd")
     assert hand.net.hand and not generic.net.hand and torch.equal(hand.online, generic.online)
     mb = minibatch(3, 8)
-    losses = [agent.update_minibatch(**mb, active_R=np.ones(3, bool)) for agent in (hand, generic)]
+    losses = [update_minibatch(agent, **mb, active_R=np.ones(3, bool)) for agent in (hand, generic)]
     np.testing.assert_allclose(losses[0], losses[1], rtol=1e-6)
     torch.testing.assert_close(hand.grad, generic.grad, rtol=1e-6, atol=1e-7)
     torch.testing.assert_close(hand.online, generic.online, rtol=1e-6, atol=1e-7)
@@ -521,7 +532,7 @@ def test_gradient_clipping_is_per_run():
     mb["r"][0] *= 100  # run 0's gradient is large, run 1's is left under the limit
     plain, clipped = make_agent(runs=2), make_agent(runs=2, max_grad_norm=5.0)
     for agent in (plain, clipped):
-        agent.update_minibatch(**mb, active_R=np.ones(2, bool))
+        update_minibatch(agent, **mb, active_R=np.ones(2, bool))
     norms = plain.grad.norm(dim=1)
     assert norms[0] > 5.0 > norms[1]
     torch.testing.assert_close(clipped.grad[0], plain.grad[0] * 5.0 / (norms[0] + 1e-6), rtol=1e-5, atol=0)

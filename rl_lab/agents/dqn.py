@@ -45,9 +45,6 @@ from rl_lab.kit.replay import ReplayBuffer
 from rl_lab.kit.target import hard_copy_, polyak_
 from rl_lab.schedules import make_schedule
 
-SAMPLE_BLOCK = 512  # replay-slot uniforms drawn per run at a time (R x 512 x batch doubles)
-
-
 class Learner(TDStep):
     """DQN's targets and per-sample loss on :class:`~rl_lab.batched.regression.TDStep`'s step."""
 
@@ -92,9 +89,9 @@ class DQN(OffPolicyAgent):
                      **kwargs: Any) -> int:
         n_obs, n_actions = int(np.prod(observation_space.shape)), int(getattr(action_space, "n", 1))
         weights = 5 * 4 * mlp_parameters(config.network_spec(), n_obs, n_actions)  # online, target, 2 moments, grad
-        streams = (2 * UniformStreams.BLOCK + SAMPLE_BLOCK * config.batch_size) * 8
+        explore = 2 * UniformStreams.BLOCK * 8
         return super().memory_bytes(config=config, observation_space=observation_space, action_space=action_space,
-                                    num_runs=num_runs, envs_per_run=1) + num_runs * (weights + streams)
+                                    num_runs=num_runs, envs_per_run=1) + num_runs * (weights + explore)
 
     def __init__(self, *, config: DQNConfig, action_space: Any, **kwargs: Any):
         require_discrete(action_space, "dqn")
@@ -191,17 +188,6 @@ class DQN(OffPolicyAgent):
             self.updates_R = self.updates_R - bad  # adam_t: never advanced for them
             raise DivergenceError(runs=np.flatnonzero(bad), quantity="dqn loss")
         return loss_R.copy()
-
-    def update_minibatch(self, s, a, r, s2, term, active_R: np.ndarray, runs: np.ndarray | None = None) -> np.ndarray:
-        """One gradient step of the active runs on given minibatches ``(R, B, ...)`` (with ``runs``:
-        of those runs only), for tests and plain loops; returns the losses (NaN where not computed)."""
-        lr_R, t_R = self._count_step(active_R)
-        loss_np = np.full(self.num_runs, np.nan)
-        sel = slice(None) if runs is None else runs
-        loss_np[sel] = self.learner.losses(s, a, r, s2, term, runs=None if runs is None else
-                                           torch.as_tensor(runs, device=self.device)).cpu().numpy()
-        self.learner.adam(0, self.num_runs, active_R & np.isfinite(loss_np), lr_R, t_R)
-        return self._settle(active_R, loss_np)
 
     def learn(self, batch: Transitions) -> None:
         super().learn(batch)

@@ -45,6 +45,9 @@ from rl_lab.batched.numerics import flush_denormals
 from rl_lab.schedules import make_schedule
 
 
+SLOT_BLOCK = 16384  # minibatch-slot uniforms drawn per run at a time (whole minibatches)
+
+
 def _numpy(x: Any) -> np.ndarray:
     return x.cpu().numpy() if isinstance(x, torch.Tensor) else np.asarray(x)
 
@@ -65,8 +68,10 @@ class OffPolicyAgent(Agent):
     def memory_bytes(cls, *, config: Any, observation_space: Any, action_space: Any, num_runs: int,
                      envs_per_run: int, **kwargs: Any) -> int:
         discrete = isinstance(action_space, spaces.Discrete)  # int64 indices, else float32 components
+        slot_blocks = 2 if getattr(config, "prioritized", False) else 1  # the minibatch uniforms, one block each
         return ReplayBuffer.nbytes(num_runs=num_runs, capacity=config.buffer_size, obs_shape=observation_space.shape,
-                                   action_shape=action_space.shape, action_itemsize=8 if discrete else 4)
+                                   action_shape=action_space.shape, action_itemsize=8 if discrete else 4) \
+            + num_runs * slot_blocks * SLOT_BLOCK * 8
 
     def __init__(self, *, envs_per_run: int = 1, **kwargs: Any):
         super().__init__(**kwargs)
@@ -90,7 +95,8 @@ class OffPolicyAgent(Agent):
         per_act = (1 if self.uses_epsilon else envs_per_run) * (1 if self.discrete else self.n_actions)
         self._warmup_u = UniformStreams(self._children["warmup"], per_step=per_act,
                                         block=max(1, 4096 // per_act)) if "warmup" in order else None
-        slot_streams = [UniformStreams(self._children[role], per_step=cfg.batch_size, block=max(1, 16384 // cfg.batch_size))
+        block = max(1, SLOT_BLOCK // cfg.batch_size)
+        slot_streams = [UniformStreams(self._children[role], per_step=cfg.batch_size, block=block)
                         for role in ("slots", "prioritized") if role == "slots" or getattr(cfg, "prioritized", False)]
         self._slots_u, self._per_u = slot_streams[0], (slot_streams[1:] or [None])[0]
         per = {"alpha": cfg.per_alpha, "eps": cfg.per_eps} if self._per_u is not None else None
