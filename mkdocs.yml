@@ -59,6 +59,16 @@ nav:
       - Agents: guide/agents.md
       - The algorithm kit: guide/kit.md
       - Plugins: guide/plugins.md
+  - Algorithms:
+      - Overview: algorithms/index.md
+      - Tabular Q-learning: algorithms/tabular-q.md
+      - Linear Q-learning: algorithms/linear-q.md
+      - DQN: algorithms/dqn.md
+      - REINFORCE: algorithms/reinforce.md
+      - A2C: algorithms/a2c.md
+      - PPO: algorithms/ppo.md
+      - SAC: algorithms/sac.md
+      - TD3 and DDPG: algorithms/td3.md
   - Reference:
       - Configuration: reference/configuration.md
       - Presets: reference/presets.md

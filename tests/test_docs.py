@@ -124,3 +124,29 @@ def test_no_page_is_left_with_a_reference_marker_or_a_link_to_a_missing_page(sit
     # a link from a page to a repository file (works on GitHub) shows as its text on the site
     plugin = (site / "writing-a-plugin" / "index.html").read_text()
     assert "<code>rl_lab/agents/base.py</code>" in plugin and 'href="../rl_lab/' not in plugin
+
+
+def test_each_algorithm_page_shows_its_presets_and_what_the_benchmark_wrote_for_them(site):
+    """docs/algorithms/<page>.md names the presets benchmarks/bench_algorithms.py runs for it; the built page
+    holds each preset's YAML as shipped, and its results table and learning curve where the script wrote
+    them (else the command that writes them): no figure on an algorithm page is typed by hand."""
+    spec = importlib.util.spec_from_file_location("bench_algorithms", REPO / "benchmarks" / "bench_algorithms.py")
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        bench = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(bench)
+    finally:
+        sys.path.remove(str(REPO / "benchmarks"))
+    for page, presets in bench.PAGES.items():
+        source = (REPO / "docs" / "algorithms" / f"{page}.md").read_text()
+        assert [line.split()[-2] for line in source.splitlines() if line.startswith("<!-- results:")] == presets, page
+        html = (site / "algorithms" / page / "index.html").read_text()
+        assert "<!-- results:" not in html and "<!-- preset:" not in html
+        for preset in presets:
+            assert f"# conf/experiment/{preset}.yaml" in html
+            results = REPO / "benchmarks" / "results" / f"{preset}.md"
+            if results.exists():
+                assert "Measured by <code>python benchmarks/bench_algorithms.py --presets " + preset in html
+                assert (site / "algorithms" / "images" / f"{preset}.png").exists()
+            else:
+                assert f"bench_algorithms.py --presets {preset}</code> writes this section" in html

@@ -20,6 +20,11 @@ a link to a repository file outside ``docs/`` (which works on GitHub) shows as i
 - **extras**: ``[project.optional-dependencies]`` of ``pyproject.toml``, each with its packages and the
   comment above it.
 
+An algorithm page (``docs/algorithms/``) holds ``<!-- preset: NAME -->`` and ``<!-- results: NAME -->`` lines:
+the first becomes the preset's YAML as shipped, the second the results table and learning curve that
+``benchmarks/bench_algorithms.py`` wrote for it (``benchmarks/results/NAME.md``,
+``docs/algorithms/images/NAME.png``), or the command that writes them if it has not run.
+
 Nothing here lists a class, a group or a preset by name: what is in the code when the site is built is
 what the reference shows.
 """
@@ -344,6 +349,26 @@ def source_links(markdown: str, page_path: str, docs_dir: Path) -> str:
     return SOURCE_LINK.sub(replace, markdown)
 
 
+# an algorithm page's preset and its results: ``<!-- preset: cartpole_ppo -->``, ``<!-- results: cartpole_ppo -->``
+INCLUDE = re.compile(r"^<!-- (preset|results): (\w+) -->$", re.MULTILINE)
+
+
+def included(kind: str, preset: str, page_path: str) -> str:
+    """A preset's YAML as shipped, or the results ``benchmarks/bench_algorithms.py`` wrote for it
+    (its table and the learning curve rl-lab drew), or, not run yet, the command that writes them."""
+    if kind == "preset":
+        path = REPO / "conf" / "experiment" / f"{preset}.yaml"
+        if not path.exists():
+            raise ValueError(f"{page_path}: no preset {preset!r}")
+        return f"```yaml\n# conf/experiment/{preset}.yaml\n{path.read_text().rstrip()}\n```"
+    results = REPO / "benchmarks" / "results" / f"{preset}.md"
+    if not results.exists():
+        return (f"Not measured yet on the docs' machine: `python benchmarks/bench_algorithms.py --presets {preset}` "
+                f"writes this section (see [Benchmarks](../benchmarks.md) for the figures measured so far).")
+    image = f"images/{preset}.png"
+    return f"{results.read_text().rstrip()}\n\n![learning curve of {preset}: mean, confidence band, each run faint]({image})"
+
+
 def on_page_markdown(markdown: str, page: Any, config: Any, files: Any) -> str:
     def replace(match: re.Match) -> str:
         name = match.group(1)
@@ -351,6 +376,7 @@ def on_page_markdown(markdown: str, page: Any, config: Any, files: Any) -> str:
             raise ValueError(f"{page.file.src_path}: unknown reference {name!r}; known: {', '.join(GENERATORS)}")
         return GENERATORS[name]()
 
+    markdown = INCLUDE.sub(lambda m: included(m.group(1), m.group(2), page.file.src_path), markdown)
     markdown = source_links(markdown, page.file.src_path, Path(config["docs_dir"]))
     return MARKER.sub(replace, markdown)
 
