@@ -237,19 +237,20 @@ def ensure_experiment(client: Any, config: TrackingConfig) -> str:
 
 
 def create_runs(client: Any, config: TrackingConfig, *, run_name: str, tags: Mapping[str, str],
-                params: Mapping[str, str], seeds: Sequence[int]) -> dict[str, Any]:
-    """The parent run with ``params`` and ``tags``, and one child per seed; their ids."""
+                params: Mapping[str, str], seeds: Sequence[int], start_time: int | None = None) -> dict[str, Any]:
+    """The parent run with ``params`` and ``tags``, and one child per seed, all started at ``start_time``
+    (ms since the epoch; None: now); their ids."""
     from mlflow.entities import Param, RunTag
 
     experiment_id = ensure_experiment(client, config)
     tags = {**SOURCE_TAGS, **tags}
-    parent = client.create_run(experiment_id, run_name=run_name, tags=dict(tags)).info.run_id
+    parent = client.create_run(experiment_id, start_time=start_time, run_name=run_name, tags=dict(tags)).info.run_id
     items = [Param(k, v) for k, v in params.items()]
     for i in range(0, len(items), MAX_PARAMS_PER_BATCH):
         client.log_batch(parent, params=items[i : i + MAX_PARAMS_PER_BATCH])
     children = []
     for k, seed in enumerate(seeds):
-        child = client.create_run(experiment_id, run_name=f"{run_name}/run-{k}",
+        child = client.create_run(experiment_id, start_time=start_time, run_name=f"{run_name}/run-{k}",
                                   tags={**tags, PARENT_TAG: parent, "rl_lab.run_index": str(k)})
         client.log_batch(child.info.run_id, params=[Param("run_index", str(k)), Param("seed", str(seed))],
                          tags=[RunTag("rl_lab.seed", str(seed))])

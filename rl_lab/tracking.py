@@ -241,8 +241,10 @@ class MlflowTracker:
     ) -> None:
         """Ask for the parent with params and tags and one child per seed; returns at once."""
         self._result, self.output_dir, self._num_runs = result_arrays, output_dir, len(seeds)
+        # the start is now, in this process: the writer may create the runs later (it imports mlflow first), even
+        # after a short experiment's end, whose time would then come before the writer's clock (a negative duration)
         spec = {"run_name": run_name, "tags": dict(tags), "params": {k: _param_value(v) for k, v in params.items()},
-                "seeds": [int(s) for s in seeds]}
+                "seeds": [int(s) for s in seeds], "start_time": int(time.time() * 1000)}
         self._runs = self.writer.submit("create_runs", self.config, spec)
         self._runs.add_done_callback(self._record_parent)
         self.outbox.start()

@@ -5,7 +5,9 @@ and opened in Debian's Chromium through Playwright. Every assertion is on what t
 rendered: the parent's row in the runs table, its R children nested under it (shown after the
 parent's expand toggle), and the parent's ``return_mean`` chart in the runs page's chart view.
 A screenshot of the runs table with the parent expanded is saved to ``tmp_path``, and also to
-/tmp/mlflow_ui_runs.png when ``RL_LAB_UI_SCREENSHOT`` is set.
+/tmp/mlflow_ui_runs.png when ``RL_LAB_UI_SCREENSHOT`` is set. With ``RL_LAB_DOCS_SCREENSHOTS=docs/images``
+the runs table and the ``return_mean`` chart are saved there as ``mlflow-runs.png`` and
+``mlflow-chart.png``: the MLflow guide's pictures (docs/guide/mlflow.md) are these.
 
 Needs Debian's ``chromium`` (``apt-get install -y chromium``); Playwright drives that binary,
 it never downloads a browser of its own (no ``playwright install``).
@@ -33,6 +35,7 @@ RUN_NAME = "ui-test"
 EXPERIMENT = "rl-lab"
 SHOT_ENV = "RL_LAB_UI_SCREENSHOT"
 SHOT_COPY = Path("/tmp/mlflow_ui_runs.png")
+DOCS_ENV = "RL_LAB_DOCS_SCREENSHOTS"  # a directory: the docs' screenshots go there
 TIMEOUT_MS = 30_000  # the SPA loads, then fetches the runs; generous for a loaded 2-core machine
 
 
@@ -127,6 +130,10 @@ def test_mlflow_ui_shows_parent_children_and_return_mean_chart(tmp_path: Path):
             expect(card).to_contain_text(RUN_NAME)  # the legend: the parent's curve
             line = card.locator("svg.main-svg g.trace.scatter path.js-line")
             expect(line.first).to_have_attribute("d", re.compile(r"^M[^L]+L"))  # a drawn curve, 2+ points
+            if os.environ.get(DOCS_ENV):
+                docs = Path(os.environ[DOCS_ENV])
+                shutil.copyfile(shot, docs / "mlflow-runs.png")
+                card.screenshot(path=str(docs / "mlflow-chart.png"))
         except Exception:
             page.screenshot(path=str(tmp_path / "mlflow_ui_failure.png"))
             print(f"MLflow UI test failed; screenshot {tmp_path / 'mlflow_ui_failure.png'}, "

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 from mlflow.tracking import MlflowClient
@@ -26,6 +28,7 @@ def experiment(tmp_path, sqlite_uri, *overrides):
 
 
 def test_parent_children_params_metrics_artifacts(tmp_path, sqlite_uri):
+    before_ms = time.time() * 1000
     cfg, report = experiment(tmp_path, sqlite_uri, "runner.log_every=5")
     client = MlflowClient(sqlite_uri)
     exp = client.get_experiment_by_name("rl-lab")
@@ -35,6 +38,10 @@ def test_parent_children_params_metrics_artifacts(tmp_path, sqlite_uri):
     children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == report.parent_run_id]
     assert len(children) == R
     assert parent.info.status == "FINISHED" and all(c.info.status == "FINISHED" for c in children)
+    # started when the experiment did, in the training process, not when the writer got to create them (later: it
+    # imports mlflow first), so the UI's duration is never negative
+    assert {r.info.start_time for r in runs} == {parent.info.start_time} and parent.info.start_time >= before_ms
+    assert all(r.info.end_time >= r.info.start_time for r in runs)
 
     p = parent.data.params
     assert p["agent.alpha"] == "0.1" and p["schedule.end"] == "0.0" and p["runner.runs"] == str(R)
