@@ -73,5 +73,6 @@ nav:
       - Configuration: reference/configuration.md
       - Presets: reference/presets.md
       - Commands: reference/cli.md
+      - Metrics and tags: reference/logged.md
   - Benchmarks: benchmarks.md
   - Development: development.md

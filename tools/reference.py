@@ -1,6 +1,6 @@
 """The documentation's reference pages, generated from the code at build time so that they cannot drift.
 
-    python tools/reference.py config|presets|cli|extras      # print one reference as Markdown
+    python tools/reference.py config|presets|cli|extras|logged      # print one reference as Markdown
 
 ``mkdocs build`` loads this file as a hook (``hooks:`` in ``mkdocs.yml``): a page holding the line
 ``<!-- reference: config -->`` (or ``presets``, ``cli``, ``extras``) gets that line replaced by the generated Markdown, and
@@ -19,6 +19,8 @@ a link to a repository file outside ``docs/`` (which works on GitHub) shows as i
   the example commands the docstring shows.
 - **extras**: ``[project.optional-dependencies]`` of ``pyproject.toml``, each with its packages and the
   comment above it.
+- **logged**: every metric and tag an experiment logs to MLflow, from :mod:`rl_lab.logged` (which
+  ``tests/test_logged.py`` holds to what real experiments write).
 
 An algorithm page (``docs/algorithms/``) holds ``<!-- preset: NAME -->`` and ``<!-- results: NAME -->`` lines:
 the first becomes the preset's YAML as shipped, the second the results table and learning curve that
@@ -323,8 +325,22 @@ def extras_reference() -> str:
     return table(["extra", "brings", "what for (its comment in pyproject.toml)"], rows) + "\n"
 
 
+# -------------------------------------------------------------------- what is logged
+def logged_reference() -> str:
+    """:mod:`rl_lab.logged`: every metric of the parent and child runs (with what MLflow's step counts), every tag."""
+    from rl_lab import logged
+
+    def metrics(rows: dict[str, tuple[str, str]]) -> str:
+        cells = [[code(name), step, prose(text)] for name, (step, text) in rows.items()]
+        return table(["metric", "step", "what it is"], cells)
+
+    tags = table(["tag", "what it holds"], [[code(name), prose(text)] for name, text in logged.TAGS.items()])
+    return (f"### The experiment's run (the parent)\n\n{metrics(logged.PARENT_METRICS)}\n\n"
+            f"### Each seed's run (a child)\n\n{metrics(logged.CHILD_METRICS)}\n\n### Tags\n\n{tags}\n")
+
+
 GENERATORS = {"config": config_reference, "presets": presets_reference, "cli": cli_reference,
-              "extras": extras_reference}
+              "extras": extras_reference, "logged": logged_reference}
 
 
 # --------------------------------------------------------------- mkdocs hooks
