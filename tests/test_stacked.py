@@ -370,7 +370,7 @@ def test_narrow_head_backward_matches_autograd_of_baddbmm(outputs):
     is computed the other way round: the forward is baddbmm's bit for bit, dX and db are equal
     to autograd's of baddbmm, and dW is equal up to the kernel's summation order (on the
     machine of benchmarks/bench_floor.py it is equal bit for bit too)."""
-    from rl_lab.agents.networks import stacked_head
+    from rl_lab.batched.heads import stacked_head
 
     g = torch.Generator().manual_seed(outputs)
     x, w, b = torch.randn(4, 256, 64, generator=g), torch.randn(4, 64, outputs, generator=g), torch.randn(4, outputs, generator=g)

@@ -12,6 +12,8 @@ the kit's pieces (:mod:`rl_lab.kit`) hold none of it:
   per-run gradient clipping;
 * :mod:`rl_lab.batched.regression`: a stacked Q-network's TD regression (loss and gradient),
   hand-written for the ReLU MLP, ``torch.func`` otherwise;
+* :mod:`rl_lab.batched.heads`: the last layer of a stacked forward, with a faster dW for the
+  narrow heads of policies and value functions (``NarrowLinear``);
 * :mod:`rl_lab.batched.workers`: helper processes that take a share of the runs of one
   gradient step (``agent.workers``);
 * :mod:`rl_lab.batched.numerics`: the few-run numpy paths (constants as arrays of their

@@ -54,7 +54,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from rl_lab.agents.networks import MLP, stacked_head
+from rl_lab.agents.networks import MLP
+from rl_lab.batched.heads import stacked_head
 
 LOG_2PI = math.log(2.0 * math.pi)
 
