@@ -436,6 +436,7 @@ class PolicyConfig(AgentConfig):
     # a Box action space: the Gaussian acts in [-1, 1] units mapped onto [low, high] (SB3's advice for Boxes
     # far from [-1, 1]); false: in the env's units, the log-std starting at 0 (SB3's default)
     scale_actions: bool = False
+    log_std_init: float = 0.0  # a Box: the Gaussian's initial log-std, every dimension (SB3's log_std_init)
     n_steps: int = field(2048, ge=1)  # vector steps per rollout (each of a run's envs_per_run envs: n_steps cells)
     gamma: float = field(0.99, ge=0.0, le=1.0)  # discount factor
     gae_lambda: float = field(0.95, ge=0.0, le=1.0)  # GAE's lambda (1: n-step returns to the rollout's end)
@@ -448,6 +449,12 @@ class PolicyConfig(AgentConfig):
     max_grad_norm: Optional[float] = field(0.5, gt=0.0)  # per-run gradient-norm clip (null: none)
     adam_eps: float = field(1e-8, gt=0.0)  # Adam's epsilon (torch's default; SB3 uses 1e-5)
     device: str = field("cpu", choices=("cpu", "cuda"))  # torch device of the networks
+    # SB3's VecNormalize per run (rl_lab/kit/normalize.py): observations by their running mean and std, frozen in evaluation
+    normalize_obs: bool = False
+    normalize_reward: bool = False  # rewards over the running std of the discounted return (gamma: agent.gamma)
+    clip_obs: float = field(10.0, gt=0.0)  # normalised observations clipped to [-clip_obs, clip_obs] (VecNormalize's)
+    clip_reward: float = field(10.0, gt=0.0)  # scaled rewards clipped to [-clip_reward, clip_reward] (VecNormalize's)
+    norm_eps: float = field(1e-8, gt=0.0)  # VecNormalize's epsilon under the square roots
 
     def check(self) -> list[tuple[str, str]]:
         if not isinstance(self.network.get("_target_"), str):

@@ -18,8 +18,8 @@ decomposition of a normal matrix (Saxe et al. 2014, as
 ``torch.nn.init.orthogonal_``), drawn from the run's own generator, biases 0,
 gain sqrt(2) in the trunks, 0.01 for the actor's output and 1 for the
 critic's; with ``agent.ortho_init=false`` PyTorch's defaults, from the same
-generator (:meth:`StackedModule.init_flat`). A Gaussian's log-stds start at 0
-either way (:class:`LogStd`, SB3's ``log_std_init``).
+generator (:meth:`StackedModule.init_flat`). A Gaussian's log-stds start at
+``agent.log_std_init`` (0, SB3's default) either way (:class:`LogStd`, SB3's ``log_std_init``).
 """
 
 from __future__ import annotations
@@ -42,13 +42,14 @@ class LogStd(nn.Module):
     through :meth:`reset_parameters` (every run's to :data:`LOG_STD_INIT`) and leaves the
     networks' numpy draws as they are."""
 
-    def __init__(self, n: int):
+    def __init__(self, n: int, init: float = LOG_STD_INIT):
         super().__init__()
-        self.log_std = nn.Parameter(torch.full((n,), LOG_STD_INIT))
+        self.init = float(init)
+        self.log_std = nn.Parameter(torch.full((n,), self.init))
 
     def reset_parameters(self) -> None:
         with torch.no_grad():
-            self.log_std.fill_(LOG_STD_INIT)
+            self.log_std.fill_(self.init)
 
 
 def policy_output(x: torch.Tensor, log_std: torch.Tensor | None) -> torch.Tensor:
@@ -66,10 +67,10 @@ class ActorCritic(nn.Module):
     with ``log_std_dims = A`` (a Box) the actor's A outputs are a Gaussian's mean and
     ``forward`` gives ``[mean, log_std]`` ``(B, 2A)`` (:class:`LogStd`, entry ``dist.log_std``)."""
 
-    def __init__(self, actor: nn.Module, critic: nn.Module, *, log_std_dims: int = 0):
+    def __init__(self, actor: nn.Module, critic: nn.Module, *, log_std_dims: int = 0, log_std_init: float = LOG_STD_INIT):
         super().__init__()
         self.actor, self.critic = actor, critic
-        self.dist = LogStd(log_std_dims) if log_std_dims else None  # a categorical policy has none
+        self.dist = LogStd(log_std_dims, log_std_init) if log_std_dims else None  # a categorical policy has none
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return policy_output(self.actor(x), _log_std(self)), self.critic(x).squeeze(-1)
@@ -90,10 +91,10 @@ class SharedActorCritic(nn.Module):
     value, which is the same as two linear heads on shared features (Stable-Baselines3's
     ``share_features_extractor``, Mnih et al. 2016's A3C network)."""
 
-    def __init__(self, body: nn.Module, *, log_std_dims: int = 0):
+    def __init__(self, body: nn.Module, *, log_std_dims: int = 0, log_std_init: float = LOG_STD_INIT):
         super().__init__()
         self.body = body
-        self.dist = LogStd(log_std_dims) if log_std_dims else None
+        self.dist = LogStd(log_std_dims, log_std_init) if log_std_dims else None
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         out = self.body(x)

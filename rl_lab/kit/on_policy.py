@@ -56,6 +56,7 @@ from rl_lab.batched.stacked import StackedModule, clip_grad_norm_, resolve_devic
 from rl_lab.batched.workers import job_cores, update_workers
 from rl_lab.kit.actor_critic import ActorCritic, SharedActorCritic, action_layout, orthogonal
 from rl_lab.kit.distributions import entropy, gaussian_split, log_prob
+from rl_lab.kit.normalize import Normalizer
 from rl_lab.kit.optim import Adam, Optimizer
 from rl_lab.kit.rollout import RolloutBuffer
 from rl_lab.schedules import make_schedule
@@ -255,6 +256,11 @@ class OnPolicyAgent(Agent):
         self.rollout = RolloutBuffer(num_runs=self.num_runs, n_steps=cfg.n_steps, envs_per_run=envs_per_run,
                                      obs_size=self.n_obs, action_shape=self.action_shape,
                                      action_dtype=self.action_dtype)
+        self.normalizer = None  # agent.normalize_obs / normalize_reward: VecNormalize's statistics per run
+        if cfg.normalize_obs or cfg.normalize_reward:
+            self.normalizer = Normalizer(self.num_runs, envs_per_run, self.n_obs, obs=cfg.normalize_obs,
+                                         reward=cfg.normalize_reward, gamma=cfg.gamma, clip_obs=cfg.clip_obs,
+                                         clip_reward=cfg.clip_reward, epsilon=cfg.norm_eps)
 
     # ------------------------------------------------------------ set-up
     def _template(self) -> nn.Module:
@@ -263,9 +269,10 @@ class OnPolicyAgent(Agent):
         dims = self.n_actions if self.continuous else 0  # a Gaussian's log-stds, one per dimension
         if getattr(cfg, "share_trunk", False):
             return SharedActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions + 1),
-                                     log_std_dims=dims)
+                                     log_std_dims=dims, log_std_init=cfg.log_std_init)
         return ActorCritic(build_network(cfg.network, n_inputs=self.n_obs, n_outputs=self.n_actions),
-                           build_network(cfg.network, n_inputs=self.n_obs, n_outputs=1), log_std_dims=dims)
+                           build_network(cfg.network, n_inputs=self.n_obs, n_outputs=1), log_std_dims=dims,
+                           log_std_init=cfg.log_std_init)
 
     def _init_params(self, rngs: list[np.random.Generator]) -> torch.Tensor:
         flat = self.net.init_flat(rngs)
@@ -311,10 +318,20 @@ class OnPolicyAgent(Agent):
         per_env = np.ndim(obs) > 1 + len(self.observation_space.shape)
         return action_RB if per_env else action_RB[:, 0]
 
+    def _normalized(self, obs: np.ndarray, *, update: bool) -> np.ndarray:
+        """``agent.normalize_obs``: the observations in the runs' statistics (``update``: a
+        training step's, which first updates them); else as they are."""
+        if self.normalizer is None or not self.normalizer.obs:
+            return obs
+        rows = np.reshape(obs, (self.num_runs, -1, self.n_obs))
+        out = self.normalizer.observe(rows) if update else self.normalizer.normalize_obs(rows)
+        return out.reshape(np.shape(obs))
+
     def act(self, obs_REO: np.ndarray, epsilon_R: np.ndarray) -> np.ndarray:
         """Samples every env's action (``(R, E, ...)`` observations, or ``(R, ...)`` with
         one env per run) from its policy, by inverse CDF from the run's own stream (a Box:
         :meth:`_gaussian`)."""
+        obs_REO = self._normalized(obs_REO, update=True)
         if self.continuous:
             return self._shaped(self._to_env(self._gaussian(obs_REO)), obs_REO)
         probs_REA = torch.softmax(self._logits(obs_REO).double(), dim=-1).cpu().numpy()
@@ -345,6 +362,7 @@ class OnPolicyAgent(Agent):
 
     def greedy(self, obs_REO: np.ndarray) -> np.ndarray:
         """The most probable action; a Box: the Gaussian's mean (unclipped, as :meth:`act`)."""
+        obs_REO = self._normalized(obs_REO, update=False)
         if self.continuous:
             mean = gaussian_split(self._logits(obs_REO))[0].contiguous().cpu().numpy()
             return self._shaped(mean if self._half is None else self._to_env(mean), obs_REO)
@@ -366,6 +384,8 @@ class OnPolicyAgent(Agent):
         matrix-vector products, as in :meth:`greedy`)."""
         if not self.greedy_rows_exact:
             raise NotImplementedError("greedy_rows needs a categorical policy on rl-lab's MLP")
+        if self.normalizer is not None:
+            obs_NO = self.normalizer.normalize_run(k, np.reshape(obs_NO, (-1, self.n_obs)))
         x = torch.as_tensor(np.asarray(obs_NO, dtype=np.float32).reshape(-1, 1, self.n_obs), device=self.device)
         with torch.no_grad():
             logits = self.net.device_module.policy(self.net.run_rows(self.param_views, k, x.shape[0]), x)
@@ -378,9 +398,13 @@ class OnPolicyAgent(Agent):
         R, E = self.num_runs, self.envs_per_run
         valid = np.asarray(batch.mask_R, dtype=bool).reshape(R, E)
         term, trunc = (np.asarray(x, dtype=bool).reshape(R, E) for x in (batch.terminated_R, batch.truncated_R))
+        obs, next_obs, reward = batch.obs_RO, batch.next_obs_RO, batch.reward_R
+        if self.normalizer is not None:  # obs as act saw them; next_obs (and a final one) in the same statistics
+            obs, next_obs = self._normalized(obs, update=False), self._normalized(next_obs, update=False)
+            reward = self.normalizer.scale_reward(np.reshape(reward, (R, E)), valid, term | trunc).reshape(np.shape(reward))
         # a Box's unclipped sample, in the policy's units
-        self.rollout.add(obs=batch.obs_RO, next_obs=batch.next_obs_RO, action=self._from_env(np.asarray(batch.action_R)),
-                         reward=batch.reward_R, terminated=term, truncated=trunc, valid=valid)
+        self.rollout.add(obs=obs, next_obs=next_obs, action=self._from_env(np.asarray(batch.action_R)),
+                         reward=reward, terminated=term, truncated=trunc, valid=valid)
         self.env_steps_R += valid.sum(axis=1)
         if self.rollout.full:
             if self.rollout.data["valid"].any():
@@ -445,7 +469,8 @@ class OnPolicyAgent(Agent):
         return {**self.net.batch_state_dict(self.params), **self.net.batch_state_dict(self.exp_avg, "adam_m."),
                 **self.net.batch_state_dict(self.exp_avg_sq, "adam_v."),
                 "adam_steps_R": self.adam_steps.detach().cpu().clone(), "env_steps_R": self.env_steps_R.copy(),
-                "act_stream": self._act_u.state_dict(), "shuffle_stream": self._shuffle_u.state_dict()}
+                "act_stream": self._act_u.state_dict(), "shuffle_stream": self._shuffle_u.state_dict(),
+                **({} if self.normalizer is None else self.normalizer.state_dict())}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         params = self.net.flat_from_state(state)
@@ -464,6 +489,8 @@ class OnPolicyAgent(Agent):
             self._act_u.load_state_dict(state["act_stream"])
         if "shuffle_stream" in state:
             self._shuffle_u.load_state_dict(state["shuffle_stream"])
+        if self.normalizer is not None:
+            self.normalizer.load_state_dict(state)
 
     def checkpoint_state(self) -> dict[str, Any]:
         """:meth:`state_dict` plus the rollout in progress: a resumed run continues exactly."""
