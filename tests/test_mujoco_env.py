@@ -105,3 +105,15 @@ def test_missing_mujoco_is_one_line_naming_the_id_and_the_extra(monkeypatch):
     message = str(err.value)
     assert message.startswith("env.id='Hopper-v5' needs a package that is not installed: MuJoCo is not installed")
     assert "pip install -c constraints.txt -e '.[mujoco]'" in message and "\n" not in message
+
+
+def test_hopper_ppo_preset_is_the_rl_zoos_settings():
+    cfg = make_cfg("experiment=hopper_ppo", "runner.runs=2")
+    agent = build(cfg).agent
+    assert agent.normalizer is not None and agent.normalizer.obs and agent.normalizer.reward
+    assert agent.normalizer.gamma == 0.999 and cfg.agent.n_steps == 512 and cfg.runner.envs_per_run == 1
+    state = agent.net.run_state_dict(agent.params, 1)
+    assert (state["dist.log_std"] == -2.0).all()  # log_std_init -2: every std starts at exp(-2)
+    assert cfg.agent.network["activation"] == "relu" and cfg.agent.ortho_init is False
+    assert [tuple(v.shape) for k, v in state.items() if k.startswith("critic") and k.endswith("weight")] == [
+        (256, 11), (256, 256), (1, 256)]
