@@ -3,10 +3,15 @@ of each sub-env's MjData (rl_lab/envs/mujoco_snapshot.py) that resume bit for bi
 
 from __future__ import annotations
 
+import signal
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import gymnasium
 import numpy as np
+import pandas as pd
 import pytest
 
 pytest.importorskip("mujoco", reason="the mujoco extra: pip install -c constraints.txt -e '.[mujoco]'")
@@ -16,7 +21,7 @@ from rl_lab.config import ConfigError  # noqa: E402
 from rl_lab.envs.gym import SnapshotSyncVectorEnv, env_state, make_gym_vector, make_sub_env, set_env_state  # noqa: E402
 from rl_lab.experiment import build  # noqa: E402
 from rl_lab.runner import Runner  # noqa: E402
-from tests.conftest import RecordedCheckpoints, make_cfg  # noqa: E402
+from tests.conftest import RecordedCheckpoints, copied_store, make_cfg  # noqa: E402
 
 LOCOMOTION = ["Hopper-v5", "HalfCheetah-v5", "Walker2d-v5", "Ant-v5", "Humanoid-v5", "HumanoidStandup-v5",
               "Swimmer-v5"]
@@ -117,3 +122,34 @@ def test_hopper_ppo_preset_is_the_rl_zoos_settings():
     assert cfg.agent.network["activation"] == "relu" and cfg.agent.ortho_init is False
     assert [tuple(v.shape) for k, v in state.items() if k.startswith("critic") and k.endswith("weight")] == [
         (256, 11), (256, 256), (1, 256)]
+
+
+@pytest.mark.slow  # rl-lab processes killed and run again: make e2e
+def test_hopper_ppo_killed_and_run_again_gives_the_uninterrupted_curves(tmp_path):
+    """The preset (observation and reward normalisation) as a real process: SIGKILL after a
+    checkpoint, the same command again, curves.csv equal to an uninterrupted run's."""
+    exe = str(Path(sys.executable).with_name("rl-lab"))
+    args = ["experiment=hopper_ppo", "runner.runs=2", "runner.steps=12000", "runner.checkpoint_every=20",
+            "runner.eval_episodes=0", "runner.progress=none"]
+
+    def command(where: Path) -> list[str]:
+        where.mkdir()
+        return [exe, *args, f"tracking.uri={copied_store(where / 'm.db')}"]
+
+    reference_dir, killed_dir = tmp_path / "reference", tmp_path / "killed"
+    done = subprocess.run(command(reference_dir), cwd=reference_dir, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    cmd = command(killed_dir)
+    proc = subprocess.Popen(cmd, cwd=killed_dir, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while not list((killed_dir / "outputs" / "runs").rglob(ckpt.NAME)):
+        assert proc.poll() is None and time.time() < deadline, proc.communicate()[1][-3000:]
+        time.sleep(0.05)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+    again = subprocess.run(cmd, cwd=killed_dir, capture_output=True, text=True, timeout=600)
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert "resum" in again.stdout + again.stderr
+    pd.testing.assert_frame_equal(pd.read_csv(next(killed_dir.rglob("curves.csv"))),
+                                  pd.read_csv(next(reference_dir.rglob("curves.csv"))))
