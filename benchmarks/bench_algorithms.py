@@ -40,7 +40,7 @@ PAGES: dict[str, list[str]] = {
     "dqn": ["cartpole_dqn", "cartpole_dqn_article"],
     "reinforce": ["cartpole_reinforce"],
     "a2c": ["cartpole_a2c"],
-    "ppo": ["cartpole_ppo", "pendulum_ppo"],
+    "ppo": ["cartpole_ppo", "pendulum_ppo", "hopper_ppo"],
     "sac": ["pendulum_sac"],
     "td3": ["pendulum_td3"],
 }
