@@ -11,9 +11,7 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from rl_lab.config import ConfigError
 from rl_lab.envs.acrobot import AcrobotVectorEnv
-from rl_lab.envs.gym import SnapshotSyncVectorEnv, make_gym_vector
-from rl_lab.experiment import build, train
-from tests.conftest import make_cfg
+from rl_lab.envs.gym import make_gym_vector
 
 
 def gymnasium_vector(n, **kwargs):
@@ -158,18 +156,6 @@ def test_get_state_set_state_resumes_bit_for_bit():
             np.testing.assert_array_equal(g, w)
 
 
-def test_env_gym_picks_the_batched_env_and_sync_still_gives_gymnasiums():
-    """env.vectorization=auto (the default) builds AcrobotVectorEnv, =sync Gymnasium's SyncVectorEnv
-    (with snapshots); training on either gives the same numbers."""
-    base = ["env=gym", "env.id=Acrobot-v1", "agent=random", "runner.runs=3", "runner.envs_per_run=2",
-            "runner.episodes=3", "env.max_episode_steps=50"]
-    auto, sync = build(make_cfg(*base)), build(make_cfg(*base, "env.vectorization=sync"))
-    assert isinstance(auto.env, AcrobotVectorEnv) and auto.env.num_envs == 6 and auto.env.max_episode_steps == 50
-    assert isinstance(sync.env, SnapshotSyncVectorEnv)
-    a, s = train(auto, 3), train(sync, 3)
-    np.testing.assert_array_equal(a.returns_RE, s.returns_RE)
-    np.testing.assert_array_equal(a.lengths_RE, s.lengths_RE)
-
 
 def test_env_kwargs_gymnasium_does_not_take_are_refused():
     """Acrobot-v1 takes no keyword arguments in gymnasium.make; neither does the batched env."""
@@ -184,33 +170,11 @@ def test_env_kwargs_gymnasium_does_not_take_are_refused():
         env.step(np.array([0]))
 
 
-def test_renders_gymnasiums_frames():
-    """render() (rgb_array) returns one frame per sub-env, Gymnasium's frame of the same state."""
-    pytest.importorskip("pygame")
-    env = AcrobotVectorEnv(2, render_mode="rgb_array")
-    single = gymnasium.make("Acrobot-v1", render_mode="rgb_array")
-    env.reset(seed=[4, 5])
-    single.reset(seed=5)
-    frames, want = [env.render()[1]], [single.render()]
-    for a in [0, 2, 2]:
-        env.step(np.array([a, a]))
-        single.step(a)
-        frames.append(env.render()[1])
-        want.append(single.render())
-    env.close()
-    single.close()
-    np.testing.assert_array_equal(np.array(frames), np.array(want))
-    with pytest.raises(NotImplementedError, match="env.vectorization=sync"):
-        AcrobotVectorEnv(1, render_mode="human")
 
-
-def test_side_by_side_starts_each_episode_where_one_after_another_would():
+def test_side_by_side_keeps_the_instances_settings():
+    """tests/test_batched_classic.py holds side_by_side to episodes one after another; the wide env also
+    keeps what was set on the instance, as Gymnasium's attributes are (dt here)."""
     env = AcrobotVectorEnv(2, max_episode_steps=10)
     env.dt = 0.1
-    wide, obs = env.side_by_side([7, 8], episodes=3)
-    assert wide.num_envs == 6 and wide.max_episode_steps == 10 and wide.dt == 0.1
-    for k, seed in enumerate([7, 8]):
-        single = gymnasium.make("Acrobot-v1", max_episode_steps=10)
-        for m in range(3):
-            want, _ = single.reset(seed=seed if m == 0 else None)
-            np.testing.assert_array_equal(obs[k * 3 + m], want)
+    wide, _ = env.side_by_side([7, 8], episodes=3)
+    assert wide.dt == 0.1

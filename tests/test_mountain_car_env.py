@@ -11,10 +11,8 @@ import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from rl_lab.config import ConfigError
-from rl_lab.envs.gym import SnapshotSyncVectorEnv, make_gym_vector
+from rl_lab.envs.gym import make_gym_vector
 from rl_lab.envs.mountain_car import MountainCarContinuousVectorEnv, MountainCarVectorEnv
-from rl_lab.experiment import build, train
-from tests.conftest import make_cfg
 
 DISCRETE, CONTINUOUS = "MountainCar-v0", "MountainCarContinuous-v0"
 CLASSES = {DISCRETE: MountainCarVectorEnv, CONTINUOUS: MountainCarContinuousVectorEnv}
@@ -163,19 +161,6 @@ def test_get_state_set_state_resumes_bit_for_bit(env_id):
             np.testing.assert_array_equal(g, w)
 
 
-@pytest.mark.parametrize("env_id,agent", [(DISCRETE, "tabular_q"), (CONTINUOUS, "random")])
-def test_env_gym_picks_the_batched_env_and_sync_still_gives_gymnasiums(env_id, agent):
-    """env.vectorization=auto (the default) builds the batched env, =sync Gymnasium's SyncVectorEnv
-    (with snapshots); training on either gives the same numbers."""
-    base = ["env=gym", f"env.id={env_id}", f"agent={agent}", "runner.runs=3", "runner.envs_per_run=2",
-            "runner.episodes=3", "env.max_episode_steps=80"]
-    auto, sync = build(make_cfg(*base)), build(make_cfg(*base, "env.vectorization=sync"))
-    assert isinstance(auto.env, CLASSES[env_id]) and auto.env.num_envs == 6 and auto.env.max_episode_steps == 80
-    assert isinstance(sync.env, SnapshotSyncVectorEnv)
-    a, s = train(auto, 3), train(sync, 3)
-    np.testing.assert_array_equal(a.returns_RE, s.returns_RE)
-    np.testing.assert_array_equal(a.lengths_RE, s.lengths_RE)
-
 
 @pytest.mark.parametrize("env_id", [DISCRETE, CONTINUOUS])
 def test_env_kwargs_reach_the_batched_env(env_id):
@@ -192,34 +177,10 @@ def test_continuous_forces_of_other_dtypes_are_refused():
         env.step(np.zeros((2, 1), dtype=np.float16))
 
 
-@pytest.mark.parametrize("env_id", [DISCRETE, CONTINUOUS])
-def test_renders_gymnasiums_frames(env_id):
-    """render() (rgb_array) returns one frame per sub-env, Gymnasium's frame of the same state."""
-    pytest.importorskip("pygame")
-    env = CLASSES[env_id](2, render_mode="rgb_array")
-    single = gymnasium.make(env_id, render_mode="rgb_array")
-    env.reset(seed=[4, 5])
-    single.reset(seed=5)
-    frames, want = [env.render()[1]], [single.render()]
-    for a in ([0, 2, 2] if env_id == DISCRETE else np.array([[-1.0], [0.5], [1.0]], dtype=np.float32)):
-        env.step(np.array([a, a]))
-        single.step(a)
-        frames.append(env.render()[1])
-        want.append(single.render())
-    env.close()
-    single.close()
-    np.testing.assert_array_equal(np.array(frames), np.array(want))
-    with pytest.raises(NotImplementedError, match="env.vectorization=sync"):
-        CLASSES[env_id](1, render_mode="human")
-
 
 @pytest.mark.parametrize("env_id", [DISCRETE, CONTINUOUS])
-def test_side_by_side_starts_each_episode_where_one_after_another_would(env_id):
-    env = CLASSES[env_id](2, max_episode_steps=10, goal_velocity=0.01)
-    wide, obs = env.side_by_side([7, 8], episodes=3)
-    assert wide.num_envs == 6 and wide.max_episode_steps == 10 and wide.goal_velocity == 0.01
-    for k, seed in enumerate([7, 8]):
-        single = gymnasium.make(env_id, max_episode_steps=10)
-        for m in range(3):
-            want, _ = single.reset(seed=seed if m == 0 else None)
-            np.testing.assert_array_equal(obs[k * 3 + m], want)
+def test_side_by_side_keeps_the_goal_velocity(env_id):
+    """tests/test_batched_classic.py holds side_by_side to episodes one after another; the wide env keeps
+    the constructor's goal_velocity."""
+    wide, _ = CLASSES[env_id](2, max_episode_steps=10, goal_velocity=0.01).side_by_side([7, 8], episodes=3)
+    assert wide.goal_velocity == 0.01

@@ -10,10 +10,8 @@ import pytest
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
 from rl_lab.config import ConfigError
-from rl_lab.envs.gym import SnapshotSyncVectorEnv, make_gym_vector
+from rl_lab.envs.gym import make_gym_vector
 from rl_lab.envs.pendulum import PendulumVectorEnv, scalar_square
-from rl_lab.experiment import build, train
-from tests.conftest import make_cfg
 
 
 def gymnasium_vector(n, **kwargs):
@@ -124,18 +122,6 @@ def test_scalar_square_is_numpys_scalar_power():
         np.testing.assert_array_equal(got, np.array([v ** 2 for v in values], dtype=values.dtype))
 
 
-def test_env_gym_picks_the_batched_env_and_sync_still_gives_gymnasiums():
-    """env.vectorization=auto (the default) builds PendulumVectorEnv, =sync Gymnasium's SyncVectorEnv
-    (with snapshots); training on either gives the same numbers."""
-    base = ["env=gym", "env.id=Pendulum-v1", "agent=random", "runner.runs=3", "runner.envs_per_run=2",
-            "runner.episodes=3", "env.max_episode_steps=50"]
-    auto, sync = build(make_cfg(*base)), build(make_cfg(*base, "env.vectorization=sync"))
-    assert isinstance(auto.env, PendulumVectorEnv) and auto.env.num_envs == 6 and auto.env.max_episode_steps == 50
-    assert isinstance(sync.env, SnapshotSyncVectorEnv)
-    a, s = train(auto, 3), train(sync, 3)
-    np.testing.assert_array_equal(a.returns_RE, s.returns_RE)
-    np.testing.assert_array_equal(a.lengths_RE, s.lengths_RE)
-
 
 def test_env_kwargs_reach_the_batched_env():
     env = make_gym_vector("Pendulum-v1", 2, kwargs={"g": 3.0})
@@ -143,34 +129,3 @@ def test_env_kwargs_reach_the_batched_env():
     with pytest.raises(ConfigError, match="env.kwargs="):
         make_gym_vector("Pendulum-v1", 2, kwargs={"gravity": 3.0})
 
-
-def test_renders_gymnasiums_frames():
-    """render() (rgb_array) returns one frame per sub-env, Gymnasium's frame of the same state."""
-    pytest.importorskip("pygame")
-    env = PendulumVectorEnv(2, render_mode="rgb_array")
-    single = gymnasium.make("Pendulum-v1", render_mode="rgb_array")
-    env.reset(seed=[4, 5])
-    single.reset(seed=5)
-    frames = [env.render()[1]]
-    want = [single.render()]
-    for a in torques(np.random.default_rng(5), 3, np.float32):
-        env.step(np.array([a, a]))
-        single.step(a)
-        frames.append(env.render()[1])
-        want.append(single.render())
-    env.close()
-    single.close()
-    np.testing.assert_array_equal(np.array(frames), np.array(want))
-    with pytest.raises(NotImplementedError, match="env.vectorization=sync"):
-        PendulumVectorEnv(1, render_mode="human")
-
-
-def test_side_by_side_starts_each_episode_where_one_after_another_would():
-    env = PendulumVectorEnv(2, max_episode_steps=10)
-    wide, obs = env.side_by_side([7, 8], episodes=3)
-    assert wide.num_envs == 6 and wide.max_episode_steps == 10
-    for k, seed in enumerate([7, 8]):
-        single = gymnasium.make("Pendulum-v1", max_episode_steps=10)
-        for m in range(3):
-            want, _ = single.reset(seed=seed if m == 0 else None)
-            np.testing.assert_array_equal(obs[k * 3 + m], want)

@@ -30,7 +30,19 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-__all__ = ["ClassicVectorEnv"]
+__all__ = ["ClassicVectorEnv", "reseeded"]
+
+
+def reseeded(rngs: list[np.random.Generator], seed: int | Sequence[Optional[int]] | None) -> list[np.random.Generator]:
+    """The sub-envs' generators after ``reset(seed=seed)``, as each single env's would be: an int seeds
+    sub-env i with ``seed + i`` (a vector env's convention), a list one seed per sub-env (None keeps that
+    sub-env's generator), None keeps them all (Gymnasium's ``seeding.np_random``)."""
+    if seed is None:
+        return rngs
+    seeds = [int(seed) + i for i in range(len(rngs))] if isinstance(seed, (int, np.integer)) else list(seed)
+    if len(seeds) != len(rngs):
+        raise ValueError(f"reset got {len(seeds)} seeds for {len(rngs)} sub-envs")
+    return [rng if s is None else seeding.np_random(int(s))[0] for rng, s in zip(rngs, seeds)]
 
 
 class ClassicVectorEnv(VectorEnv):
@@ -91,12 +103,7 @@ class ClassicVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | Sequence[Optional[int]] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        if seed is not None:
-            seeds = ([int(seed) + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer))
-                     else list(seed))
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} sub-envs")
-            self.sub_rngs = [rng if s is None else seeding.np_random(int(s))[0] for rng, s in zip(self.sub_rngs, seeds)]
+        self.sub_rngs = reseeded(self.sub_rngs, seed)
         self.state = self._starts(np.arange(self.num_envs), options)
         self.steps = np.zeros(self.num_envs, dtype=np.int64)
         self.prev_done = np.zeros(self.num_envs, dtype=bool)

@@ -36,6 +36,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from rl_lab.batched.numerics import like
+from rl_lab.envs.classic import reseeded
 
 __all__ = ["PendulumVectorEnv", "scalar_square"]
 
@@ -179,12 +180,7 @@ class PendulumVectorEnv(VectorEnv):
 
     def reset(self, *, seed: int | Sequence[Optional[int]] | None = None,
               options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        if seed is not None:
-            seeds = ([int(seed) + i for i in range(self.num_envs)] if isinstance(seed, (int, np.integer))
-                     else list(seed))
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"reset got {len(seeds)} seeds for {self.num_envs} sub-envs")
-            self.sub_rngs = [rng if s is None else seeding.np_random(int(s))[0] for rng, s in zip(self.sub_rngs, seeds)]
+        self.sub_rngs = reseeded(self.sub_rngs, seed)
         high = _DEFAULT_HIGH
         if options is not None:  # PendulumEnv.reset's custom bounds
             high = np.array([utils.verify_number_and_cast(options.get("x_init", _DEFAULT_HIGH[0])),
