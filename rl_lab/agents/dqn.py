@@ -156,7 +156,7 @@ class DQN(OffPolicyAgent):
     # -------------------------------------------------------------- learning
     def minibatch(self, u_RB: np.ndarray) -> dict[str, Any]:
         """The slots only (and prioritized, their weights): the TD step gathers them, in each worker."""
-        slots_RB, w_RB = self.replay.draw(u_RB, None if self._beta is None else self._beta(self.env_steps_R))
+        slots_RB, w_RB = self.draw(u_RB)
         return {"slot": slots_RB, "weight": w_RB}
 
     def update(self, b: dict[str, Any], active_R: np.ndarray) -> dict[str, torch.Tensor]:

@@ -210,12 +210,15 @@ class OffPolicyAgent(Agent):
     def minibatch(self, u_RB: np.ndarray) -> dict[str, Any]:
         """The ``(R, B, ...)`` tensors of a minibatch drawn by the uniforms ``u_RB``
         (prioritized: with ``weight`` and the replay ``slot`` of each sample)."""
-        beta_R = None if self._beta is None else self._beta(self.env_steps_R)
-        sample = self.replay.sample(u_RB, n_step=self.config.n_step, gamma=self.config.gamma, beta_R=beta_R)
-        slot = sample.pop("slot", None)
+        slot, weight = self.draw(u_RB)
+        sample = self.replay.gather(slot, n_step=self.config.n_step, gamma=self.config.gamma)
         tensors = {k: self.tensor(v) if v.dtype != np.int64 else torch.as_tensor(v, device=self.device)
                    for k, v in sample.items()}
-        return tensors if slot is None else {**tensors, "slot": slot}
+        return tensors if weight is None else {**tensors, "weight": self.tensor(weight), "slot": slot}
+
+    def draw(self, u_RB: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """A minibatch's ``(R, B)`` replay slots and (prioritized) importance weights, at each run's beta."""
+        return self.replay.draw(u_RB, None if self._beta is None else self._beta(self.env_steps_R))
 
     def update(self, batch: dict[str, torch.Tensor], active_R: np.ndarray) -> dict[str, torch.Tensor]:
         """One gradient step of the runs in ``active_R`` on ``(R, B, ...)`` minibatches
