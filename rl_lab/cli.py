@@ -237,9 +237,6 @@ def main() -> Any:
 @hydra.main(version_base="1.3", config_path="pkg://rl_lab.conf", config_name="config")
 def run(cfg: DictConfig) -> float:
     """Run one experiment; returns its summary metric ``objective`` (for sweepers)."""
-    # imported here, not at the top: `rl-lab --help` and config errors stay fast (scipy, pandas)
-    from rl_lab.experiment import run_experiment
-
     try:
         output_dir, overrides, tags, reporter = _hydra_context()
         apply_typed_budget(cfg, overrides)
@@ -247,6 +244,10 @@ def run(cfg: DictConfig) -> float:
         cap = thread_cap(registry.agents.load(cfg_obj.agent.name))
         tags["rl_lab.threads"] = str(limit_threads(cfg_obj.runner.threads, cap))
         keep_freed_memory()
+        # imported once the config is valid, not at the top: `rl-lab --help` and config errors
+        # stay fast (scipy, pandas, matplotlib)
+        from rl_lab.experiment import run_experiment
+
         report = run_experiment(cfg_obj, output_dir=output_dir, resolved=OmegaConf.to_container(cfg, resolve=True),
                                 overrides=overrides, extra_tags=tags, reporter=reporter)
     except (ConfigError, RegistryError, PluginLoadError, CheckpointError) as exc:

@@ -800,6 +800,14 @@ class RLLabConfig:
     def check(self) -> list[tuple[str, str]]:
         if isinstance(self.schedule, ScheduleConfig):  # epsilon: a probability, over steps or episodes
             check_schedule(self.schedule, "schedule", {"ge": 0.0, "le": 1.0, "units": EPSILON_UNITS})
+        from rl_lab.logged import SUMMARY_METRICS, describes
+
+        # a name no summary can hold is refused before training; one this experiment happens not
+        # to log (eval_return_mean without evaluation) only once its summary is known
+        if not describes(SUMMARY_METRICS, self.objective):
+            return [("objective", f"{self.objective!r} is no summary metric; an objective is one of: "
+                                  f"{', '.join(SUMMARY_METRICS)} (a * stands for mean, ci_low, ci_high, ...; "
+                                  "docs/reference/logged.md)")]
         return []
 
 

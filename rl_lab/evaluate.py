@@ -14,6 +14,7 @@ to the source's MLflow parent run (or to a new run for a non-learning agent).
 from __future__ import annotations
 
 import logging
+import re
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -73,6 +74,9 @@ def _agent_files(directory: Path) -> list[Path]:
     return paths
 
 
+RUN_ID = re.compile(r"[0-9a-f]{32}")  # MLflow's run ids: uuid4().hex
+
+
 def resolve_source(source: str, tracking_uri: str, workdir: Path) -> Source:
     """A training output dir, or an MLflow parent run id whose artifacts are downloaded."""
     path = Path(source).expanduser()
@@ -82,6 +86,8 @@ def resolve_source(source: str, tracking_uri: str, workdir: Path) -> Source:
         run_id_file = path / "mlflow_run_id"
         run_id = run_id_file.read_text().strip() if run_id_file.is_file() else None
         return Source(training_config(path / "config.yaml"), _agent_files(path / "agents"), run_id)
+    if not RUN_ID.fullmatch(source):  # a mistyped path: said without starting MLflow
+        raise ConfigError(f"evaluate.source={source} is neither a directory nor an MLflow run id (32 hex digits)")
     from mlflow.exceptions import MlflowException
 
     from rl_lab.mlflow_store import RetryingClient, prepare_uri

@@ -38,6 +38,8 @@ PARENT_METRICS: dict[str, tuple[str, str]] = {
     "env_steps": ("-", "env steps of all runs together"),
     "env_steps_per_s": ("-", "`env_steps` / `wall_time_s`"),
 }
+# the parent's one-number metrics (its summary; `objective=` picks one), not its per-episode curves
+SUMMARY_METRICS: dict[str, tuple[str, str]] = {name: row for name, row in PARENT_METRICS.items() if row[0] == "-"}
 CHILD_METRICS: dict[str, tuple[str, str]] = {
     "episode_return": ("episode", "the run's return in each episode"),
     "episode_length": ("episode", "its length in steps"),

@@ -436,6 +436,7 @@ def test_init_is_per_run_and_torch_default_range():
 
 
 # ------------------------------------------------------------------ learning
+@pytest.mark.slow  # a learning run: make e2e
 def test_short_cartpole_run_beats_random():
     """A short run clearly above the random policy's ~22 (twice it). The article's own
     settings take ~130 episodes to start (too long for a test), so this uses a faster

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from rl_lab.config import EvaluateAppConfig, EvaluateConfig
-from rl_lab.evaluate import run_evaluation
+from rl_lab.config import ConfigError, EvaluateAppConfig, EvaluateConfig
+from rl_lab.evaluate import resolve_source, run_evaluation
 from rl_lab.experiment import build, run_experiment
 from rl_lab.saving import AgentFileError, load_agents, load_run_state, save_agents
 from tests.conftest import compose_cfg, copied_store, make_cfg
@@ -188,7 +188,13 @@ def test_evaluate_bad_source_is_a_clear_error(tmp_path):
     proc = subprocess.run([str(exe), f"evaluate.source={tmp_path / 'nope'}", f"tracking.uri={copied_store(tmp_path / 'x.db')}"],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2
-    assert "is neither a directory nor an MLflow run id" in proc.stderr
+    assert proc.stderr.strip().splitlines()[-1] == (
+        f"rl-lab-evaluate: error: evaluate.source={tmp_path / 'nope'} is neither a directory nor an MLflow run id "
+        "(32 hex digits)")
+    # a well-formed run id the store does not hold: MLflow is asked, and the line names the store
+    uri = copied_store(tmp_path / "x.db")
+    with pytest.raises(ConfigError, match=f"evaluate.source={'0' * 32} is neither a directory nor an MLflow run id in "):
+        resolve_source("0" * 32, uri, tmp_path)
 
 
 def test_torch_state_is_saved_as_weights_only_pt(tmp_path):

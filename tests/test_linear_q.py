@@ -250,6 +250,7 @@ def test_batch_invariance_run_alone_equals_run_in_batch_of_4():
     assert res4.returns_RE[k, -10:].mean() > 30  # it learned something, so the weights are not trivial
 
 
+@pytest.mark.slow  # a learning run of long episodes: make e2e
 def test_short_cartpole_run_learns():
     episodes = 150
     cfg = make_cfg("agent=linear_q", "runner.runs=3", f"runner.episodes={episodes}", "schedule.horizon=3000")

@@ -33,6 +33,9 @@ def test_every_metric_and_tag_an_experiment_logs_is_in_the_reference(tmp_path, s
     unlisted += [name for r in (parent, *children) for name in r.data.tags
                  if name.startswith("rl_lab.") and not logged.describes(logged.TAGS, name)]
     assert not unlisted, f"logged but not in rl_lab/logged.py: {sorted(set(unlisted))}"
+    # `objective=` is refused at start unless SUMMARY_METRICS names it: every summary number must be there
+    assert [name for name in report.summary if not logged.describes(logged.SUMMARY_METRICS, name)] == []
+    assert not logged.describes(logged.SUMMARY_METRICS, "return_mean")  # a curve, not a summary number
 
 
 def test_every_name_in_the_reference_is_written_by_rl_lab():

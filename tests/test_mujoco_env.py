@@ -78,6 +78,7 @@ def test_mujoco_ids_get_snapshots_and_train_with_checkpoints():
         env.step(env.action_space.sample())
 
 
+@pytest.mark.slow  # PPO on Hopper through a checkpoint; its SIGKILL twin is slow too: make e2e
 def test_restore_of_hopper_ppo_continues_bit_for_bit(tmp_path, one_torch_thread):
     """Through rl-lab's checkpoint callback and file format, with a rollout in progress."""
     cfg = make_cfg("env=gym", "env.id=Hopper-v5", "agent=ppo", "agent.n_steps=64", "agent.batch_size=32",

@@ -104,13 +104,26 @@ def test_optuna_sweep_tags_parents_and_stores_the_study(optuna_sweep):
     assert results["n_complete"] == 4 and results["study_name"] == "sweep"
 
 
-def test_an_unknown_objective_lists_the_summary_metrics(tmp_path):
-    proc = rl_lab_cli("objective=nope", "runner.runs=1", "runner.episodes=5", "runner.eval_episodes=0",
-                      "runner.progress=none", f"tracking.uri={copied_store(tmp_path / 'm.db')}", cwd=tmp_path)
+def test_an_unknown_objective_is_refused_before_training_listing_the_summary_metrics(tmp_path):
+    uri = f"sqlite:///{tmp_path / 'm.db'}"
+    proc = rl_lab_cli("objective=nope", "runner.runs=1", "runner.episodes=5", "runner.progress=none",
+                      f"tracking.uri={uri}", cwd=tmp_path)
     assert proc.returncode == 2
-    (line,) = proc.stderr.strip().splitlines()[-1:]
-    assert line.startswith("rl-lab: error: objective=nope: this experiment has no such summary metric")
-    assert "final_return_mean" in line and "eval_return_mean" not in line
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith("rl-lab: error: objective: 'nope' is no summary metric; an objective is one of: "
+                           "final_return_*, return_auc,"), line
+    assert not (tmp_path / "m.db").exists() and not list(tmp_path.rglob("curves.csv"))  # nothing ran
+
+
+def test_a_summary_metric_this_experiment_does_not_log_is_named_after_it(tmp_path):
+    """eval_return_mean is a summary metric, but without evaluation this summary has none: known
+    only once the experiment ran (it stays logged); the line lists what it has."""
+    proc = rl_lab_cli("objective=eval_return_mean", "runner.runs=1", "runner.episodes=5", "runner.eval_episodes=0",
+                      "runner.progress=none", "tracking.enabled=false", cwd=tmp_path)
+    assert proc.returncode == 2
+    line = proc.stderr.strip().splitlines()[-1]
+    assert line.startswith("rl-lab: error: objective=eval_return_mean: this experiment has no such summary metric")
+    assert "final_return_mean" in line and "eval_return_mean" not in line.split("it has:")[1]
 
 
 def test_an_unknown_param_stops_the_sweep_before_any_trial(tmp_path):

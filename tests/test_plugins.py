@@ -171,6 +171,7 @@ def test_guide_plugin_is_listed_with_its_package_and_config(guide_site, tmp_path
     assert "name: sign_q" in cfg.stdout and "noise: 0.5" in cfg.stdout
 
 
+@pytest.mark.slow  # an rl-lab process with checkpoints every episode: make e2e
 def test_guide_env_trains_through_a_checkpoint(guide_site, tmp_path):
     """Checkpoints capture the env too; a plugin env built with gymnasium.make_vec must survive one.
 

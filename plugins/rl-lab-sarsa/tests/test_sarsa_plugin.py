@@ -10,6 +10,8 @@ import os
 import subprocess
 import sys
 import textwrap
+
+import pytest
 from importlib import metadata
 from pathlib import Path
 
@@ -80,6 +82,7 @@ def test_cfg_job_shows_the_plugin_config(tmp_path):
     assert "name: sarsa" in proc.stdout and "alpha: 0.2" in proc.stdout and "bins: null" in proc.stdout
 
 
+@pytest.mark.slow  # an rl-lab process into MLflow: make e2e
 def test_tiny_experiment_lands_in_mlflow_like_a_builtin(tmp_path):
     from mlflow.tracking import MlflowClient
 
