@@ -14,6 +14,7 @@ to the source's MLflow parent run (or to a new run for a non-learning agent).
 from __future__ import annotations
 
 import logging
+import os
 import re
 import sys
 from dataclasses import dataclass
@@ -108,16 +109,16 @@ def resolve_source(source: str, tracking_uri: str, workdir: Path) -> Source:
 
 def record_video(agent, env_cfg, *, run: int, seed: int, path: Path, fmt: str) -> tuple[Path, int]:
     """One greedy episode of ``run``, rendered frame by frame; returns (path, frames)."""
-    import os
-
     import imageio.v2 as imageio
 
-    if "DISPLAY" not in os.environ:
-        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # off-screen rendering, no display needed
+    if "DISPLAY" not in os.environ:  # off-screen rendering, no display needed
+        os.environ.setdefault("SDL_VIDEODRIVER", "dummy")  # pygame (classic control, DPOAC)
+        # MuJoCo: Gymnasium tries GLFW first, which needs a display and fails fatally in mjr_makeContext
+        os.environ.setdefault("MUJOCO_GL", "egl")
 
     env = make_env(env_cfg, 1, render_mode="rgb_array")
     obs, _ = env.reset(seed=[seed])
-    frames = [np.asarray(env.render()[0])]
+    frames = [first_frame(env)]
     obs_RO = np.zeros((agent.num_runs, *env.single_observation_space.shape), dtype=np.float32)
     fps = env.metadata.get("render_fps", 50)
     while True:
@@ -136,6 +137,18 @@ def record_video(agent, env_cfg, *, run: int, seed: int, path: Path, fmt: str) -
     else:
         imageio.mimsave(path, frames, fps=fps, macro_block_size=1)
     return path, len(frames)
+
+
+def first_frame(env) -> np.ndarray:
+    """The env's first rgb_array frame; a renderer that cannot start is a one-line error."""
+    try:
+        return np.asarray(env.render()[0])
+    except Exception as exc:  # mujoco.FatalError, a missing OpenGL library: not a bug of the agent
+        gl = os.environ.get("MUJOCO_GL")
+        hint = (f" (MUJOCO_GL={gl}: Debian's libegl1 and libgl1-mesa-dri render without a display, or set "
+                "MUJOCO_GL=osmesa with libosmesa6)" if gl else "")
+        env.close()
+        raise ConfigError(f"evaluate.video: the env cannot render: {exc}{hint}") from None
 
 
 def describe(result, seeds: np.ndarray) -> pd.DataFrame:

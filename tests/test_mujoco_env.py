@@ -154,3 +154,35 @@ def test_hopper_ppo_killed_and_run_again_gives_the_uninterrupted_curves(tmp_path
     assert "resum" in again.stdout + again.stderr
     pd.testing.assert_frame_equal(pd.read_csv(next(killed_dir.rglob("curves.csv"))),
                                   pd.read_csv(next(reference_dir.rglob("curves.csv"))))
+
+
+def test_video_of_a_trained_hopper_renders_without_a_display(tmp_path, monkeypatch, one_torch_thread):
+    """rl-lab-evaluate's video on a MuJoCo env: off-screen frames (EGL when there is no display; Gymnasium
+    would try GLFW first and fail), one per step and the start's, the hopper moving between them."""
+    from omegaconf import OmegaConf
+
+    from rl_lab.config import EvaluateAppConfig, EvaluateConfig
+    from rl_lab.evaluate import run_evaluation
+    from rl_lab.experiment import run_experiment
+    from tests.conftest import compose_cfg
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    overrides = ["env=gym", "env.id=Hopper-v5", "agent=ppo", "agent.n_steps=32", "agent.batch_size=32",
+                 "agent.network.hidden=[8]", "runner.runs=2", "runner.steps=64", "runner.episodes=null",
+                 "runner.eval_episodes=0", "tracking.enabled=false", "runner.progress=none"]
+    run_experiment(make_cfg(*overrides), output_dir=tmp_path / "train",
+                   resolved=OmegaConf.to_container(compose_cfg(*overrides), resolve=True))
+    base = make_cfg(*overrides)
+    app = EvaluateAppConfig(env=base.env, agent=base.agent, schedule=base.schedule, runner=base.runner,
+                            tracking=base.tracking, evaluate=EvaluateConfig(
+                                source=str(tmp_path / "train"), episodes=1, max_steps=25, video=True, video_run=1,
+                                log_to_mlflow=False))
+    pooled = run_evaluation(app, output_dir=tmp_path / "eval")
+    import imageio.v3 as iio
+
+    frames = iio.imread(tmp_path / "eval" / "video-run-1.gif", index=None)
+    assert frames.shape[0] == pooled["video_frames"] and 2 <= frames.shape[0] <= 26
+    assert frames.shape[1:] == (480, 480, 3)  # Gymnasium's MuJoCo default size, in colour
+    assert frames[0].std() > 10  # a scene, not a blank buffer
+    assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0.1  # the hopper moved

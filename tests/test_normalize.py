@@ -33,6 +33,18 @@ def test_running_statistics_are_sb3s_and_numpys_over_a_stream():
         np.testing.assert_array_equal(ours.mean[k], theirs[k].mean)
         np.testing.assert_array_equal(ours.var[k], theirs[k].var)
         assert ours.count[k] == theirs[k].count
+    # masked rows (a run's stale or finished envs), a run with none left at times: still SB3's bits
+    masked, theirs = RunningMeanStd(2, (4,)), [SB3RunningMeanStd(shape=(4,)) for _ in range(2)]
+    for b in batches:
+        mask = rng.random(b.shape[:2]) < 0.6  # (rows, runs)
+        masked.update(b.transpose(1, 0, 2), mask.T)
+        for k in range(2):
+            if mask[:, k].any():
+                theirs[k].update(b[mask[:, k], k])
+    for k in range(2):
+        np.testing.assert_array_equal(masked.mean[k], theirs[k].mean)
+        np.testing.assert_array_equal(masked.var[k], theirs[k].var)
+        assert masked.count[k] == theirs[k].count
     stream = np.concatenate(batches)
     # the prior (mean 0, var 1, count 1e-4) weighs 1e-4 against the stream's count
     np.testing.assert_allclose(ours.mean, stream.mean(axis=0), rtol=1e-6)

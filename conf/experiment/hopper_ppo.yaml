@@ -5,8 +5,9 @@
 # observations and rewards, one env per run, rollouts of 512 steps, minibatches of 32, 5 epochs, gamma 0.999,
 # GAE lambda 0.99, lr 9.80828e-5, entropy 0.00229519, clip 0.2, value weight 0.835671, gradient norm 0.7;
 # its policy_kwargs: 2 x 256 ReLU actor and critic, log_std_init -2, no orthogonal init; Adam's epsilon SB3's 1e-5.
-# Budget: 5 runs x 500k env steps, half the Zoo's 1e6, so that the whole command (one core trains the 5 runs,
-# then 100 greedy episodes each) runs in under an hour on this 2-core machine.
+# Budget: 5 runs x 500k env steps, half the Zoo's 1e6, so that the whole command (training, then 100 greedy
+# episodes each) runs in under an hour on a 2-core machine. runner.shards null: one process per core, each
+# training its share of the runs (the numbers of one process, bit for bit).
 defaults:
   - override /env: gym
   - override /agent: ppo
@@ -36,6 +37,7 @@ agent:
 
 runner:
   runs: 5
+  shards: null
   envs_per_run: 1
   steps: 500000
   episodes: null

@@ -36,25 +36,39 @@ class RunningMeanStd:
         self.count = np.full(num_runs, epsilon, dtype=np.float64)
 
     def update(self, x_RN: np.ndarray, mask_RN: Optional[np.ndarray] = None) -> None:
-        """Run k merges its rows ``x_RN[k]`` (those where ``mask_RN[k]``); a run without one keeps its statistics."""
-        x_RN = np.asarray(x_RN, dtype=np.float64)
-        for k in range(x_RN.shape[0]):
-            batch = x_RN[k] if mask_RN is None else x_RN[k][np.asarray(mask_RN[k], dtype=bool)]
-            if batch.shape[0]:
-                self._merge(k, np.mean(batch, axis=0), np.var(batch, axis=0), batch.shape[0])
+        """Run k merges its rows ``x_RN[k]`` (those where ``mask_RN[k]``); a run without one keeps its statistics.
 
-    def _merge(self, k: int, batch_mean: np.ndarray, batch_var: np.ndarray, batch_count: int) -> None:
+        All runs in one expression: a masked-out row is a 0 in the sums, which leaves each run's sums
+        those of its own rows, added in the same order as ``np.mean``/``np.var`` over its batch (a
+        reduction over the rows' axis adds them one after another), so the same numbers."""
+        x_RN = np.asarray(x_RN, dtype=np.float64)
+        mask_RN = np.ones(x_RN.shape[:2], dtype=bool) if mask_RN is None else np.asarray(mask_RN, dtype=bool)
+        n_R = np.count_nonzero(mask_RN, axis=1)
+        if not np.count_nonzero(n_R):
+            return
+        mask = mask_RN.reshape(*mask_RN.shape, *(1,) * (x_RN.ndim - 2))
+        n = np.maximum(n_R, 1).reshape(-1, *(1,) * (x_RN.ndim - 2))  # a run without rows: anything finite
+        batch_mean = np.where(mask, x_RN, 0.0).sum(axis=1) / n  # np.mean: the sum, then / count
+        deviation = np.where(mask, x_RN - batch_mean[:, None], 0.0)  # np.var: (x - mean)^2 summed, / count
+        batch_var = np.multiply(deviation, deviation).sum(axis=1) / n
+        self._merge(n_R > 0, batch_mean, batch_var, n_R)
+
+    def _merge(self, merging_R: np.ndarray, batch_mean: np.ndarray, batch_var: np.ndarray,
+               batch_count_R: np.ndarray) -> None:
         # SB3's update_from_moments, term for term, so that the numbers round as SB3's
-        mean, var, count = self.mean[k], self.var[k], self.count[k]
+        column = (-1, *(1,) * (self.mean.ndim - 1))
+        mean, var, count = self.mean, self.var, self.count.reshape(column)
+        batch_count = batch_count_R.reshape(column)
         delta = batch_mean - mean
         tot_count = count + batch_count
         new_mean = mean + delta * batch_count / tot_count
         m_a = var * count
         m_b = batch_var * batch_count
         m_2 = m_a + m_b + np.square(delta) * count * batch_count / (count + batch_count)
-        self.var[k] = m_2 / (count + batch_count)
-        self.mean[k] = new_mean
-        self.count[k] = batch_count + count
+        merging = merging_R.reshape(column)
+        self.var = np.where(merging, m_2 / (count + batch_count), var)
+        self.mean = np.where(merging, new_mean, mean)
+        self.count = np.where(merging_R, batch_count_R + self.count, self.count)
 
     def state_dict(self, prefix: str) -> dict[str, np.ndarray]:
         return {f"{prefix}mean": self.mean.copy(), f"{prefix}var": self.var.copy(), f"{prefix}count": self.count.copy()}
