@@ -186,3 +186,20 @@ def test_video_of_a_trained_hopper_renders_without_a_display(tmp_path, monkeypat
     assert frames.shape[1:] == (480, 480, 3)  # Gymnasium's MuJoCo default size, in colour
     assert frames[0].std() > 10  # a scene, not a blank buffer
     assert np.abs(frames[-1].astype(int) - frames[0].astype(int)).mean() > 0.1  # the hopper moved
+
+
+def test_hopper_sac_preset_is_the_rl_zoos_settings_and_trains(tmp_path, one_torch_thread):
+    cfg = make_cfg("experiment=hopper_sac")
+    a, rc = cfg.agent, cfg.runner
+    assert (a.name, a.learning_starts, a.batch_size, a.buffer_size, a.tau, a.gamma, a.lr, a.ent_coef) == (
+        "sac", 10_000, 256, 1_000_000, 0.005, 0.99, 3e-4, "auto")
+    assert a.network["hidden"] == [256, 256] and a.network["activation"] == "relu"
+    assert (rc.runs, rc.steps, rc.episodes, rc.shards) == (5, 60_000, None, None)
+    from rl_lab.experiment import run_experiment
+
+    small = make_cfg("experiment=hopper_sac", "runner.runs=2", "runner.steps=60", "agent.learning_starts=30",
+                     "agent.batch_size=8", "agent.buffer_size=100", "agent.network.hidden=[8]", "runner.eval_episodes=2",
+                     "tracking.enabled=false", "runner.progress=none")
+    report = run_experiment(small, output_dir=tmp_path, resolved={})
+    assert report.result.env_steps == 120 and report.eval_result.returns_RE.shape == (2, 2)
+    assert np.isfinite(report.eval_result.returns_RE).all()
