@@ -105,9 +105,15 @@ def test_get_state_set_state_resumes_bit_for_bit():
     reference = [env.step(a) for a in actions]
     fresh = PendulumVectorEnv(5, max_episode_steps=40)
     fresh.set_state(saved)
+    # a snapshot of the env before ClassicVectorEnv: no fresh/started, NaN torques where fresh
+    old = {k: v for k, v in saved.items() if k not in ("fresh", "started")}
+    old["last_u"] = np.where(saved["fresh"], np.nan, saved["last_u"])
+    older = PendulumVectorEnv(5, max_episode_steps=40)
+    older.set_state(old)
     for a, want in zip(actions, reference):
-        for g, w in zip(fresh.step(a)[:4], want[:4]):
+        for g, w, o in zip(fresh.step(a)[:4], want[:4], older.step(a)[:4]):
             np.testing.assert_array_equal(g, w)
+            np.testing.assert_array_equal(o, w)
 
 
 def test_scalar_square_is_numpys_scalar_power():

@@ -1,8 +1,9 @@
 """What rl-lab's batched classic-control envs share: seeding, autoreset, snapshots, rendering.
 
 :class:`ClassicVectorEnv` is the frame of :class:`rl_lab.envs.acrobot.AcrobotVectorEnv`,
-:class:`rl_lab.envs.mountain_car.MountainCarVectorEnv` and
-:class:`rl_lab.envs.mountain_car.MountainCarContinuousVectorEnv`. A subclass supplies
+:class:`rl_lab.envs.mountain_car.MountainCarVectorEnv`,
+:class:`rl_lab.envs.mountain_car.MountainCarContinuousVectorEnv` and
+:class:`rl_lab.envs.pendulum.PendulumVectorEnv`. A subclass supplies
 the physics of one step of all N sub-envs (Gymnasium's equations as array expressions),
 its start-state draw and its observation; the frame keeps, as ``SyncVectorEnv`` of
 ``gymnasium.make(id)`` sub-envs does:

@@ -25,18 +25,15 @@ from __future__ import annotations
 
 import math
 from types import SimpleNamespace
-from typing import Any, Optional, Sequence
+from typing import Any, Optional
 
 import gymnasium
 import numpy as np
 from gymnasium import spaces
 from gymnasium.envs.classic_control import utils
-from gymnasium.utils import seeding
-from gymnasium.vector import AutoresetMode, VectorEnv
-from gymnasium.vector.utils import batch_space
 
 from rl_lab.batched.numerics import like
-from rl_lab.envs.classic import reseeded
+from rl_lab.envs.classic import ClassicVectorEnv
 
 __all__ = ["PendulumVectorEnv", "scalar_square"]
 
@@ -85,15 +82,14 @@ def scalar_square(x: np.ndarray) -> np.ndarray:
     return p
 
 
-class PendulumVectorEnv(VectorEnv):
+class PendulumVectorEnv(ClassicVectorEnv):
     """``num_envs`` Pendulum-v1 sub-envs stepped together; sub-env ``i`` with its own generator.
 
-    **Seeding.** ``reset(seed=[s_0, ..., s_{N-1}])`` seeds sub-env ``i`` with ``s_i`` (``None``:
-    it keeps its generator), ``reset(seed=s)`` with ``s + i`` (Gymnasium's convention). A reset
-    draws ``uniform(-high, high)`` of ``high = [pi, 1]`` (or ``options``' ``x_init``, ``y_init``,
-    as ``PendulumEnv.reset``) from that sub-env's generator, so sub-env ``i`` seeded with ``s``
+    **Seeding and autoreset** as :class:`rl_lab.envs.classic.ClassicVectorEnv`. A reset draws
+    ``uniform(-high, high)`` of ``high = [pi, 1]`` (or ``options``' ``x_init``, ``y_init``, as
+    ``PendulumEnv.reset``) from that sub-env's generator, so sub-env ``i`` seeded with ``s``
     follows ``gymnasium.make("Pendulum-v1").reset(seed=s)`` step for step under the same
-    actions, autoresets included (they continue its generator, as ``SyncVectorEnv``'s do).
+    actions, autoresets included.
 
     **Step.** ``step`` takes an (N, 1) (or (N,)) batch of torques of any float dtype; the
     arithmetic on the torque is done in that dtype, as the single env does it. Per sub-env,
@@ -107,53 +103,29 @@ class PendulumVectorEnv(VectorEnv):
 
     Rewards are float64 (``SyncVectorEnv``'s), ``terminated`` is always False and
     ``truncated`` is ``TimeLimit``'s (``max_episode_steps``, 200 for Pendulum-v1; ``None``:
-    never). **Next-step autoreset** (Gymnasium's vector default): the step after a sub-env's
-    episode ended returns its reset observation with reward 0, terminated and truncated
-    False, and ignores its action.
-
-    ``get_state``/``set_state`` snapshot every sub-env (rl-lab's checkpoints);
-    ``side_by_side`` serves rl-lab's greedy evaluation; ``render()`` (``render_mode=
-    "rgb_array"``) returns one frame per sub-env, drawn by Gymnasium's own ``PendulumEnv``.
+    never). ``render()`` draws Gymnasium's frame with the last torque's arrow.
     """
 
-    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 30,
-                                "autoreset_mode": AutoresetMode.NEXT_STEP}
-    per_sub_env_seeding = True  # rl_lab.envs.gym: this vector env seeds each sub-env
+    state_rows = 2  # th, thdot
+    single_env = "gymnasium.envs.classic_control.pendulum:PendulumEnv"
 
     def __init__(self, num_envs: int = 1, *, render_mode: Optional[str] = None, g: float = 10.0,
                  max_episode_steps: Optional[int] = 200):
-        if int(num_envs) < 1:
-            raise ValueError(f"num_envs={num_envs!r} is out of range: allowed 1 <= value")
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise NotImplementedError(
-                f"render_mode={render_mode!r}: the batched Pendulum renders rgb_array frames only; "
-                "for other modes use Gymnasium's envs (env.vectorization=sync)")
-        self.num_envs, self.render_mode = int(num_envs), render_mode
         self.max_speed, self.max_torque, self.dt, self.g, self.m, self.l = 8, 2.0, 0.05, g, 1.0, 1.0
-        self.max_episode_steps = max_episode_steps
-        self._kwargs = {"g": g, "max_episode_steps": max_episode_steps}  # for side_by_side's sibling
         high = np.array([1.0, 1.0, self.max_speed], dtype=np.float32)
         self.single_action_space = spaces.Box(-self.max_torque, self.max_torque, shape=(1,), dtype=np.float32)
         self.single_observation_space = spaces.Box(-high, high, dtype=np.float32)
-        self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        n = self.num_envs
+        super().__init__(num_envs, render_mode, max_episode_steps, {"g": g})
         # Gymnasium's constants, computed as its step computes them (Python numbers), then as arrays
         # of one entry per sub-env (rl_lab.batched.numerics.like: the same bits, faster at small N)
         gravity_term = 3 * g / (2 * self.l)
-        limit = np.iinfo(np.int64).max if max_episode_steps is None else int(max_episode_steps)
         values = [np.pi, 2 * np.pi, 0.1, gravity_term, self.dt, -self.max_speed, self.max_speed]
-        consts = like([np.array([float(v)]) for v in values] + [np.array([limit], dtype=np.int64)], (n,))
+        consts = like([np.array([float(v)]) for v in values], (self.num_envs,))
         self._c = SimpleNamespace(**dict(zip(("pi", "two_pi", "tenth", "gravity_term", "dt", "min_speed",
-                                              "max_speed", "limit"), consts)))
+                                              "max_speed"), consts)))
         self._torque_consts: dict[np.dtype, SimpleNamespace] = {}
-        self.sub_rngs: list[np.random.Generator] = [seeding.np_random(None)[0] for _ in range(n)]
-        self.state = np.zeros((2, n))  # rows th, thdot
-        self.steps = np.zeros(n, dtype=np.int64)
-        self.prev_done = np.zeros(n, dtype=bool)
-        self.last_u = np.full(n, np.nan)  # the last clipped torque (rendering); NaN: none since the reset
+        self.last_u = np.zeros(self.num_envs)  # the last clipped torque (rendering; none where fresh)
         self._sin: Optional[np.ndarray] = None  # sin(th) of the last observation, reused by the next step
-        self._renderer: Any = None
 
     def _torque(self, dtype: np.dtype) -> SimpleNamespace:
         """The constants the torque meets, in its dtype (a Python number meets a numpy float as
@@ -164,9 +136,13 @@ class PendulumVectorEnv(VectorEnv):
             self._torque_consts[dtype] = SimpleNamespace(**dict(zip(("low", "high", "thousandth", "three"), arrays)))
         return self._torque_consts[dtype]
 
-    def _draw_starts(self, which: np.ndarray, high: np.ndarray = _DEFAULT_HIGH) -> np.ndarray:
+    def _starts(self, which: np.ndarray, options: Optional[dict[str, Any]] = None) -> np.ndarray:
         """(2, k) start states, one ``uniform(-high, high)`` of 2 from each resetting sub-env's
         generator: numpy draws it as ``low + (high - low) u`` (the same bits), scaled here for all."""
+        high = _DEFAULT_HIGH
+        if options is not None:  # PendulumEnv.reset's custom bounds
+            high = np.array([utils.verify_number_and_cast(options.get("x_init", _DEFAULT_HIGH[0])),
+                             utils.verify_number_and_cast(options.get("y_init", _DEFAULT_HIGH[1]))])
         u_K2 = np.array([self.sub_rngs[i].random(2) for i in which]).reshape(-1, 2)
         low = -high
         return (low + (high - low) * u_K2).T
@@ -178,23 +154,8 @@ class PendulumVectorEnv(VectorEnv):
         obs[:, 0], obs[:, 1], obs[:, 2] = np.cos(th), self._sin, thdot  # float64, cast as np.array(dtype=float32)
         return obs
 
-    def reset(self, *, seed: int | Sequence[Optional[int]] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
-        self.sub_rngs = reseeded(self.sub_rngs, seed)
-        high = _DEFAULT_HIGH
-        if options is not None:  # PendulumEnv.reset's custom bounds
-            high = np.array([utils.verify_number_and_cast(options.get("x_init", _DEFAULT_HIGH[0])),
-                             utils.verify_number_and_cast(options.get("y_init", _DEFAULT_HIGH[1]))])
-        self.state = self._draw_starts(np.arange(self.num_envs), high)
-        self.steps = np.zeros(self.num_envs, dtype=np.int64)
-        self.prev_done = np.zeros(self.num_envs, dtype=bool)
-        self.last_u = np.full(self.num_envs, np.nan)
-        return self._observe(), {}
-
-    def step(self, actions: Any):
-        """``PendulumEnv.step`` of every sub-env (class docstring), then the next-step autoresets."""
-        if self._sin is None:
-            raise RuntimeError("Call reset before using step method.")
+    def _physics(self, actions: Any) -> tuple[np.ndarray, np.ndarray]:
+        """``PendulumEnv.step`` of every sub-env (class docstring)."""
         c = self._c
         u = np.asarray(actions)
         if u.dtype.kind != "f":  # np.clip of an integer torque with Python-float bounds gives float64
@@ -213,64 +174,21 @@ class PendulumVectorEnv(VectorEnv):
         state = np.empty_like(self.state)
         state[0], state[1] = th + newthdot * c.dt, newthdot
         self.state, self.last_u = state, u.astype(np.float64)
-        self.steps += 1
-        reward = np.negative(costs)
-        terminated = np.zeros(self.num_envs, dtype=bool)
-        truncated = self.steps >= c.limit
-        resetting = self.prev_done.nonzero()[0]
-        if resetting.size:  # next-step autoreset: these sub-envs start a new episode instead
-            self.state[:, resetting] = self._draw_starts(resetting)
-            self.steps[resetting] = 0
-            self.last_u[resetting] = np.nan
-            reward[resetting] = 0.0
-            truncated[resetting] = False
-        self.prev_done = terminated | truncated
-        return self._observe(), reward, terminated, truncated, {}
+        return np.negative(costs), np.zeros(self.num_envs, dtype=bool)
 
-    def side_by_side(self, seeds: Sequence[int], episodes: int) -> tuple["PendulumVectorEnv", np.ndarray]:
-        """A new env of ``len(seeds) * episodes`` sub-envs, sub-env ``k * episodes + m`` at the
-        start of episode m of a sub-env reset with ``seeds[k]``, and its observations: a reset
-        draws 2 numbers from the sub-env's generator and a step draws none, so episode m starts
-        from the m-th draw (the contract of ``PerRunCartPoleVectorEnv.side_by_side``). Each
-        sub-env is meant for one episode: its autoresets draw from one generator shared by all."""
-        wide = type(self)(num_envs=len(seeds) * episodes, **self._kwargs)
-        spare = seeding.np_random(0)[0]
-        wide.sub_rngs = [rng for seed in seeds for rng in [seeding.np_random(int(seed))[0]] * episodes]
-        wide.reset()  # sub-env k M + m: the m-th draw of seeds[k]'s generator (they share it, in order)
-        wide.sub_rngs = [spare] * wide.num_envs
-        return wide, wide._observe()
+    def _paint(self, renderer: gymnasium.Env, i: int) -> None:
+        renderer.state = self.state[:, i].copy()
+        renderer.last_u = None if self.fresh[i] else float(self.last_u[i])  # no arrow before the first torque
+
+    def _render_kwargs(self) -> dict[str, Any]:
+        return {"g": self.g}
 
     def get_state(self) -> dict[str, Any]:
-        """Everything the next steps depend on (rl-lab checkpoints): plain arrays and RNG states."""
-        return {"state": self.state.copy(), "steps": self.steps.copy(), "prev_done": self.prev_done.copy(),
-                "last_u": self.last_u.copy(), "sub_rngs": [rng.bit_generator.state for rng in self.sub_rngs]}
+        return {**super().get_state(), "last_u": self.last_u.copy()}
 
     def set_state(self, saved: dict[str, Any]) -> None:
-        self.state = np.array(saved["state"], dtype=np.float64).reshape(2, self.num_envs)
-        self.steps = np.array(saved["steps"], dtype=np.int64)
-        self.prev_done = np.array(saved["prev_done"], dtype=np.bool_)
-        self.last_u = np.array(saved["last_u"], dtype=np.float64)
-        for rng, st in zip(self.sub_rngs, saved["sub_rngs"], strict=True):
-            rng.bit_generator.state = st
+        if "fresh" not in saved:  # a checkpoint of the env before it moved onto ClassicVectorEnv
+            saved = {**saved, "fresh": np.isnan(saved["last_u"]), "started": True}
+        super().set_state(saved)
+        self.last_u = np.nan_to_num(np.array(saved["last_u"], dtype=np.float64))
         self._observe()  # the cached sin(th)
-
-    def render(self) -> Optional[tuple[np.ndarray, ...]]:
-        """One rgb_array frame per sub-env, each drawn by Gymnasium's ``PendulumEnv.render``."""
-        if self.render_mode is None:
-            gymnasium.logger.warn("render() without a render_mode: make the env with render_mode='rgb_array'")
-            return None
-        if self._renderer is None:
-            from gymnasium.envs.classic_control.pendulum import PendulumEnv
-
-            self._renderer = PendulumEnv(render_mode="rgb_array", g=self.g)
-        frames = []
-        for i in range(self.num_envs):
-            self._renderer.state = self.state[:, i].copy()
-            self._renderer.last_u = None if np.isnan(self.last_u[i]) else float(self.last_u[i])
-            frames.append(self._renderer.render())
-        return tuple(frames)
-
-    def close_extras(self, **kwargs: Any) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
