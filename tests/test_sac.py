@@ -209,3 +209,21 @@ def test_sac_trains_on_n_step_targets():
         assert runner_of(built, 100).run().env_steps == 200
     assert three.agent.gradient_steps > 50 and np.isfinite(three.agent.metrics["critic_loss"]).all()
     assert not torch.equal(three.agent.critic_p, one.agent.critic_p)
+
+
+def test_dpoac_sac_preset_pushes_with_a_continuous_force_in_newtons(tmp_path):
+    """experiment=dpoac_sac: SAC on the DPOAC double pendulum with a force in [-30, 30] N; the policy's
+    [-1, 1] actions reach the env on that scale, and a shrunk run trains and is evaluated."""
+    cfg = make_cfg("experiment=dpoac_sac")
+    assert (cfg.env.name, cfg.env.force_levels, cfg.agent.name, cfg.runner.runs, cfg.runner.steps) == (
+        "dpoac", None, "sac", 20, 100_000)
+    assert cfg.agent.buffer_size >= cfg.runner.steps and cfg.agent.learning_starts == 1000
+    from rl_lab.experiment import run_experiment
+
+    agent = build(make_cfg("experiment=dpoac_sac", "runner.runs=2", "agent.network.hidden=[8]")).agent
+    np.testing.assert_allclose(agent.to_env(np.array([[-1.0], [0.0], [1.0]])).ravel(), [-30.0, 0.0, 30.0])
+    small = make_cfg("experiment=dpoac_sac", "runner.runs=2", "runner.steps=80", "agent.learning_starts=40",
+                     "agent.batch_size=8", "agent.network.hidden=[8]", "runner.eval_episodes=2", "env.max_steps=40",
+                     "tracking.enabled=false", "runner.progress=none")
+    report = run_experiment(small, output_dir=tmp_path, resolved={})
+    assert report.result.env_steps == 160 and report.eval_result.returns_RE.shape == (2, 2)
