@@ -34,14 +34,15 @@ install-test: $(TEST_STAMP)
 run: $(STAMP)
 	$(BIN)/rl-lab $(ARGS)
 
-# -n auto: one pytest worker per core (pytest-xdist); the tests share no state but their tmp dirs
+# -n auto: one pytest worker per core (pytest-xdist); the tests share no state but their tmp dirs;
+# --dist worksteal: a worker that runs out of tests takes the other's, so no core idles at the end
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -n auto -m "not e2e and not slow" $(ARGS)
+	$(BIN)/python -m pytest -n auto --dist worksteal -m "not e2e and not slow" $(ARGS)
 
 # the end-to-end tests against real services (needs Debian's postgresql, chromium, slurm-wlm and munge; .ci/run
 # installs them) and the long multi-process runs (marked slow)
 e2e: $(TEST_STAMP)
-	$(BIN)/python -m pytest -n auto -m "e2e or slow" $(ARGS)
+	$(BIN)/python -m pytest -n auto --dist worksteal -m "e2e or slow" $(ARGS)
 
 bench: $(TEST_STAMP)
 	$(BIN)/python benchmarks/bench_foundation.py

@@ -136,6 +136,7 @@ def test_vector_cartpole_sub_env_equals_gymnasium_single_env():
             pending[i] = st or str_
 
 
+@pytest.mark.slow  # a learning run: make e2e
 def test_tabular_q_learns_cartpole():
     _, res = tiny("runner.seed=0", "schedule.horizon=10000", runs=8, episodes=300)
     first, last = res.returns_RE[:, :50].mean(), res.returns_RE[:, -50:].mean()
