@@ -35,6 +35,10 @@ CASES = {
     "sac": ("agent=sac", "env=gym", "env.id=Pendulum-v1", "env.max_episode_steps=40", "runner.runs=4",
             "runner.steps=160", "runner.episodes=null", "agent.network.hidden=[16,16]", "agent.batch_size=16",
             "agent.learning_starts=40", "runner.eval_episodes=2"),
+    # TD3's delayed actor and its action noise (pendulum_td3 trains in shards)
+    "td3": ("agent=td3", "env=gym", "env.id=Pendulum-v1", "env.max_episode_steps=40", "runner.runs=4",
+            "runner.steps=160", "runner.episodes=null", "agent.network.hidden=[16,16]", "agent.batch_size=16",
+            "agent.learning_starts=40", "agent.action_noise=0.1", "runner.eval_episodes=2"),
 }
 
 

@@ -16,6 +16,7 @@ agent:
 
 runner:
   runs: 20
+  shards: null  # one process per core, each training its share of the runs (one process's numbers, bit for bit)
   steps: 20000
   episodes: null
   # Pendulum's episodes are 200 steps, so 20k steps are 100 episodes: the summary's final return is the
