@@ -20,6 +20,8 @@ from typing import Any, ClassVar, Optional
 import gymnasium
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from rl_lab.logged import SUMMARY_METRICS, describes
+
 
 class ConfigError(ValueError):
     """A config value outside its allowed range; the message names the key."""
@@ -800,8 +802,6 @@ class RLLabConfig:
     def check(self) -> list[tuple[str, str]]:
         if isinstance(self.schedule, ScheduleConfig):  # epsilon: a probability, over steps or episodes
             check_schedule(self.schedule, "schedule", {"ge": 0.0, "le": 1.0, "units": EPSILON_UNITS})
-        from rl_lab.logged import SUMMARY_METRICS, describes
-
         # a name no summary can hold is refused before training; one this experiment happens not
         # to log (eval_return_mean without evaluation) only once its summary is known
         if not describes(SUMMARY_METRICS, self.objective):

@@ -3,6 +3,7 @@ of each sub-env's MjData (rl_lab/envs/mujoco_snapshot.py) that resume bit for bi
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -166,8 +167,9 @@ def test_video_of_a_trained_hopper_renders_without_a_display(tmp_path, monkeypat
     from rl_lab.experiment import run_experiment
     from tests.conftest import compose_cfg
 
-    monkeypatch.delenv("DISPLAY", raising=False)
-    monkeypatch.delenv("MUJOCO_GL", raising=False)
+    for name in ("DISPLAY", "MUJOCO_GL"):  # set, then deleted: the test's end puts back what was there
+        monkeypatch.setenv(name, "")
+        monkeypatch.delenv(name)
     overrides = ["env=gym", "env.id=Hopper-v5", "agent=ppo", "agent.n_steps=32", "agent.batch_size=32",
                  "agent.network.hidden=[8]", "runner.runs=2", "runner.steps=64", "runner.episodes=null",
                  "runner.eval_episodes=0", "tracking.enabled=false", "runner.progress=none"]
@@ -179,6 +181,7 @@ def test_video_of_a_trained_hopper_renders_without_a_display(tmp_path, monkeypat
                                 source=str(tmp_path / "train"), episodes=1, max_steps=25, video=True, video_run=1,
                                 log_to_mlflow=False))
     pooled = run_evaluation(app, output_dir=tmp_path / "eval")
+    assert os.environ["MUJOCO_GL"] == "egl"  # chosen by rl-lab-evaluate, as there is no display
     import imageio.v3 as iio
 
     frames = iio.imread(tmp_path / "eval" / "video-run-1.gif", index=None)

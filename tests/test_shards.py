@@ -70,7 +70,7 @@ def test_shard_bounds_cover_every_run_once():
     assert [b - a for a, b in shard_bounds(5, 5)] == [1] * 5
 
 
-# ppo in make test; dqn and sac (worker processes of torch agents) in make e2e
+# ppo in make test; dqn, sac and td3 (torch agents' shard processes) in make e2e
 @pytest.mark.parametrize("case", [pytest.param(case, marks=[pytest.mark.slow] if case != "ppo" else [])
                                   for case in sorted(CASES)])
 def test_two_shards_give_one_process_numbers_bit_for_bit(tmp_path, case, one_torch_thread):
