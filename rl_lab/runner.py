@@ -263,13 +263,16 @@ class Runner:
         copies), which is what keeps the step's own Python small next to the agent's and the env's."""
         E = self.envs_per_run
         obs_NO = self.obs_NO
-        obs_G = self._groups(obs_NO)  # each group's observations: the same arrays for acting and learning
+        obs_G = self._groups(obs_NO) if E > 1 else None  # each group's observations, for acting and learning
         whole = self.acting.all_envs(self._by_run(obs_NO), self) if self._whole_step else None
         if whole is not None:
             action_RE, epsilons = whole[0], [whole[1]] * E
+        elif E == 1:  # one group: no lists to build on the hot path
+            action_R, epsilon_R = self.acting(obs_NO, self)
+            action_RE, epsilons = action_R[:, None], (epsilon_R,)
         else:
             acted = [self.acting(obs_RO, self) for obs_RO in obs_G]
-            action_RE = acted[0][0][:, None] if E == 1 else np.stack([a for a, _ in acted], axis=1)
+            action_RE = np.stack([a for a, _ in acted], axis=1)
             epsilons = [eps for _, eps in acted]
         next_obs_NO, reward_N, term_N, trunc_N, _ = self.env.step(self._env_actions(action_RE))
         self.vector_steps += 1
@@ -279,9 +282,11 @@ class Runner:
         learn_each = self.acting.learns and not self._whole_step
         ended: list[tuple[np.ndarray, np.ndarray]] = []
         columns = (reward_N, next_obs_NO, term_N, trunc_N, fresh_N, self.autoreset_N)
-        per_group = [columns] if E == 1 else zip(*map(self._groups, columns))
-        masks = [self._group(e, obs_G[e], action_RE[:, e], *parts, epsilons[e], learn_each, ended)
-                 for e, parts in enumerate(per_group)]
+        if E == 1:
+            masks = [self._group(0, obs_NO, action_RE[:, 0], *columns, epsilons[0], learn_each, ended)]
+        else:
+            masks = [self._group(e, obs_G[e], action_RE[:, e], *parts, epsilons[e], learn_each, ended)
+                     for e, parts in enumerate(zip(*map(self._groups, columns)))]
         if self.acting.learns and self._whole_step:
             by_run = self._by_run
             self._learn(Transitions(by_run(obs_NO), action_RE, by_run(reward_N), by_run(next_obs_NO), by_run(term_N),
@@ -314,7 +319,7 @@ class Runner:
         ep_return_R = self.ep_return_N[group]  # views: updated in place, only where mask_R
         np.add(ep_return_R, reward_R, out=ep_return_R, where=mask_R)
         ep_length_R = self.ep_length_N[group]
-        np.add(ep_length_R, 1, out=ep_length_R, where=mask_R)
+        ep_length_R += mask_R  # +1 where mask_R: integers, so the same as np.add(..., where=mask_R) for less
         self.steps_R += mask_R
         done_R = over_R & mask_R
         if np.count_nonzero(done_R):

@@ -193,22 +193,27 @@ def test_sub_env_seeds_extend_the_runs_env_seed():
 
 
 @pytest.mark.parametrize("integrator", ["euler", "semi-implicit euler"])
-def test_vector_cartpole_steps_as_gymnasiums_vector_env_bit_for_bit(integrator):
+@pytest.mark.parametrize("n", [6, 20])  # at most ROWS_MAX sub-envs: Python floats row by row; above: arrays
+def test_vector_cartpole_steps_as_gymnasiums_vector_env_bit_for_bit(integrator, n):
     """The same starts, the same actions: every observation, reward and flag equal to
     Gymnasium's CartPoleVectorEnv, through terminations, truncations and resets, with either
-    of Gymnasium's integrators (ours writes the Euler update as one expression)."""
+    of Gymnasium's integrators (ours writes the Euler update as one expression), on both of
+    the step's paths."""
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
-    ours = PerRunCartPoleVectorEnv(num_envs=6, max_episode_steps=40)
-    theirs = CartPoleVectorEnv(num_envs=6, max_episode_steps=40)
+    from rl_lab.envs.cartpole import ROWS_MAX
+
+    assert (n <= ROWS_MAX) == (n == 6)
+    ours = PerRunCartPoleVectorEnv(num_envs=n, max_episode_steps=40)
+    theirs = CartPoleVectorEnv(num_envs=n, max_episode_steps=40)
     ours.kinematics_integrator = theirs.kinematics_integrator = integrator
-    ours.reset(seed=list(range(6)))
+    ours.reset(seed=list(range(n)))
     theirs.reset(seed=0)
     theirs.state = ours.state.copy()
     rng = np.random.default_rng(0)
     resets = 0
     for _ in range(2000):
-        a = rng.integers(2, size=6)
+        a = rng.integers(2, size=n)
         resetting = theirs.prev_done.copy()
         np.testing.assert_array_equal(ours.prev_done, resetting)
         (obs, r, term, trunc, _), (obs2, r2, term2, trunc2, _) = ours.step(a), theirs.step(a)

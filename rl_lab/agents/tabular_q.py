@@ -63,9 +63,13 @@ class Discretizer:
         return cls(bins=bins, low=list(low), high=list(high))
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
+        return self.cells(obs).dot(self._strides_f).astype(np.int64)
+
+    def cells(self, obs: np.ndarray) -> np.ndarray:
+        """Each dimension's cell index, ``(..., D)``, as floats (which hold them exactly)."""
         low, width, bins, zero, last = self._operands(obs.shape)
-        cell = np.floor((obs.astype(np.float64) - low) / width * bins)  # as the int64 cells, in floats
-        return np.minimum(np.maximum(cell, zero), last).dot(self._strides_f).astype(np.int64)
+        cell = np.floor((obs.astype(np.float64) - low) / width * bins)
+        return np.minimum(np.maximum(cell, zero), last)
 
     def _operands(self, shape: tuple[int, ...]) -> tuple[np.ndarray, ...]:
         """The grid's per-dimension numbers, as arrays of the observations' ``shape`` where that
@@ -100,12 +104,21 @@ class TabularQ(ValueBasedAgent):
             self.notes = [f"agent.bins: neither agent.bins nor env.bins is set, so a grid of {DEFAULT_BINS} bins per "
                           f"dimension ({self.discretize.n_states:,} states) over env.bounds; set agent.bins to change it"]
         self.alpha, self.gamma = config.alpha, config.gamma
-        # the update's numbers for a step where every run learns, one per run (rl_lab.batched.numerics.like)
-        self._every_run = like((np.zeros(1), np.array([config.gamma]), np.array([1.0 - config.alpha]),
-                                np.array([config.alpha])), (self.num_runs,))
+        # the update's numbers for a step where every run learns, one per run (rl_lab.batched.numerics.like);
+        # the discount by termination, looked up (index 1: terminated, no bootstrap)
+        self._every_run = like((np.array([1.0 - config.alpha]), np.array([config.alpha])), (self.num_runs,))
+        self._discount = np.array([config.gamma, 0.0])
         self.q_RSA = np.full((self.num_runs, self.discretize.n_states, n_actions), config.init_q, dtype=np.float64)
+        # the hot path indexes the table as one flat array (a view): numpy's one-index take and put
+        # cost a fraction of its (run, state, action) fancy indexing. Row k's cell s, action a is
+        # k S A + s A + a; the first two terms come out of the grid's dot product (exact in floats)
+        self._q = self.q_RSA.reshape(-1)
+        self.n_actions = n_actions
+        self._strides_A = self.discretize._strides_f * n_actions
+        self._offset_R = np.arange(self.num_runs) * float(self.discretize.n_states * n_actions)
+        self._actions_A = np.arange(n_actions)
         self._run_R = np.arange(self.num_runs)
-        # the cells last found, and of which array: act's, for the learn of the same step, and
+        # the flat indices last found, and of which array: act's, for the learn of the same step, and
         # learn's next observations, for the act of the next step. The runner hands on the very
         # arrays (the env makes new ones each step), so the same object holds the same
         # observations; a memo is used once, by the next call, then forgotten
@@ -118,14 +131,18 @@ class TabularQ(ValueBasedAgent):
         return super().memory_bytes(num_runs=num_runs) + num_runs * cells * 8
 
     def action_values(self, obs_RO: np.ndarray) -> np.ndarray:
-        s_R = self._cells(obs_RO)
-        self._memo = (obs_RO, s_R)
-        return self.q_RSA[self._run_R, s_R]
+        i_R = self._first(obs_RO)
+        self._memo = (obs_RO, i_R)
+        return self._q[i_R[:, None] + self._actions_A]
 
-    def _cells(self, obs_RO: np.ndarray) -> np.ndarray:
-        """``discretize(obs_RO)``, or the memo's cells if it was found for this very array."""
+    def _first(self, obs_RO: np.ndarray, offset_R: np.ndarray | None = None) -> np.ndarray:
+        """Each row's flat index of (its run, its cell, action 0), or the memo's if it was found
+        for this very array; ``offset_R``: the rows' runs' offsets, where they are not all runs."""
         memo, self._memo = self._memo, None
-        return memo[1] if memo is not None and memo[0] is obs_RO else self.discretize(obs_RO)
+        if memo is not None and memo[0] is obs_RO:
+            return memo[1]
+        offset_R = self._offset_R if offset_R is None else offset_R
+        return (self.discretize.cells(obs_RO).dot(self._strides_A) + offset_R).astype(np.int64)
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         return self.q_RSA[self._run_R[:, None], self.discretize(obs_RNO)]
@@ -142,23 +159,26 @@ class TabularQ(ValueBasedAgent):
         if learning == 0:
             return
         if learning == self.num_runs:  # every run has a transition: no rows to pick out
-            run, obs, next_obs, a, term, reward = (self._run_R, batch.obs_RO, batch.next_obs_RO, batch.action_R,
-                                                   batch.terminated_R, batch.reward_R)
-            zero, gamma, keep, alpha = self._every_run
+            obs, next_obs, a, term, reward = (batch.obs_RO, batch.next_obs_RO, batch.action_R, batch.terminated_R,
+                                              batch.reward_R)
+            offset, (keep, alpha) = None, self._every_run
         else:
             run = batch.mask_R.nonzero()[0]
             obs, next_obs, a, term, reward = (batch.obs_RO[run], batch.next_obs_RO[run], batch.action_R[run],
                                               batch.terminated_R[run], batch.reward_R[run])
-            zero, gamma, keep, alpha = 0.0, self.gamma, 1.0 - self.alpha, self.alpha
-        s, s_next = self._cells(obs), self.discretize(next_obs)
-        if learning == self.num_runs:  # the arrays the next act will see
-            self._memo = (next_obs, s_next)
-        q_next = self.q_RSA[run, s_next]
-        best = np.maximum(q_next[:, 0], q_next[:, 1]) if q_next.shape[1] == 2 else np.maximum.reduce(q_next, axis=1)
+            offset, keep, alpha = self._offset_R[run], 1.0 - self.alpha, self.alpha
+        i, i_next = self._first(obs, offset), self._first(next_obs, offset)
+        if offset is None:  # the arrays the next act will see
+            self._memo = (next_obs, i_next)
+        if self.n_actions == 2:
+            best = np.maximum(self._q[i_next], self._q[i_next + 1])
+        else:
+            best = np.maximum.reduce(self._q[i_next[:, None] + self._actions_A], axis=1)
         # r + gamma (1 - terminated) max_a' Q(s', a'): no bootstrap from a terminal state
-        target = reward.astype(np.float64) + np.where(term, zero, gamma) * best
+        target = reward.astype(np.float64) + self._discount[np.asarray(term, dtype=bool).view(np.uint8)] * best
         # one transition per run, so (run, s, a) never repeats within a step
-        self.q_RSA[run, s, a] = keep * self.q_RSA[run, s, a] + alpha * target
+        sa = i + a
+        self._q[sa] = keep * self._q[sa] + alpha * target
 
     def state_dict(self) -> dict[str, Any]:
         return {"q_RSA": self.q_RSA.copy(), **super().state_dict()}

@@ -7,12 +7,23 @@ one shape and one dtype takes numpy's shortest path; a Python float, an array th
 an iterator set-up that, at these sizes, costs as much again as the operation
 (``benchmarks/bench_numerics.py`` prints the figures).
 
-The remedy is data, not a second code path: the constants an expression multiplies by are made
+The first remedy is data, not a second code path: the constants an expression multiplies by are made
 once as arrays of the shape they meet (:func:`like`). Every entry holds the same value as the
 scalar or the row it replaces, and numpy's elementwise ``+ - * /``, comparisons, ``floor``,
 ``maximum`` and ``minimum`` round each entry alone, so the results are the same bits: the
 tests that hold a batched env or agent to Gymnasium or to a single-run loop bit for bit hold
 unchanged.
+
+**One index, not three.** Fancy indexing with a (run, state, action) triple of index arrays
+costs several times a one-index take on the same table's flat view; the tabular agent finds
+its flat indices in the grid's own dot product (``rl_lab/agents/tabular_q.py``).
+
+**Few rows as Python floats.** Where an env's step is a few dozen ufuncs on a handful of
+sub-envs, the calls' fixed cost exceeds the whole arithmetic done one row at a time on Python
+floats, so CartPole steps up to ``ROWS_MAX`` sub-envs that way (``rl_lab/envs/cartpole.py``).
+Python's float is an IEEE double rounding ``+ - * /`` as numpy's float64 does, and
+``math.cos``/``math.sin`` are the C library's functions that numpy's float64 loops call, so
+the two paths give the same bits; the env's bit-for-bit test against Gymnasium runs both.
 
 **Denormals.** Adam's first moment of a parameter whose gradient is 0 (a dead ReLU unit)
 decays by 0.9 per step into denormal floats, and arithmetic on denormals is many times slower

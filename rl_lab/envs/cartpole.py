@@ -18,6 +18,7 @@ True
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 from typing import Any, Sequence
 
@@ -33,6 +34,9 @@ from rl_lab.batched.numerics import like
 _CONSTANTS = ("gravity", "masspole", "total_mass", "length", "polemass_length", "tau", "x_threshold",
               "theta_threshold_radians")
 _RATE_ROWS = np.array([1, 1, 3, 3])  # the state's rows x_dot and theta_dot, each twice
+# sub-envs up to which a step is cheaper row by row in Python floats than as array expressions
+# (benchmarks/bench_numerics.py prints both)
+ROWS_MAX = 12
 
 
 class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
@@ -52,6 +56,7 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         # values, so the same results, at a fraction of a scalar operand's cost per ufunc)
         per_env = like([np.array([float(getattr(self, name))]) for name in _CONSTANTS] + [np.array([4.0 / 3.0])],
                        (num_envs,))
+        self._row_constants = tuple(float(getattr(self, name)) for name in (*_CONSTANTS, "force_mag"))  # Python floats
         self._c = SimpleNamespace(
             **dict(zip(_CONSTANTS + ("four_thirds",), per_env)),
             tau_4N=like([np.array([float(self.tau)])], (4, num_envs))[0],
@@ -89,10 +94,35 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
     def step(self, action: np.ndarray):
         """Gymnasium's ``CartPoleVectorEnv.step``, the same numbers (tested bit for bit), with the
         resets drawn from each sub-env's own generator. Its expressions are Gymnasium's, in
-        Gymnasium's order, with the constants as per-sub-env arrays, the force looked up by
-        action, and the four Euler updates as one. It leaves out what costs a vector step most
-        at few sub-envs: checking the actions against the action space, and the shared
-        generator's reset draws that the per-sub-env ones replace."""
+        Gymnasium's order. It leaves out what costs a vector step most at few sub-envs: checking
+        the actions against the action space, and the shared generator's reset draws that the
+        per-sub-env ones replace. Up to :data:`ROWS_MAX` sub-envs the physics steps row by row in
+        Python floats (:meth:`_physics_rows`), above it as array expressions (:meth:`_physics_arrays`)."""
+        c = self._c
+        if self.num_envs <= ROWS_MAX:
+            state, terminated = self._physics_rows(action)
+        else:
+            state = self._physics_arrays(action)
+            # |x| > threshold is (x < -threshold) | (x > threshold), NaN included (both false)
+            terminated = (np.abs(state[0]) > c.x_threshold) | (np.abs(state[2]) > c.theta_threshold_radians)
+        self.state = state
+        self.steps += 1
+        truncated = self.steps >= c.max_episode_steps
+        reward = -terminated.astype(np.float32) if self._sutton_barto_reward else self._ones.copy()
+        resetting = self.prev_done.nonzero()[0]
+        if resetting.size:  # next-step autoreset: these sub-envs start a new episode instead
+            self.state[:, resetting] = self._draw_starts(resetting)
+            self.steps[resetting] = 0
+            reward[resetting] = 0.0
+            terminated[resetting] = False
+            truncated[resetting] = False
+        self.prev_done = terminated | truncated
+        return self.state.T.astype(np.float32), reward, terminated, truncated, {}
+
+    def _physics_arrays(self, action: np.ndarray) -> np.ndarray:
+        """The next ``(4, N)`` state as Gymnasium's array expressions, with the constants as
+        per-sub-env arrays (:func:`rl_lab.batched.numerics.like`), the force looked up by action,
+        and the four Euler updates as one."""
         c = self._c
         state = self.state
         x, x_dot, theta, theta_dot = state
@@ -106,29 +136,41 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         if self.kinematics_integrator == "euler":  # the four updates x + tau x' as one (4, N) expression
             rate = state[_RATE_ROWS]  # x_dot, x_dot, theta_dot, theta_dot, then rows 1 and 3 replaced
             rate[1], rate[3] = xacc, thetaacc
-            state = state + c.tau_4N * rate
-        else:  # semi-implicit euler
-            x_dot = x_dot + c.tau * xacc
-            x = x + c.tau * x_dot
-            theta_dot = theta_dot + c.tau * thetaacc
-            theta = theta + c.tau * theta_dot
-            state = np.empty((4, self.num_envs))  # np.stack of the four rows, without its checks
-            state[0], state[1], state[2], state[3] = x, x_dot, theta, theta_dot
-        self.state = state
-        # |x| > threshold is (x < -threshold) | (x > threshold), NaN included (both false)
-        terminated = (np.abs(state[0]) > c.x_threshold) | (np.abs(state[2]) > c.theta_threshold_radians)
-        self.steps += 1
-        truncated = self.steps >= c.max_episode_steps
-        reward = -terminated.astype(np.float32) if self._sutton_barto_reward else self._ones.copy()
-        resetting = self.prev_done.nonzero()[0]
-        if resetting.size:  # next-step autoreset: these sub-envs start a new episode instead
-            self.state[:, resetting] = self._draw_starts(resetting)
-            self.steps[resetting] = 0
-            reward[resetting] = 0.0
-            terminated[resetting] = False
-            truncated[resetting] = False
-        self.prev_done = terminated | truncated
-        return self.state.T.astype(np.float32), reward, terminated, truncated, {}
+            return state + c.tau_4N * rate
+        x_dot = x_dot + c.tau * xacc  # semi-implicit euler
+        x = x + c.tau * x_dot
+        theta_dot = theta_dot + c.tau * thetaacc
+        theta = theta + c.tau * theta_dot
+        state = np.empty((4, self.num_envs))  # np.stack of the four rows, without its checks
+        state[0], state[1], state[2], state[3] = x, x_dot, theta, theta_dot
+        return state
+
+    def _physics_rows(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The next ``(4, N)`` state and the terminations, one sub-env at a time in Python floats:
+        ``CartPoleEnv.step``'s expressions in its order. A float64 ``+ - * /`` rounds the same in
+        Python as in numpy, ``x * x`` is ``np.square``, and ``math.cos``/``math.sin`` give
+        ``np.cos``/``np.sin``'s bits for float64 (both the C library's; the bit-for-bit test runs
+        this path and the array one). At a few sub-envs this costs a fraction of the ~30 array
+        calls of :meth:`_physics_arrays`, each of which has a fixed cost of its own."""
+        g, mp, tm, length, pml, tau, x_max, theta_max, force_mag = self._row_constants
+        euler = self.kinematics_integrator == "euler"
+        rows, terminated = [], []
+        for (x, x_dot, theta, theta_dot), a in zip(self.state.T.tolist(), action.tolist()):
+            force = force_mag if a == 1 else -force_mag
+            costheta, sintheta = math.cos(theta), math.sin(theta)
+            temp = (force + pml * (theta_dot * theta_dot) * sintheta) / tm
+            thetaacc = (g * sintheta - costheta * temp) / (length * (4.0 / 3.0 - mp * (costheta * costheta) / tm))
+            xacc = temp - pml * thetaacc * costheta / tm
+            if euler:
+                x, x_dot, theta, theta_dot = x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot, theta_dot + tau * thetaacc
+            else:
+                x_dot = x_dot + tau * xacc
+                x = x + tau * x_dot
+                theta_dot = theta_dot + tau * thetaacc
+                theta = theta + tau * theta_dot
+            rows.append((x, x_dot, theta, theta_dot))
+            terminated.append(abs(x) > x_max or abs(theta) > theta_max)  # NaN: both false, as in the arrays
+        return np.array(rows).T, np.array(terminated)
 
     def side_by_side(self, seeds: Sequence[int], episodes: int) -> tuple["PerRunCartPoleVectorEnv", np.ndarray]:
         """A new env of ``len(seeds) * episodes`` sub-envs, sub-env ``k * episodes + m`` at the
