@@ -59,15 +59,15 @@ def drive(agent, steps=120, seed=0):
 def test_two_processes_compute_exactly_what_one_does():
     one, two = make_agent(workers=1), make_agent(workers=2)
     acts_one, acts_two = drive(one), drive(two)
-    assert two._pool is not None and len(two._pool.procs) == 1 and one._pool is None
-    assert two._pool.bounds.tolist() == [0, 4, 8]  # this process: runs 0-3, the helper: 4-7
+    assert two.shared_step.pool is not None and len(two.shared_step.pool.procs) == 1 and one.shared_step.pool is None
+    assert two.shared_step.pool.bounds.tolist() == [0, 4, 8]  # this process: runs 0-3, the helper: 4-7
     np.testing.assert_array_equal(acts_two, acts_one)
     assert two.updates_R.tolist() == one.updates_R.tolist() and one.updates_R.min() > 40
     for name in ("online", "target", "adam_m", "adam_v", "adam_t"):  # bit for bit
         assert torch.equal(getattr(two, name), getattr(one, name)), name
     np.testing.assert_array_equal(two.last_loss_R, one.last_loss_R)
     two.close()
-    assert not two._pool  # closed; the agent still acts in this process
+    assert not two.shared_step.pool  # closed; the agent still acts in this process
     two.act(np.zeros((8, OBS), np.float32), np.zeros(8))
 
 
@@ -142,7 +142,7 @@ def test_a_helper_that_dies_is_reported_in_the_main_process():
     rng = np.random.default_rng(0)
     for _ in range(3):
         agent.learn(transitions(rng, 8, np.ones(8, bool)))
-    helper = agent._pool.procs[0]
+    helper = agent.shared_step.pool.procs[0]
     helper.kill()
     helper.join(timeout=10)
     with pytest.raises(RuntimeError, match=r"rl-lab-dqn-update-1 exited .*agent\.workers=1"):
@@ -153,12 +153,12 @@ def test_a_helper_that_dies_is_reported_in_the_main_process():
 def test_workers_setting_is_checked_and_auto_follows_the_threads():
     with pytest.raises(ConfigError, match=r"agent\.workers=9 must be at most runner\.runs=8"):
         make_agent(workers=9)
-    assert make_agent().workers == 1  # auto, one torch thread (the fixture): one process
+    assert make_agent().shared_step.workers == 1  # auto, one torch thread (the fixture): one process
     torch.set_num_threads(2)
-    assert make_agent().workers == 2  # auto: two threads, 8 runs
-    assert make_agent(runs=7).workers == 1  # under 4 runs a process: not worth a helper
-    assert make_agent(runs=7, workers=2).workers == 2  # asked for: granted
-    assert make_agent().workers == 2 and make_agent()._pool is None  # helpers start at the first update
+    assert make_agent().shared_step.workers == 2  # auto: two threads, 8 runs
+    assert make_agent(runs=7).shared_step.workers == 1  # under 4 runs a process: not worth a helper
+    assert make_agent(runs=7, workers=2).shared_step.workers == 2  # asked for: granted
+    assert make_agent().shared_step.workers == 2 and make_agent().shared_step.pool is None  # helpers start at the first update
 
 
 ARGS = ["agent=dqn", "agent.hidden=[16,16]", "agent.batch_size=8", "runner.runs=8", "runner.episodes=60",

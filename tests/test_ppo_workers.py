@@ -38,7 +38,7 @@ def test_two_processes_train_exactly_what_one_does(target_kl):
     the runs still stepping."""
     one, res_one = trained("agent.workers=1", f"agent.target_kl={target_kl}")
     two, res_two = trained("agent.workers=2", f"agent.target_kl={target_kl}")
-    assert one._pool is None and two._pool is not None and len(two._pool.procs) == 1
+    assert one.shared_step.pool is None and two.shared_step.pool is not None and len(two.shared_step.pool.procs) == 1
     np.testing.assert_array_equal(res_two.returns_RE, res_one.returns_RE)
     for name in STATE:  # bit for bit
         assert torch.equal(getattr(two, name), getattr(one, name)), name
@@ -46,7 +46,7 @@ def test_two_processes_train_exactly_what_one_does(target_kl):
     if target_kl != "null":  # the veto came back from the helper's run too
         assert (one.kl_stops_R > 0).all() and len(set(one.kl_stops_R.tolist())) > 1  # each run its own stops
     two.close()
-    assert two._pool is None
+    assert two.shared_step.pool is None
 
 
 def test_any_split_of_the_runs_computes_the_whole_stacks_numbers():

@@ -85,6 +85,16 @@ class DivergenceError(FloatingPointError):
         super().__init__(f"{quantity} is not finite in {where}; lower the step size or check the features")
 
 
+def check_finite(rows_RP: Any, runs_R: np.ndarray, quantity: str) -> None:
+    """Raises :class:`DivergenceError` for the runs among ``runs_R`` (bool) whose row of the
+    torch tensor ``rows_RP`` holds a value that is not finite."""
+    import torch  # only torch agents call this
+
+    runs = np.flatnonzero(runs_R)
+    bad = ~torch.isfinite(rows_RP.index_select(0, torch.as_tensor(runs, device=rows_RP.device))).all(dim=1)
+    if bad.any():
+        raise DivergenceError(runs=runs[bad.cpu().numpy()], quantity=quantity)
+
 class UniformStreams:
     """Per-run uniform random numbers, drawn in blocks.
 

@@ -32,17 +32,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from rl_lab.agents.base import DivergenceError, Transitions, UniformStreams, mlp_parameters, require_discrete
+from rl_lab.agents.base import (DivergenceError, Transitions, UniformStreams, check_finite, mlp_parameters,
+                                require_discrete)
 from rl_lab.agents.networks import NetworkError, q_network
 from rl_lab.agents.value_based import epsilon_greedy
 from rl_lab.batched.regression import TDStep
 from rl_lab.batched.stacked import stack_module
-from rl_lab.batched.workers import UpdatePool, update_workers
+from rl_lab.batched.workers import SharedStep, share_for_workers
 from rl_lab.config import DQNConfig
 from rl_lab.kit.off_policy import OffPolicyAgent
 from rl_lab.kit.optim import Adam
-from rl_lab.kit.replay import ReplayBuffer
-from rl_lab.kit.target import hard_copy_, polyak_
+from rl_lab.kit.target import sync_
 from rl_lab.schedules import make_schedule
 
 class Learner(TDStep):
@@ -113,15 +113,10 @@ class DQN(OffPolicyAgent):
         tensors = {name: getattr(self, name) for name in Learner.TENSORS}
         if self.replay.per is not None:  # the step's importance weights in, TD errors out
             tensors |= {name: torch.zeros(R, cfg.batch_size, device=self.device) for name in Learner.PER_TENSORS}
-        self.workers = update_workers(cfg.workers, R, self.device, tensors, extra_bytes=ReplayBuffer.nbytes(
-            num_runs=R, capacity=cfg.buffer_size, obs_shape=(self.n_obs,), action_itemsize=8))
-        if self.workers > 1:  # before any view of them is taken
-            for t in tensors.values():
-                t.share_memory_()
-            self.replay.share_memory()
+        self.workers = share_for_workers(cfg.workers, R, self.device, tensors, self.replay)
         self.net.keep_views(self.online, self.target, self.grad)
         self.learner = Learner(cfg, self.net, tensors, self.adam, self.replay)
-        self._pool = None  # the helper processes, started at the first update (rl_lab.batched.workers)
+        self.shared_step = SharedStep(self.learner, num_runs=R, workers=self.workers, batch_size=cfg.batch_size)
         self._loss_R = np.full(R, np.nan)
         self.updates_R = np.zeros(R, dtype=np.int64)  # gradient steps taken (Adam's t)
         self.episodes_R = np.zeros(R, dtype=np.int64)  # finished episodes
@@ -143,11 +138,7 @@ class DQN(OffPolicyAgent):
 
     def greedy_of_run(self, k: int, obs_NO: np.ndarray) -> np.ndarray:
         """Run k's greedy actions at N observations, each row as for that observation alone."""
-        if not self.net.hand:
-            raise NotImplementedError("greedy_rows needs the hand-written ReLU MLP path (agent.backprop=auto)")
-        x = torch.as_tensor(np.asarray(obs_NO, dtype=np.float32).reshape(-1, self.n_obs), device=self.device)
-        with torch.no_grad():
-            return self.net.forward_rows(self.net.views(self.online), k, x).argmax(dim=-1).cpu().numpy()
+        return self.net.argmax_rows(self.online, k, np.asarray(obs_NO).reshape(-1, self.n_obs))
 
     def q_values(self, obs_RNO: np.ndarray) -> np.ndarray:
         with torch.no_grad():
@@ -163,13 +154,7 @@ class DQN(OffPolicyAgent):
         if b["weight"] is not None:
             self.learner.per_w.copy_(torch.as_tensor(b["weight"].astype(np.float32), device=self.device))
         lr_R, t_R = self._count_step(active_R)
-        if self.workers > 1 and self._pool is None:
-            self._pool = UpdatePool(self.learner, num_runs=self.num_runs, workers=self.workers,
-                                    batch_size=self.cfg.batch_size)
-        if self._pool is not None:  # the helpers take their runs' share while this process computes its own
-            self._pool.step(b["slot"], active_R, lr_R, t_R, self._loss_R)
-        else:
-            self.learner.step(0, self.num_runs, b["slot"], active_R, lr_R, t_R, self._loss_R)
+        self.shared_step(b["slot"], active_R, lr_R, t_R, self._loss_R)
         if b["weight"] is not None:  # the runs that stepped: their samples' priorities from the new |TD errors|
             self.replay.update_priorities(b["slot"], self.learner.per_td.cpu().numpy(), active_R & np.isfinite(self._loss_R))
         return {"loss": torch.as_tensor(self._settle(active_R, self._loss_R))}
@@ -192,62 +177,41 @@ class DQN(OffPolicyAgent):
     def learn(self, batch: Transitions) -> None:
         super().learn(batch)
         if self.cfg.target_update == "steps":
-            self._sync_target(np.asarray(batch.mask_R, dtype=bool) & (self.env_steps_R % self.cfg.target_every == 0))
+            sync_(self.target, self.online, self.cfg.tau,
+                  np.asarray(batch.mask_R, dtype=bool) & (self.env_steps_R % self.cfg.target_every == 0))
 
     def end_episodes(self, done_R: np.ndarray) -> None:
         done_R = np.asarray(done_R, dtype=bool)
         self.episodes_R += done_R
         if self.cfg.target_update == "episodes":  # the article syncs after every 20th episode of the run
-            self._sync_target(done_R & (self.episodes_R % self.cfg.target_every == 0))
-        runs = np.flatnonzero(done_R)
-        bad = ~torch.isfinite(self.online.index_select(0, torch.as_tensor(runs, device=self.device))).all(dim=1)
-        if bad.any():
-            raise DivergenceError(runs=runs[bad.cpu().numpy()], quantity="dqn weights")
-
-    def _sync_target(self, runs_R: np.ndarray) -> None:
-        if runs_R.any():
-            mask = torch.as_tensor(runs_R, device=self.device)
-            if self.cfg.tau == 1.0:
-                hard_copy_(self.target, self.online, mask)
-            else:  # Polyak: theta^- <- tau theta + (1 - tau) theta^-
-                polyak_(self.target, self.online, self.cfg.tau, mask)
+            sync_(self.target, self.online, self.cfg.tau, done_R & (self.episodes_R % self.cfg.target_every == 0))
+        check_finite(self.online, done_R, "dqn weights")
 
     def close(self) -> None:
         """Stops the update helpers (``agent.workers``); the agent still acts afterwards."""
-        if self._pool is not None:
-            self._pool.close()
-            self._pool = None
+        self.shared_step.close()
 
     # ---------------------------------------------------------------- state
-    PREFIXES = ("", "target.", "adam_m.", "adam_v.")  # online weights keep the module's own names
     COUNTERS = ("updates_R", "episodes_R")
 
     def tensors(self) -> dict[str, Any]:
         return {"explore": self._explore}  # the networks and Adam: in the module's layout (state_dict)
+
+    def _flats(self) -> dict[str, torch.Tensor]:  # online weights keep the module's own names
+        return {"": self.online, "target.": self.target, "adam_m.": self.adam_m, "adam_v.": self.adam_v}
 
     def state_dict(self) -> dict[str, Any]:
         """The online weights under the network's own parameter names (run k's rows load into
         ``agent.network``'s module with ``strict=False``), ``target.<name>``, Adam's moments as
         ``adam_m.<name>``/``adam_v.<name>``, the counters (``updates_R`` is Adam's t) and the
         streams; the replay is the checkpoint's (:meth:`checkpoint_state`)."""
-        out: dict[str, Any] = {}
-        for prefix, flat in zip(self.PREFIXES, (self.online, self.target, self.adam_m, self.adam_v)):
-            out |= self.net.batch_state_dict(flat, prefix)
-        return {**out, **{k: getattr(self, k).copy() for k in self.COUNTERS}, "last_loss_R": self.last_loss_R.copy(),
-                **super().state_dict()}
+        return {**self.net.named_state(self._flats()), **{k: getattr(self, k).copy() for k in self.COUNTERS},
+                "last_loss_R": self.last_loss_R.copy(), **super().state_dict()}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Loads R rows; the online weights are required, a missing target is taken from them, and
         missing Adam state, counters or streams stay as they are (so weights alone load)."""
-        online = self.net.flat_from_state(state)
-        if online is None:
-            raise ValueError(f"not a dqn state: needs the entries {', '.join(self.net.names)}")
-        target = self.net.flat_from_state(state, "target.")
-        moments = (self.net.flat_from_state(state, prefix) for prefix in self.PREFIXES[2:])
-        for buf, loaded in zip((self.online, self.target, self.adam_m, self.adam_v),
-                               (online, online if target is None else target, *moments)):
-            if loaded is not None:
-                buf.copy_(loaded)
+        self.net.load_named_state(state, self._flats(), what="dqn", defaults={"target.": ""})
         for key in (*self.COUNTERS, "last_loss_R"):
             if key in state:
                 getattr(self, key)[...] = np.asarray(state[key])

@@ -46,7 +46,7 @@ import numpy as np
 import torch
 
 from rl_lab.kit.on_policy import MinibatchStep, OnPolicyAgent, evaluate_actions, normalized, weighted_mean
-from rl_lab.batched.workers import UpdatePool
+from rl_lab.batched.workers import SharedStep
 from rl_lab.kit.returns import gae
 
 
@@ -91,6 +91,8 @@ class PPO(OnPolicyAgent):
                                      loss_fn=self._terms, max_grad_norm=cfg.max_grad_norm,
                                      veto=self._kl_passed if cfg.target_kl is not None else None)
         self._loss_R = np.full(self.num_runs, np.nan)
+        self.shared_step = SharedStep(self.learner, num_runs=self.num_runs, workers=self.workers, name="ppo",
+                                      batch_size=min(cfg.batch_size, cfg.n_steps * self.envs_per_run))
 
     def _terms(self, net, *args):
         cfg = self.config
@@ -122,9 +124,8 @@ class PPO(OnPolicyAgent):
                    "ret": ret.reshape(R, M), "value": ro["value"], "w": ro["valid"].float()}
         clip = {key: self.per_run(key) for key in ("clip_range", "ent_coef")}
         batch = min(cfg.batch_size, M)
-        if self.workers > 1 and self._pool is None:  # shared copies, then the helpers that see them
+        if self.workers > 1 and self.shared_step.pool is None:  # shared copies first, then the helpers that see them
             self.learner.share(sources, clip)
-            self._pool = UpdatePool(self.learner, num_runs=R, workers=self.workers, batch_size=batch, name="ppo")
         self.learner.load(sources, clip)
         lr_R = self.scheduled("lr")
         valid_RM = self.rollout.data["valid"].reshape(R, M)
@@ -138,10 +139,7 @@ class PPO(OnPolicyAgent):
                 idx = order[:, start : start + batch]
                 # a run steps if it has transitions in the minibatch (a run that stopped learning has none)
                 step_R = going_R & np.take_along_axis(valid_RM, idx, axis=1).any(axis=1)
-                if self._pool is not None:  # the helpers take their runs' share while this process computes its own
-                    self._pool.step(idx, step_R, lr_R, no_t, self._loss_R)
-                else:
-                    self.learner.step(0, R, idx, step_R, lr_R, no_t, self._loss_R)
+                self.shared_step(idx, step_R, lr_R, no_t, self._loss_R)
                 if cfg.target_kl is not None:
                     stop_R = self.learner.stopped_R.numpy().copy()
                     going_R[stop_R] = False
@@ -149,6 +147,4 @@ class PPO(OnPolicyAgent):
 
     def close(self) -> None:
         """Stops the update helpers (``agent.workers``); the agent still acts afterwards."""
-        if self._pool is not None:
-            self._pool.close()
-            self._pool = None
+        self.shared_step.close()

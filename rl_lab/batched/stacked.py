@@ -307,6 +307,38 @@ class StackedModule:
             parts.append((t.transpose(1, 2) if t.ndim == 3 else t).reshape(self.num_runs, -1))
         return torch.cat(parts, dim=1).to(self.device)
 
+    def argmax_rows(self, flat_RP: torch.Tensor, k: int, x_NI: Any) -> np.ndarray:
+        """Run k's output argmax at N inputs, each row computed as for that input alone (a
+        greedy action that cannot depend on the batch it is in): only the hand-written ReLU MLP
+        (:meth:`ReluMLPStack.forward_rows`) does that."""
+        if not self.hand:
+            raise NotImplementedError("greedy rows need the hand-written ReLU MLP path (agent.backprop=auto)")
+        x = torch.as_tensor(np.asarray(x_NI, dtype=np.float32), device=self.device)
+        with torch.no_grad():
+            return self.forward_rows(self.views(flat_RP), k, x.reshape(x.shape[0], -1)).argmax(dim=-1).cpu().numpy()
+
+    def named_state(self, flats: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """:meth:`batch_state_dict` of several ``(R, P)`` tensors (online weights, a target, an
+        optimizer's moments), each under its prefix."""
+        return {key: v for prefix, flat in flats.items() for key, v in self.batch_state_dict(flat, prefix).items()}
+
+    def load_named_state(self, state: Mapping[str, Any], flats: Mapping[str, torch.Tensor], *, what: str,
+                         required: str = "", defaults: Mapping[str, str] | None = None) -> None:
+        """Reads :meth:`named_state`'s entries back into ``flats`` in place, bit for bit. The
+        ``required`` prefix's entries must be there (a ValueError naming them for ``what``); a
+        missing prefix takes the one named in ``defaults`` (a target its online weights), or
+        else keeps its tensor as it is (so weights alone load)."""
+        loaded = {prefix: self.flat_from_state(state, prefix) for prefix in flats}
+        if loaded[required] is None:
+            raise ValueError(f"not a {what} state: needs the entries {', '.join(required + n for n in self.names)}")
+        defaults = defaults or {}
+        for prefix, flat in flats.items():
+            got = loaded[prefix]
+            if got is None and prefix in defaults:
+                got = loaded[defaults[prefix]]
+            if got is not None:
+                flat.copy_(got)
+
 
 class ReluMLPStack(StackedModule):
     """:class:`StackedModule` of a plain ReLU :class:`MLP`/:class:`QNetwork` (dueling or

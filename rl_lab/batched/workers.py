@@ -47,7 +47,7 @@ import signal
 import time
 import traceback
 import weakref
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -119,6 +119,45 @@ def update_workers(requested: int | None, num_runs: int, device: torch.device,
             raise ConfigError(f"agent.workers={requested} puts the agent's state ({need / 1e6:.0f} MB) in shared memory, "
                               f"but /dev/shm has {shm / 1e6:.0f} MB free; lower agent.buffer_size or use agent.workers=1")
     return requested
+
+
+def share_for_workers(requested: int | None, num_runs: int, device: torch.device, tensors: dict[str, torch.Tensor],
+                      replay: Any) -> int:
+    """:func:`update_workers` for ``tensors`` and the ``replay`` buffer (its ``array_bytes`` and
+    ``share_memory()``); with more than one, both are moved to shared memory now, before any
+    view of them is taken."""
+    workers = update_workers(requested, num_runs, device, tensors, extra_bytes=replay.array_bytes)
+    if workers > 1:
+        for t in tensors.values():
+            t.share_memory_()
+        replay.share_memory()
+    return workers
+
+
+class SharedStep:
+    """``learner.step`` over all runs: in this process with one worker, else shared out by an
+    :class:`UpdatePool` started at the first call (helpers are forked then, from the state
+    the agent has by that time)."""
+
+    def __init__(self, learner: RunRangeStep, *, num_runs: int, workers: int, batch_size: int, name: str = "dqn"):
+        self.learner, self.num_runs, self.workers, self.batch_size, self.name = learner, num_runs, workers, batch_size, name
+        self.pool: UpdatePool | None = None
+
+    def __call__(self, rows_RB: np.ndarray, active_R: np.ndarray, lr_R: np.ndarray, t_R: np.ndarray,
+                 loss_R: np.ndarray) -> None:
+        if self.workers > 1 and self.pool is None:
+            self.pool = UpdatePool(self.learner, num_runs=self.num_runs, workers=self.workers,
+                                   batch_size=self.batch_size, name=self.name)
+        if self.pool is not None:  # the helpers take their runs' share while this process computes its own
+            self.pool.step(rows_RB, active_R, lr_R, t_R, loss_R)
+        else:
+            self.learner.step(0, self.num_runs, rows_RB, active_R, lr_R, t_R, loss_R)
+
+    def close(self) -> None:
+        """Stops the helpers; a later call starts new ones."""
+        if self.pool is not None:
+            self.pool.close()
+            self.pool = None
 
 
 def _shutdown(procs, op: np.ndarray, gos) -> None:

@@ -238,7 +238,6 @@ class OnPolicyAgent(Agent):
         if self.workers > 1:
             for t in state.values():
                 t.share_memory_()
-        self._pool = None  # the helper processes, started at the first update (rl_lab.batched.workers)
         self.param_views = self.net.views(self.params)  # the params change in place only: views stay valid
         # one uniform per env per vector step, env-major within a step: E calls of one read each
         # (a Box: A standard normals per env)

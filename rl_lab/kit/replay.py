@@ -84,6 +84,11 @@ class ReplayBuffer:
         self.pos_R[runs] = (slots + 1) % self.capacity
         self.size_R[runs] = np.minimum(self.size_R[runs] + 1, self.capacity)
 
+    @property
+    def array_bytes(self) -> int:
+        """What the buffer's arrays take (what :meth:`share_memory` moves)."""
+        return sum(getattr(self, name).nbytes for name in FIELDS)
+
     def share_memory(self) -> None:
         """Moves the arrays into shared memory, contents kept: processes forked afterwards
         (:mod:`rl_lab.batched.workers`) read what this one writes."""

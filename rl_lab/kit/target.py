@@ -35,3 +35,13 @@ def hard_copy_(target_RP: torch.Tensor, online_RP: torch.Tensor, mask_R: torch.T
     else:
         rows = mask_R.nonzero().squeeze(1)
         target_RP.index_copy_(0, rows, online_RP[rows])
+
+
+def sync_(target_RP: torch.Tensor, online_RP: torch.Tensor, tau: float, runs_R) -> None:
+    """The runs ``runs_R`` (a bool array) move their target: a hard copy for ``tau`` 1, else Polyak."""
+    if runs_R.any():
+        mask = torch.as_tensor(runs_R, device=target_RP.device)
+        if tau == 1.0:
+            hard_copy_(target_RP, online_RP, mask)
+        else:
+            polyak_(target_RP, online_RP, tau, mask)
