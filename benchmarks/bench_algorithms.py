@@ -56,13 +56,30 @@ def run_preset(preset: str, where: Path) -> tuple[dict[str, float], dict[str, st
     seconds = time.perf_counter() - start
     if proc.returncode != 0:
         sys.exit(f"{preset} failed:\n{proc.stderr[-3000:]}")
+    return *parent_run(store), out, seconds
+
+
+def parent_run(store: str) -> tuple[dict[str, float], dict[str, str]]:
+    """The metrics and params of the one parent run in the MLflow store ``store``."""
     from mlflow.tracking import MlflowClient
 
     client = MlflowClient(tracking_uri=store)
     experiments = client.search_experiments()
     runs = client.search_runs([e.experiment_id for e in experiments], max_results=10_000)
     (parent,) = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
-    return parent.data.metrics, parent.data.params, out, seconds
+    return parent.data.metrics, parent.data.params
+
+
+def record(preset: str, metrics: dict[str, float], params: dict[str, str], out: Path, seconds: float,
+           where: str, command: str | None = None) -> str:
+    """Writes the preset's results file and learning-curve image (see the module docstring);
+    ``command``: the benchmark that ran it, where not this one."""
+    RESULTS.mkdir(exist_ok=True)
+    IMAGES.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(out / "learning_curve.png", IMAGES / f"{preset}.png")
+    text = table(preset, metrics, params, seconds, where, command)
+    (RESULTS / f"{preset}.md").write_text(text)
+    return text
 
 
 def _ci(m: dict[str, float], key: str) -> str:
@@ -70,7 +87,8 @@ def _ci(m: dict[str, float], key: str) -> str:
     return "" if low is None else f" (95% CI {low:.1f} to {high:.1f})"
 
 
-def table(preset: str, m: dict[str, float], params: dict[str, str], seconds: float, where: str) -> str:
+def table(preset: str, m: dict[str, float], params: dict[str, str], seconds: float, where: str,
+          command: str | None = None) -> str:
     """The results block of one preset, Markdown."""
     runs = params.get("runner.runs", "?")
     budget = (f"{int(float(params['runner.steps'])):,} env steps" if params.get("runner.steps", "None") != "None"
@@ -91,7 +109,7 @@ def table(preset: str, m: dict[str, float], params: dict[str, str], seconds: flo
                                   f"({m['env_steps_per_s']:,.0f}/s)"))
     rows.append(("whole command", f"{seconds:.1f} s"))
     lines = ["| | |", "|---|---|", *[f"| {a} | {b} |" for a, b in rows], "",
-             f"Measured by `python benchmarks/bench_algorithms.py --presets {preset}` (the command "
+             f"Measured by `{command or f'python benchmarks/bench_algorithms.py --presets {preset}'}` (the command "
              f"`rl-lab experiment={preset}`) on {where}.", ""]
     return "\n".join(lines)
 
@@ -109,15 +127,11 @@ def main() -> None:
     unknown = sorted(set(args.presets) - known)
     if unknown:
         sys.exit(f"not on any algorithm page: {', '.join(unknown)}; the pages show {', '.join(sorted(known))}")
-    RESULTS.mkdir(exist_ok=True)
-    IMAGES.mkdir(parents=True, exist_ok=True)
     for preset in args.presets:
         where = f"{machine()}, load average {os.getloadavg()[0]:.1f} before the run"
         with tempfile.TemporaryDirectory() as tmp:
             metrics, params, out, seconds = run_preset(preset, Path(tmp))
-            shutil.copyfile(out / "learning_curve.png", IMAGES / f"{preset}.png")
-        text = table(preset, metrics, params, seconds, where)
-        (RESULTS / f"{preset}.md").write_text(text)
+            text = record(preset, metrics, params, out, seconds, where)
         print(f"## {preset}\n{text}")
 
 

@@ -11,13 +11,17 @@ of each run's last 10 training episodes (2000 env steps), and the greedy return 
 agents (rl-lab: its summary's 100 evaluation episodes per run; SB3: 10 episodes per seed with
 ``evaluate_policy``).
 
+With the preset's own runs and budget (the defaults), ``--page`` also writes its algorithm
+page's results and learning curve from the same rl-lab run, as ``bench_algorithms.py`` does.
+
     pip install -c constraints.txt -e ".[bench]"   # Stable-Baselines3
-    python benchmarks/bench_offpolicy.py [--algos sac td3] [--runs 20] [--seeds 2] [--steps 20000]
+    python benchmarks/bench_offpolicy.py [--algos sac td3] [--runs 20] [--seeds 2] [--steps 20000] [--page]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import subprocess
 import sys
@@ -28,6 +32,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from bench_algorithms import parent_run, record
 from bench_common import machine, two_at_a_time
 
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
@@ -63,8 +68,9 @@ def sb3_reference(algo: str, seeds: int, steps: int) -> dict:
             "greedy": np.array([o["greedy"] for o in outs])}
 
 
-def rl_lab_run(algo: str, runs: int, steps: int) -> dict:
+def rl_lab_run(algo: str, runs: int, steps: int, page: bool = False) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
+        where = f"{machine()}, load average {os.getloadavg()[0]:.1f} before the run"
         start = time.perf_counter()
         proc = subprocess.run([RL_LAB, f"experiment=pendulum_{algo}", f"runner.runs={runs}", f"runner.steps={steps}",
                                "runner.shards=2", "runner.progress=none", f"hydra.run.dir={tmp}/run",
@@ -73,6 +79,9 @@ def rl_lab_run(algo: str, runs: int, steps: int) -> dict:
         if proc.returncode != 0:
             sys.exit(f"rl-lab failed:\n{proc.stdout[-2000:]}\n{proc.stderr[-3000:]}")
         curves = pd.read_csv(Path(tmp) / "run" / "curves.csv")
+        if page:  # the algorithm page's results, from this very run
+            record(f"pendulum_{algo}", *parent_run(f"sqlite:///{tmp}/m.db"), Path(tmp) / "run", wall, where,
+                   command=f"python benchmarks/bench_offpolicy.py --algos {algo} --page")
     last10 = curves.sort_values("episode").groupby("run")["return"].apply(lambda r: r.iloc[-10:].mean()).to_numpy()
     greedy = re.search(r"greedy evaluation .*?: (-?[\d.]+)", proc.stdout)
     return {"wall_s": wall, "rate": runs * steps / wall, "last10": last10,
@@ -85,11 +94,14 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=20, help="rl-lab runs in one command")
     ap.add_argument("--seeds", type=int, default=2, help="Stable-Baselines3 seeds (single-seed processes, two at a time)")
     ap.add_argument("--steps", type=int, default=20_000, help="env steps per run / per SB3 seed")
+    ap.add_argument("--page", action="store_true", help="also write the algorithm page's results (the preset's runs and budget)")
     args = ap.parse_args()
+    if args.page and (args.runs, args.steps) != (20, 20_000):
+        sys.exit("--page records the preset as shipped: leave --runs 20 and --steps 20000")
     print(machine())
     for algo in args.algos:
         ref = sb3_reference(algo, args.seeds, args.steps)
-        ours = rl_lab_run(algo, args.runs, args.steps)
+        ours = rl_lab_run(algo, args.runs, args.steps, args.page)
         print(f"== {algo.upper()}, Pendulum-v1, {args.steps} env steps per run")
         print(f"Stable-Baselines3, {args.seeds} seeds: {ref['rate']:7.1f} env steps/s ({ref['wall_s']:.0f} s); last 10 "
               f"episodes {ref['last10'].mean():7.1f} (seeds {', '.join(f'{x:.0f}' for x in ref['last10'])}); greedy "
