@@ -227,6 +227,24 @@ def test_vector_cartpole_steps_as_gymnasiums_vector_env_bit_for_bit(integrator, 
     assert resets > 100  # the check went through many episode ends, both kinds
 
 
+def test_vector_cartpole_rows_path_takes_an_infinite_state_as_the_arrays_do():
+    """math.cos(inf) raises where np.cos gives NaN: a sub-env driven to an infinite angle steps on
+    the array path instead, NaN where Gymnasium's vector env has NaN, and no episode ends on NaN."""
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    ours, theirs = PerRunCartPoleVectorEnv(num_envs=2), CartPoleVectorEnv(num_envs=2)
+    ours.reset(seed=[0, 1])
+    theirs.reset(seed=0)
+    ours.state[2, 1] = np.inf
+    theirs.state = ours.state.copy()
+    with np.errstate(invalid="ignore"):
+        obs, _, term, _, _ = ours.step(np.array([0, 1]))
+        obs2, _, term2, _, _ = theirs.step(np.array([0, 1]))
+    np.testing.assert_array_equal(obs, obs2)  # NaN in the same places (assert_array_equal treats NaN as equal)
+    assert np.isnan(obs[1]).any() and not np.isnan(obs[0]).any()
+    np.testing.assert_array_equal(term, term2)
+
+
 def test_every_reset_start_is_gymnasiums_own_draw_bit_for_bit():
     """Sub-env k's successive starts (its first and each autoreset) are, in float64, the starts
     of gymnasium.make("CartPole-v1") reset with k's seed and then reset again and again."""

@@ -99,8 +99,14 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         per-sub-env ones replace. Up to :data:`ROWS_MAX` sub-envs the physics steps row by row in
         Python floats (:meth:`_physics_rows`), above it as array expressions (:meth:`_physics_arrays`)."""
         c = self._c
+        rows = None
         if self.num_envs <= ROWS_MAX:
-            state, terminated = self._physics_rows(action)
+            try:
+                rows = self._physics_rows(action)
+            except ValueError:  # math.cos of an infinite angle raises where np.cos gives NaN: the arrays' path
+                pass
+        if rows is not None:
+            state, terminated = rows
         else:
             state = self._physics_arrays(action)
             # |x| > threshold is (x < -threshold) | (x > threshold), NaN included (both false)
