@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import os
+import re
 import subprocess
 import sys
 import tomllib
@@ -146,7 +147,9 @@ def test_each_algorithm_page_shows_its_presets_and_what_the_benchmark_wrote_for_
             assert f"# conf/experiment/{preset}.yaml" in html
             results = REPO / "benchmarks" / "results" / f"{preset}.md"
             if results.exists():
-                assert "Measured by <code>python benchmarks/bench_algorithms.py --presets " + preset in html
+                # the benchmark that ran it (bench_algorithms.py, or bench_offpolicy.py --page beside SB3) and the command
+                assert re.search(r"Measured by <code>python benchmarks/bench_\w+\.py [^<]*</code> \(the command "
+                                 rf"<code>rl-lab experiment={preset}</code>\)", html), preset
                 assert (site / "algorithms" / "images" / f"{preset}.png").exists()
             else:
                 assert f"bench_algorithms.py --presets {preset}</code> writes this section" in html
