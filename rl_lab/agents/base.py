@@ -95,6 +95,7 @@ def check_finite(rows_RP: Any, runs_R: np.ndarray, quantity: str) -> None:
     if bad.any():
         raise DivergenceError(runs=runs[bad.cpu().numpy()], quantity=quantity)
 
+
 class UniformStreams:
     """Per-run uniform random numbers, drawn in blocks.
 

@@ -114,7 +114,7 @@ class TabularQ(ValueBasedAgent):
         # k S A + s A + a; the first two terms come out of the grid's dot product (exact in floats)
         self._q = self.q_RSA.reshape(-1)
         self.n_actions = n_actions
-        self._strides_A = self.discretize._strides_f * n_actions
+        self._strides_A = self.discretize.strides.astype(np.float64) * n_actions
         self._offset_R = np.arange(self.num_runs) * float(self.discretize.n_states * n_actions)
         self._actions_A = np.arange(n_actions)
         self._run_R = np.arange(self.num_runs)

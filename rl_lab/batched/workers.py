@@ -122,15 +122,17 @@ def update_workers(requested: int | None, num_runs: int, device: torch.device,
 
 
 def share_for_workers(requested: int | None, num_runs: int, device: torch.device, tensors: dict[str, torch.Tensor],
-                      replay: Any) -> int:
-    """:func:`update_workers` for ``tensors`` and the ``replay`` buffer (its ``array_bytes`` and
-    ``share_memory()``); with more than one, both are moved to shared memory now, before any
-    view of them is taken."""
-    workers = update_workers(requested, num_runs, device, tensors, extra_bytes=replay.array_bytes)
+                      replay: Any = None, cores: int | None = None) -> int:
+    """:func:`update_workers` for ``tensors`` and, if given, a ``replay`` buffer (its
+    ``array_bytes`` and ``share_memory()``); with more than one, both are moved to shared
+    memory now, before any view of them is taken."""
+    extra = 0 if replay is None else replay.array_bytes
+    workers = update_workers(requested, num_runs, device, tensors, cores=cores, extra_bytes=extra)
     if workers > 1:
         for t in tensors.values():
             t.share_memory_()
-        replay.share_memory()
+        if replay is not None:
+            replay.share_memory()
     return workers
 
 

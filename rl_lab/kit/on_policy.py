@@ -53,7 +53,7 @@ from torch import nn
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, mlp_parameters
 from rl_lab.agents.networks import MLP, QNetwork, build_network
 from rl_lab.batched.stacked import StackedModule, clip_grad_norm_, resolve_device
-from rl_lab.batched.workers import job_cores, update_workers
+from rl_lab.batched.workers import job_cores, share_for_workers
 from rl_lab.kit.actor_critic import ActorCritic, SharedActorCritic, action_layout, orthogonal
 from rl_lab.kit.distributions import entropy, gaussian_split, log_prob
 from rl_lab.kit.normalize import Normalizer
@@ -234,10 +234,7 @@ class OnPolicyAgent(Agent):
         state = {"params": self.params, "grads": self.grads, "adam_m": self.exp_avg, "adam_v": self.exp_avg_sq,
                  "adam_t": self.adam_steps}
         requested = getattr(cfg, "workers", 1)
-        self.workers = update_workers(requested, self.num_runs, self.device, state, cores=job_cores())
-        if self.workers > 1:
-            for t in state.values():
-                t.share_memory_()
+        self.workers = share_for_workers(requested, self.num_runs, self.device, state, cores=job_cores())
         self.param_views = self.net.views(self.params)  # the params change in place only: views stay valid
         # one uniform per env per vector step, env-major within a step: E calls of one read each
         # (a Box: A standard normals per env)
