@@ -57,7 +57,7 @@ class _Budget(Exception):
 
 
 def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops: bool = True,
-         backprop: str = "auto") -> dict:
+         backprop: str = "auto", compile: bool = False) -> dict:
     import torch
 
     torch.set_num_threads(threads)
@@ -73,7 +73,7 @@ def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops
     with initialize_config_module("rl_lab.conf", version_base="1.3"):
         extra = [f"runner.runs={runs}", f"runner.seed={seed}"] if runs else []
         cfg = to_object(compose("config", overrides=["experiment=cartpole_dqn_article", f"agent.backprop={backprop}",
-                                                     *extra]))
+                                                     f"agent.compile={str(compile).lower()}", *extra]))
     built = build(cfg)
     agent = built.agent
     learn = agent.learn

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
+import shutil
 from dataclasses import dataclass
 from typing import Any, ClassVar, Optional
 
@@ -507,6 +509,17 @@ class ReinforceConfig(PolicyConfig):
     normalize_advantage: bool = field(False, choices=(False,))  # not used: see normalize_returns
 
 
+def compiler_missing() -> str | None:
+    """Why ``agent.compile`` cannot work here, or None: the C++ compiler that torch.compile's CPU
+    backend calls (``torch._inductor.config.cpp.cxx``: ``$CXX``, else g++) is not on PATH. Checked when
+    the config is validated, not at the first update minutes later."""
+    cxx = os.environ.get("CXX") or "g++"
+    if shutil.which(cxx):
+        return None
+    return (f"needs a C++ compiler for torch.compile's CPU backend, and {cxx!r} is not on PATH: install one "
+            "(Debian: apt-get install -y g++) or set agent.compile=false")
+
+
 def _sac_network() -> dict[str, Any]:
     return {"_target_": "rl_lab.agents.networks.MLP", "hidden": [256, 256], "activation": "relu"}
 
@@ -580,6 +593,9 @@ class DQNConfig(OffPolicyConfig):
     # processes sharing the gradient step, each with its share of the runs (rl_lab/batched/workers.py);
     # null: the job's threads (a lone CLI job: all cores) with >= 4 runs each, on CPU; 1: this process only
     workers: Optional[int] = field(None, ge=1)
+    # experimental: the update's arithmetic as one torch.compile graph (rl_lab/batched/compiled.py; needs g++), equal
+    # to the eager path within float tolerance, not bit for bit; not yet faster (benchmarks/bench_compile.py)
+    compile: bool = False
 
     def network_spec(self) -> dict[str, Any]:
         """``network`` with the ``hidden`` shorthand applied (what the agent instantiates)."""
@@ -595,6 +611,11 @@ class DQNConfig(OffPolicyConfig):
         if self.hidden is not None and "hidden" not in self.network:
             return [("hidden", f"is a shorthand for agent.network.hidden, but agent.network ({target}) has no "
                                "hidden; set that network's own arguments under agent.network")]
+        if self.compile and self.device != "cpu":
+            return [("compile", "compiles the update for agent.device=cpu only so far (Inductor's C++ backend); "
+                                "set agent.compile=false on a GPU")]
+        if self.compile and compiler_missing():
+            return [("compile", compiler_missing())]
         if self.batch_size > self.buffer_size:
             return [("batch_size", f"{self.batch_size} is larger than agent.buffer_size={self.buffer_size}: minibatches "
                                    "are drawn from a run's replay buffer, which would never hold one, so the agent would "

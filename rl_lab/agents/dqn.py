@@ -49,7 +49,8 @@ class Learner(TDStep):
     """DQN's targets and per-sample loss on :class:`~rl_lab.batched.regression.TDStep`'s step."""
 
     def __init__(self, cfg: DQNConfig, *args: Any):
-        super().__init__(*args, max_grad_norm=cfg.max_grad_norm, n_step=cfg.n_step, gamma=cfg.gamma)
+        super().__init__(*args, max_grad_norm=cfg.max_grad_norm, n_step=cfg.n_step, gamma=cfg.gamma,
+                         compiled=cfg.compile)
         self.cfg = cfg
 
     def targets(self, r, s2, term, online: torch.Tensor | None = None, target: torch.Tensor | None = None,

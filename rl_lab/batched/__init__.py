@@ -17,7 +17,9 @@ the kit's pieces (:mod:`rl_lab.kit`) hold none of it:
 * :mod:`rl_lab.batched.workers`: helper processes that take a share of the runs of one
   gradient step (``agent.workers``);
 * :mod:`rl_lab.batched.numerics`: the few-run numpy paths (constants as arrays of their
-  operands' shape) and denormal flushing.
+  operands' shape) and denormal flushing;
+* :mod:`rl_lab.batched.compiled`: an update's arithmetic as one ``torch.compile`` graph
+  (``agent.compile=true``), equal to the eager path within float tolerance.
 
 **The contract.** Every piece keeps these; each is tested where it is written.
 
@@ -42,6 +44,9 @@ the kit's pieces (:mod:`rl_lab.kit`) hold none of it:
    it changes no number that is not denormal.
 5. *Resume is bit-identical.* Every piece's state is plain tensors, arrays and numbers
    (``torch.load(weights_only=True)``); loading it continues exactly where it was.
+
+The compiled path keeps points 1, 4 and 5 on its own, and point 2 with a tolerance instead of
+bits: fused loops sum in another order than eager kernels (:mod:`rl_lab.batched.compiled`).
 
 Changing float order on purpose (a new fast path, another summation order) is allowed: the
 commit re-stores ``benchmarks/digests.json`` with the before/after summaries in its message.

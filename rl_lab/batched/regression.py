@@ -27,6 +27,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
+from rl_lab.batched.compiled import compile_step
 from rl_lab.batched.stacked import StackedModule, clip_grad_norm_
 
 # the algorithm's loss of the TD errors: per-sample losses and their slope in Q(s, a)
@@ -49,12 +50,10 @@ def q_regression(net: StackedModule, params: torch.Tensor, grad: torch.Tensor, s
         q_RBA, hs = net.forward_cached(p, s)
         td = td_error(q_RBA, a, y)
         per_sample, dtd = loss_of_td(td)
+        slope = dtd / s.shape[1] if weights is None else weights * dtd / s.shape[1]
+        net.backward_into(p, hs, torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), slope.unsqueeze(-1)), grad)
         if weights is None:
-            dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (dtd / s.shape[1]).unsqueeze(-1))
-            net.backward(p, hs, dq, net.views(grad))
             return per_sample.mean(dim=1), None
-        dq = torch.zeros_like(q_RBA).scatter_(-1, a.unsqueeze(-1), (weights * dtd / s.shape[1]).unsqueeze(-1))
-        net.backward(p, hs, dq, net.views(grad))
         return (weights * per_sample).mean(dim=1), td
     if weights is None:
         def loss_fn(q, s_B, a_B, y_B):  # one run's mean TD loss; the stack vmaps it over runs
@@ -88,8 +87,10 @@ class TDStep:
     PER_TENSORS = ("per_w", "per_td")
 
     def __init__(self, net: StackedModule, tensors: dict[str, torch.Tensor], optimizer: Any, replay: Any, *,
-                 max_grad_norm: float | None = None, n_step: int = 1, gamma: float = 1.0):
+                 max_grad_norm: float | None = None, n_step: int = 1, gamma: float = 1.0, compiled: bool = False):
         self.net, self.optimizer, self.replay, self.max_grad_norm = net, optimizer, replay, max_grad_norm
+        if compiled:
+            self._regress = compile_step(self._regress)
         self.n_step, self.gamma = n_step, gamma  # the replay's n-step returns (rl_lab.kit.replay)
         for name in self.TENSORS:
             setattr(self, name, tensors[name])
@@ -109,10 +110,7 @@ class TDStep:
         ``per_td``. ``discount`` ``(n, B)``: each target's gamma^m (n-step returns; None: one-step)."""
         with torch.no_grad():
             gathered, online, target, grad = self._rows(runs)
-            y = self.targets(r, s2, term, online, target, discount)
-            loss_R, td = q_regression(self.net, online, grad, s, a, y, self.loss_of_td, weights)
-            if self.max_grad_norm is not None:
-                clip_grad_norm_(self.net, grad, self.max_grad_norm)
+            loss_R, td = self._regress(online, target, grad, s, a, r, s2, term, weights, discount)
             if gathered:
                 self.grad.index_copy_(0, runs, grad)
             if td is not None:
@@ -121,6 +119,15 @@ class TDStep:
                 else:
                     self.per_td[slice(None) if runs is None else runs] = td
             return loss_R
+
+    def _regress(self, online, target, grad, s, a, r, s2, term, weights, discount):
+        """The targets, the losses and the (clipped) gradient written into ``grad``: the arithmetic
+        of a step, one graph under ``agent.compile`` (:mod:`rl_lab.batched.compiled`)."""
+        y = self.targets(r, s2, term, online, target, discount)
+        loss_R, td = q_regression(self.net, online, grad, s, a, y, self.loss_of_td, weights)
+        if self.max_grad_norm is not None:
+            clip_grad_norm_(self.net, grad, self.max_grad_norm)
+        return loss_R, td
 
     def _rows(self, runs: slice | torch.Tensor | None):
         """Whether ``runs`` are gathered indices, and those runs' online, target and gradient

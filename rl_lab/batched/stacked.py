@@ -51,6 +51,7 @@ import torch
 from torch import nn
 
 from rl_lab.agents.networks import MLP, QNetwork
+from rl_lab.batched.compiled import in_graph
 from rl_lab.config import ConfigError
 
 ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults
@@ -135,6 +136,8 @@ class StackedModule:
     def views(self, flat_RP: torch.Tensor) -> dict[str, torch.Tensor]:
         """Stored layout: 2-d parameters ``(R, in, out)``, the others ``(R, *shape)``
         (the same dict each call for a tensor given to :meth:`keep_views`; do not modify it)."""
+        if in_graph():  # traced: views are free in a graph, and Dynamo cannot key a cache by id()
+            return self._make_views(flat_RP)
         kept = getattr(self, "_kept", {}).get(id(flat_RP))
         if kept is not None and kept[0] is flat_RP:
             if kept[1] is None:
@@ -390,8 +393,19 @@ class ReluMLPStack(StackedModule):
             hs.append(torch.relu(self._linear(hs[-1], p[f"trunk.{i}.weight"], p[f"trunk.{i}.bias"])))
         return self._heads(p, hs[-1]), hs
 
+    def backward_into(self, p: Mapping[str, torch.Tensor], hs: list[torch.Tensor], dq_RBA: torch.Tensor,
+                      grad_RP: torch.Tensor) -> None:
+        """:meth:`backward` into the flat gradient ``grad_RP``. In a compiled graph the layers'
+        gradients are concatenated and copied in once: written each into its slice of a graph
+        input, they became one masked gather over the whole row, a slower kernel."""
+        if not in_graph():
+            return self.backward(p, hs, dq_RBA, self.views(grad_RP))
+        g: dict[str, torch.Tensor] = {}
+        self.backward(p, hs, dq_RBA, g)
+        grad_RP.copy_(torch.cat([g[n].reshape(grad_RP.shape[0], -1) for n in self.names], dim=1))
+
     def backward(self, p: Mapping[str, torch.Tensor], hs: list[torch.Tensor], dq_RBA: torch.Tensor,
-                 g: Mapping[str, torch.Tensor]) -> None:
+                 g: dict[str, torch.Tensor]) -> None:
         """Backpropagation by hand through :meth:`forward_cached`, each run on its own:
         writes dL/dparam into the stored-layout views ``g`` (for z = h W + b:
         dW = h^T dz, db = sum_batch dz, dh = dz W^T; ReLU passes dz where h > 0)."""
@@ -405,16 +419,24 @@ class ReluMLPStack(StackedModule):
             heads = (("head", dq_RBA),)
         dh = None
         for name, d in heads:
-            torch.bmm(h.transpose(1, 2), d, out=g[f"{name}.weight"])
-            torch.sum(d, dim=1, out=g[f"{name}.bias"])
+            _write_grads(g, name, h, d)
             part = torch.bmm(d, p[f"{name}.weight"].transpose(1, 2))
             dh = part if dh is None else dh.add_(part)
         for i in reversed(range(self.n_trunk)):
             dz = torch.ops.aten.threshold_backward(dh, hs[i + 1], 0.0)  # dh where h > 0, else 0 (ReLU')
-            torch.bmm(hs[i].transpose(1, 2), dz, out=g[f"trunk.{i}.weight"])
-            torch.sum(dz, dim=1, out=g[f"trunk.{i}.bias"])
+            _write_grads(g, f"trunk.{i}", hs[i], dz)
             if i > 0:
                 dh = torch.bmm(dz, p[f"trunk.{i}.weight"].transpose(1, 2))
+
+
+def _write_grads(g: dict[str, torch.Tensor], layer: str, h_RBI: torch.Tensor, dz_RBO: torch.Tensor) -> None:
+    """A linear layer's dW = h^T dz and db = sum_batch dz into the views ``g``, or in a compiled
+    graph as new entries of ``g`` (Dynamo traces no ``out=``; :meth:`ReluMLPStack.backward_into`)."""
+    if in_graph():
+        g[f"{layer}.weight"], g[f"{layer}.bias"] = torch.bmm(h_RBI.transpose(1, 2), dz_RBO), dz_RBO.sum(dim=1)
+        return
+    torch.bmm(h_RBI.transpose(1, 2), dz_RBO, out=g[f"{layer}.weight"])
+    torch.sum(dz_RBO, dim=1, out=g[f"{layer}.bias"])
 
 
 def has_stacked_forward(module: nn.Module) -> bool:
