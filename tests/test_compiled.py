@@ -70,6 +70,7 @@ def test_one_compiled_update_equals_the_eager_one_within_float_tolerance():
     np.testing.assert_allclose(compiled.last_loss_R, eager.last_loss_R, rtol=1e-5)
 
 
+@pytest.mark.slow  # a second and a third graph compiled (20 s cold): make e2e
 def test_a_step_of_some_runs_only_keeps_the_others_and_matches_eager():
     """Two of four runs active: the compacted step (a second, dynamic-size graph) leaves the idle
     runs' weights bit for bit and updates the active ones as eager does."""
