@@ -3,7 +3,9 @@
 A batched update at a few runs is many small kernels, and each eager call's dispatch costs as
 much as its arithmetic. Under ``torch.compile(fullgraph=True)`` (Inductor's C++ backend on the
 CPU) the elementwise work between the matrix products fuses into a few loops and the Python
-between them is gone. The eager path stays the reference (``agent.compile=false``, the default).
+between them is gone. The eager path stays the reference (``agent.compile=false``, the default);
+the compiled one is experimental, and not yet faster as a whole command
+(``benchmarks/bench_compile.py``; docs/benchmarks.md says what is known of why).
 
 What this module keeps to (the contract of :mod:`rl_lab.batched`, with one change):
 
@@ -70,7 +72,7 @@ def compile_step(fn: F) -> F:
     import torch._inductor.config as inductor
 
     inductor.compile_threads = 1
-    # one graph per agent config and step size: a process that builds many (a search's trials) must
+    # one graph per agent config and shape: a process that builds many (a search's trials) must
     # not run past Dynamo's limit of 8, where it would silently go back to eager arithmetic
     dynamo.recompile_limit = max(dynamo.recompile_limit, 64)
     return torch.compile(fn, fullgraph=True)
