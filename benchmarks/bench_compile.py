@@ -34,7 +34,7 @@ RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 JAX_FLAGS = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 
 
-def rl_lab(compiled: bool, runs: int, episodes: int, cache: Path) -> dict[str, float]:
+def whole_command(compiled: bool, runs: int, episodes: int, cache: Path) -> dict[str, float]:
     """One whole command; its env steps/s (over the command's wall time), loop time and summary."""
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [RL_LAB, "experiment=cartpole_dqn_article", f"runner.runs={runs}", f"runner.episodes={episodes}",
@@ -113,9 +113,9 @@ def main() -> None:
     eager, compiled = [], []
     with tempfile.TemporaryDirectory() as cache:
         for pair in range(args.pairs):
-            eager.append(rl_lab(False, args.runs, args.episodes, Path(cache)))
+            eager.append(whole_command(False, args.runs, args.episodes, Path(cache)))
             show(f"eager ({pair + 1})", eager[-1], jax)
-            compiled.append(rl_lab(True, args.runs, args.episodes, Path(cache)))
+            compiled.append(whole_command(True, args.runs, args.episodes, Path(cache)))
             show(f"compiled ({pair + 1}, cache {'cold' if pair == 0 else 'warm'})", compiled[-1], jax)
     for pair, (e, c) in enumerate(zip(eager, compiled)):
         inside = e["low"] <= c["final"] <= e["high"]

@@ -614,8 +614,8 @@ class DQNConfig(OffPolicyConfig):
         if self.compile and self.device != "cpu":
             return [("compile", "compiles the update for agent.device=cpu only so far (Inductor's C++ backend); "
                                 "set agent.compile=false on a GPU")]
-        if self.compile and compiler_missing():
-            return [("compile", compiler_missing())]
+        if self.compile and (missing := compiler_missing()):
+            return [("compile", missing)]
         if self.batch_size > self.buffer_size:
             return [("batch_size", f"{self.batch_size} is larger than agent.buffer_size={self.buffer_size}: minibatches "
                                    "are drawn from a run's replay buffer, which would never hold one, so the agent would "
