@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pandas as pd  # noqa: E402
 
+from bench_common import command, machine  # noqa: E402  (benchmarks/)
 from rl_lab.config import ConfigError  # noqa: E402
 from rl_lab.mlflow_store import check_uri  # noqa: E402
 from tests.conftest import rl_lab_cli  # noqa: E402
@@ -46,6 +47,8 @@ def time_case(name: str, uri: str, cwd: Path) -> dict:
 
 
 def main() -> None:
+    print(f"== a bad tracking.uri, refused at start-up ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)

@@ -1,10 +1,11 @@
-"""What the benchmarks share: the machine line printed beside every figure, and another
+"""What the benchmarks share: the machine line and the command line printed beside every figure, and another
 commit's code to time in the same invocation."""
 
 from __future__ import annotations
 
 import json
 import os
+import shlex
 import subprocess
 import sys
 import time
@@ -22,6 +23,14 @@ def machine() -> str:
                              text=True).stdout.strip()  # a figure of uncommitted code says so
     return (f"{model}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, commit {commit.strip()}"
             f"{' with uncommitted changes' if changed else ''}")
+
+
+def command() -> str:
+    """The command line that reproduces this invocation, typed from the repository root."""
+    script = Path(sys.argv[0]).resolve()
+    if script.is_relative_to(REPO):
+        script = script.relative_to(REPO)
+    return shlex.join(["python", str(script), *sys.argv[1:]])
 
 
 def worktree(commit: str, where: Path) -> Path:

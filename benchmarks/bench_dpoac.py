@@ -28,6 +28,7 @@ import time
 
 import numpy as np
 
+from bench_common import command, machine  # benchmarks/
 from rl_lab.agents.lqr import lqr_action, lqr_gain, nearest_level
 from rl_lab.envs.dpoac import DPOACEnv, DPOACParams, DPOACVectorEnv, dop853_step, energy, force_values, rk4_step
 
@@ -130,6 +131,8 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=2.0, help="minimum timing window per row")
     parser.add_argument("--accuracy", action="store_true", help="also measure RK4 vs DOP853 (a minute or two)")
     args = parser.parse_args()
+    print(f"== DPOAC: env steps/s and the LQR ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
 
     ok = True
     defaults = DPOACEnv()

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_common import command, machine  # noqa: E402
 from bench_dpoac_dqn import balanced, greedy_balanced, train  # noqa: E402  (the same starts and training)
 
 
@@ -49,6 +50,8 @@ def main() -> int:
     parser.add_argument("--discrete", type=Path, help="an output dir of experiment=dpoac_ppo")
     parser.add_argument("--starts", type=int, default=100, help="fresh starts per run (default 100)")
     args = parser.parse_args()
+    print(f"== DPOAC with a continuous force, greedy ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench_dpoac_continuous-"))
     times = {}
     for name, preset in (("continuous", "dpoac_ppo_continuous"), ("discrete", "dpoac_ppo")):

@@ -35,6 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
+from bench_common import command, machine  # benchmarks/
+
 # the starts' own SeedSequence: 32-bit env seeds unrelated to the runs' (training, periodic
 # and final evaluation seeds are children of the run seeds), so a collision is a ~1e-8 event
 BENCH_SEED = 20_261_213
@@ -80,6 +82,8 @@ def main() -> int:
     parser.add_argument("--reference", type=Path, help="an output dir of experiment=dpoac_qtable_paper (else trained now)")
     parser.add_argument("--starts", type=int, default=100, help="fresh starts per run (default 100)")
     args = parser.parse_args()
+    print(f"== DPOAC, greedy balance of trained agents ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench_dpoac_dqn-"))
     times = {}
     if args.reference is None:

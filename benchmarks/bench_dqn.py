@@ -49,6 +49,8 @@ import sys
 import time
 from pathlib import Path
 
+from bench_common import command, machine  # benchmarks/
+
 HERE = Path(__file__).resolve().parent
 
 
@@ -194,6 +196,8 @@ def main() -> None:
     if args.part == "eval":
         print(json.dumps(evaluation(Path(args.source))))
         return
+    print(f"== DQN throughput ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     print(f"reference: the article's loop, 2 processes x 1 thread at once, {args.steps} env steps each ...", flush=True)
     ref = reference(args.steps)
     for o in ref["procs"]:

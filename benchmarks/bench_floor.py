@@ -44,6 +44,7 @@ import torch
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
+from bench_common import command, machine  # noqa: E402
 from bench_dqn import matmul_peak, ours, reference  # noqa: E402
 
 from rl_lab.cli import keep_freed_memory  # noqa: E402
@@ -190,6 +191,8 @@ def main() -> None:
     ap.add_argument("--skip-sb3", action="store_true", help="no Stable-Baselines3 reference (no PPO budget)")
     ap.add_argument("--skip-rl-lab", action="store_true", help="no rl-lab steps through the runner")
     args = ap.parse_args()
+    print(f"== the kernel floor under the throughput targets ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     torch.set_num_threads(1)
     keep_freed_memory()  # as the rl-lab command does
     peak = matmul_peak()

@@ -26,6 +26,7 @@ import time
 import gymnasium
 import numpy as np
 
+from bench_common import command, machine  # benchmarks/
 import rl_lab  # noqa: F401  (registers envs and agents)
 from rl_lab.envs.gym import make_gym_vector
 
@@ -87,6 +88,8 @@ def main() -> None:
     parser.add_argument("--envs-per-run", type=int, default=8)
     parser.add_argument("--steps", type=int, default=200_000, help="env steps per measurement")
     args = parser.parse_args()
+    print(f"== a Gymnasium id through the generic path ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     n = args.runs * args.envs_per_run
     ref = reference(args.id, args.steps)
     vec, name = vector(args.id, n, max(1, args.steps // n))

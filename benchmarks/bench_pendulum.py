@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bench_common import two_at_a_time
+from bench_common import command, machine, two_at_a_time
 
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 
@@ -75,6 +75,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=200_000, help="env steps per run / per SB3 seed")
     ap.add_argument("--skip-rl-lab", action="store_true")
     args = ap.parse_args()
+    print(f"== Pendulum-v1, PPO beside Stable-Baselines3 ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     ref = sb3_reference(args.seeds, args.steps)
     f = ref["finals"]
     print(f"Stable-Baselines3 PPO, Pendulum-v1, {args.seeds} seeds x {args.steps} env steps ({ref['wall_s']:.0f} s, two "

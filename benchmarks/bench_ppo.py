@@ -28,7 +28,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench_common import two_at_a_time
+from bench_common import command, machine, two_at_a_time
 
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 
@@ -102,6 +102,8 @@ def main() -> None:
     args = ap.parse_args()
     steps = args.steps or DEFAULT_STEPS[args.algo]
     name = args.algo.upper()
+    print(f"== {name} on CartPole-v1 beside Stable-Baselines3 ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     ref = sb3_reference(args.algo, steps)
     print(f"Stable-Baselines3 {name}, 2 single-seed processes at once: {ref['steps']} env steps in {ref['wall_s']:.1f} s "
           f"= {ref['steps_per_s']:.0f} env steps/s combined; greedy: {ref['success']:.0%} of 100 starts reach 500")

@@ -28,6 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench_common import command, machine  # noqa: E402  (benchmarks/)
 from mlflow.tracking import MlflowClient  # noqa: E402
 
 from rl_lab.mlflow_store import EPISODE_METRICS  # noqa: E402
@@ -74,6 +75,8 @@ def main() -> None:
     parser.add_argument("--down-s", type=float, default=150.0)
     parser.add_argument("--repeats", type=int, default=2, help="undisturbed/outage pairs, interleaved")
     args = parser.parse_args()
+    print(f"== a tracking-server outage ({machine()})", flush=True)
+    print(f"   {command()}", flush=True)
     results = {"undisturbed": [], "outage": []}
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(args.repeats):
