@@ -155,6 +155,22 @@ def test_the_preset_gives_four_tuned_agents_one_step_budget():
     assert seen == dict(zip(PRESETS, ["ppo", "a2c", "reinforce", "dqn"]))
 
 
+
+@pytest.mark.parametrize("preset, env, episodes, agents", [
+    ("compare_cartpole", "cartpole", 1000, ["tabular_q", "linear_q", "dqn", "random", "heuristic"]),
+    ("compare_dpoac", "dpoac", 2000, ["tabular_q", "linear_q", "dqn", "random", "heuristic", "lqr"]),
+])
+def test_the_episode_presets_sweep_their_agents_on_one_env_and_budget(preset, env, episodes, agents):
+    """Each job of `rl-lab -m experiment=<preset>`, composed with the agent its sweep gives it, is a
+    valid config: the agents the preset's comment names, one env, the linear schedule, 20 runs of the
+    same episode budget."""
+    params = yaml.safe_load((REPO / f"conf/experiment/{preset}.yaml").read_text())["hydra"]["sweeper"]["params"]
+    assert params == {"agent": ",".join(agents)}
+    for agent in agents:
+        cfg = make_cfg(f"experiment={preset}", f"agent={agent}")
+        assert (cfg.agent.name, cfg.env.name, cfg.schedule.name) == (agent, env, "linear")
+        assert (cfg.runner.runs, cfg.runner.episodes, cfg.runner.steps) == (20, episodes, None)
+
 @pytest.mark.slow  # four rl-lab jobs in one Hydra multirun, then rl-lab-compare: about 30 s on 2 cores
 def test_compare_cartpole_steps_multirun_then_aggregates(tmp_path):
     uri = copied_store(tmp_path / "m.db")
