@@ -73,6 +73,26 @@ def test_performance_profile_is_the_fraction_of_runs_above_each_threshold():
     assert profile.loc[0, "low"] == profile.loc[0, "high"] == 1.0  # every resample: all 8 above 0
 
 
+
+def test_performance_profiles_are_rliables_own_to_1e_12():
+    """rl-lab's profile function (every tau at once) against rliable's default one
+    (``library.create_performance_profile``: ``score_distributions``, tau by tau) on random
+    (runs, tasks) matrices of unequal run counts, some taus equal to scores: under the same seed
+    the bootstrap resamples are the same, so the fractions and both CI bounds agree within 1e-12."""
+    library, _ = cmp.load_rliable()
+    rng = np.random.default_rng(11)
+    scores = {"a": rng.normal(0.0, 1.0, size=(7, 3)), "b": np.round(rng.normal(0.5, 1.0, size=(12, 3)), 1)}
+    taus = np.concatenate([np.linspace(-2.5, 2.5, 21), scores["a"][:2, 0], [0.5]])
+    ours = cmp.performance_profiles(scores, taus, confidence=0.9, reps=400, seed=5)
+    for name, s_RT in scores.items():
+        with cmp.seeded(5):
+            profile, interval = library.create_performance_profile({name: s_RT}, taus, reps=400,
+                                                                   confidence_interval_size=0.9)
+        np.testing.assert_allclose(ours[name]["fraction"], profile[name], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ours[name]["low"], interval[name][0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ours[name]["high"], interval[name][1], rtol=0, atol=1e-12)
+        assert ours[name]["tau"].tolist() == taus.tolist()
+
 def test_seeded_bootstrap_is_reproducible_and_leaves_numpy_alone():
     scores = {"a": np.array([[1.0], [5.0], [2.0], [9.0], [4.0]]), "b": np.array([[3.0], [3.5], [8.0], [0.0]])}
     np.random.seed(123)
