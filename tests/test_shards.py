@@ -198,8 +198,12 @@ def test_ctrl_c_checkpoints_every_shard_and_the_same_command_resumes_to_the_same
         lines.append(line)
         if "shard processes" in line:
             break
-    time.sleep(1.5)
-    children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    # the shards and the MLflow writer start after that line; on a loaded machine that can take seconds
+    deadline, children = time.monotonic() + 60, []
+    while len(children) < 3 and time.monotonic() < deadline:
+        time.sleep(0.5)
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+    time.sleep(1.5)  # let the shards get into training before the Ctrl-C
     # the shards, forked from the command; its other child is the MLflow writer (rl_lab.mlflow_writer)
     shards = [pid for pid in children if b"mlflow_writer" not in Path(f"/proc/{pid}/cmdline").read_bytes()]
     assert len(children) == 3 and len(shards) == 2, "".join(lines)
