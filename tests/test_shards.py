@@ -180,14 +180,16 @@ def test_shards_that_cannot_work_are_refused_in_one_line(overrides, match):
         make_cfg(*overrides)
 
 
-@pytest.mark.e2e  # two rl-lab commands, a reference and a real Ctrl-C: about 40 s, so in `make e2e`
+@pytest.mark.e2e  # two rl-lab commands, a reference and a real Ctrl-C: about 70 s, so in `make e2e`
 def test_ctrl_c_checkpoints_every_shard_and_the_same_command_resumes_to_the_same_numbers(tmp_path):
     """A user's Ctrl-C: each shard's state goes into the checkpoint, the shard processes go, the
     MLflow runs end KILLED; the same command then continues, and the curves are those of an
     uninterrupted run in one process, each episode in MLflow once."""
     from rl_lab import checkpoint as ckpt
 
-    budget = ("runner.runs=4", "runner.episodes=400", "runner.progress=none", "runner.eval_episodes=5")
+    # 1200 episodes: the shards train for some seconds (400 took 1.5 s, and CI's Ctrl-C came after the end)
+    episodes = 1200
+    budget = ("runner.runs=4", f"runner.episodes={episodes}", "runner.progress=none", "runner.eval_episodes=5")
     reference, _ = experiment(tmp_path, "reference", *budget)
     uri = copied_store(tmp_path / "m.db")
     cmd = [os.path.join(os.path.dirname(sys.executable), "rl-lab"), *budget, "runner.shards=2", f"tracking.uri={uri}",
@@ -203,7 +205,7 @@ def test_ctrl_c_checkpoints_every_shard_and_the_same_command_resumes_to_the_same
     while len(children) < 3 and time.monotonic() < deadline:
         time.sleep(0.5)
         children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
-    time.sleep(1.5)  # let the shards get into training before the Ctrl-C
+    time.sleep(1.0)  # let the shards get into training before the Ctrl-C
     # the shards, forked from the command; its other child is the MLflow writer (rl_lab.mlflow_writer)
     shards = [pid for pid in children if b"mlflow_writer" not in Path(f"/proc/{pid}/cmdline").read_bytes()]
     assert len(children) == 3 and len(shards) == 2, "".join(lines)
@@ -217,7 +219,7 @@ def test_ctrl_c_checkpoints_every_shard_and_the_same_command_resumes_to_the_same
     experiment_id = client.get_experiment_by_name("rl-lab").experiment_id
     assert {r.info.status for r in client.search_runs([experiment_id])} == {"KILLED"}
     saved = ckpt.load_latest(tmp_path / "out")["runner"]
-    assert len(saved["shards"]) == 2 and saved["episodes_R"].min() < 400  # stopped mid-training
+    assert len(saved["shards"]) == 2 and saved["episodes_R"].min() < episodes  # stopped mid-training
     again = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert again.returncode == 0, again.stderr[-3000:]
     assert "resuming" in again.stdout + again.stderr
@@ -226,4 +228,4 @@ def test_ctrl_c_checkpoints_every_shard_and_the_same_command_resumes_to_the_same
     assert len(runs) == 5 and {r.info.status for r in runs} == {"FINISHED"}
     for child in [r for r in runs if "mlflow.parentRunId" in r.data.tags]:
         steps = [m.step for m in client.get_metric_history(child.info.run_id, "episode_return")]
-        assert sorted(steps) == list(range(400))  # every episode once
+        assert sorted(steps) == list(range(episodes))  # every episode once
