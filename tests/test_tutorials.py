@@ -15,87 +15,30 @@ working directory. That dir is all they write to: the commands use rl-lab's defa
 ``outputs/mlflow.db`` in the working dir (a copy of an empty store is put there first), its
 artifacts beside it, and the sweep dirs the commands name. ``<!-- test: skip (why) -->`` marks a
 block that is not run (a server, say); every ``bash`` block of a tutorial carries one or the other,
-so no command on the pages goes untested by accident. Blocks are found by their title.
+so no command on the pages goes untested by accident. Blocks are found by their title. The parser
+and runner are in tests/doc_commands.py, shared with the plugin guide's test (tests/test_plugins.py).
 """
 
 from __future__ import annotations
 
-import os
 import re
-import shlex
-import subprocess
-import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
 import yaml
 from mlflow.tracking import MlflowClient
 
-from tests.conftest import REPO, copied_store
+from tests import doc_commands
+from tests.conftest import REPO
+from tests.doc_commands import PROGRAMS, Block, page_dir, run_block
 
 TUTORIALS = REPO / "docs" / "tutorials"
 PAGES = ("ppo-vs-dqn.md", "tune-with-optuna.md")
-BLOCK = re.compile(r"(?:^<!-- test:(?P<spec>.*?)-->\n)?^```(?P<info>[^\n]*)\n(?P<body>.*?)^```$", re.M | re.S)
-TITLE = re.compile(r'title="([^"]+)"')
-PROGRAMS = ("rl-lab", "rl-lab-compare")
 AGENTS = ("cartpole_ppo", "cartpole_a2c", "cartpole_reinforce", "cartpole_dqn")
 
 
-@dataclass
-class Block:
-    title: str
-    commands: list[list[str]]  # each as the page writes it, split like a shell would
-    overrides: list[str] | None  # None: skipped
-    spec: str | None
-
-
-def commands_of(body: str) -> list[list[str]]:
-    joined = re.sub(r"\\\n", " ", body)
-    return [argv for argv in (shlex.split(line, comments=True) for line in joined.splitlines()) if argv]
-
-
 def blocks(page: str) -> dict[str, Block]:
-    found = {}
-    for m in BLOCK.finditer((TUTORIALS / page).read_text()):
-        info, spec = m["info"].strip(), m["spec"]
-        if not info.startswith("bash"):
-            assert spec is None, f"{page}: a test comment before a ```{info} block"
-            continue
-        title = TITLE.search(info)
-        assert title, f"{page}: a bash block with no title: {m['body'][:80]!r}"
-        assert spec is not None, f"{page}: block {title[1]!r} has no <!-- test: ... --> comment"
-        assert title[1] not in found, f"{page}: two blocks titled {title[1]!r}"
-        skipped = spec.strip().startswith("skip")
-        if skipped:
-            assert re.fullmatch(r"skip \(.+\)", spec.strip()), f"{page}: {title[1]!r}: skip needs its reason"
-        found[title[1]] = Block(title[1], commands_of(m["body"]), None if skipped else shlex.split(spec), spec)
-    return found
-
-
-def run_block(block: Block, cwd: Path) -> list[subprocess.CompletedProcess]:
-    """The block's commands with its test overrides, each through the venv's console script."""
-    procs = []
-    env = {**os.environ, "HYDRA_FULL_ERROR": "0"}
-    for argv in block.commands:
-        assert argv[0] in PROGRAMS, f"{block.title!r}: {argv[0]} is not one of {PROGRAMS}"
-        exe = Path(sys.executable).with_name(argv[0])
-        start = time.perf_counter()
-        proc = subprocess.run([str(exe), *argv[1:], *block.overrides], cwd=cwd, capture_output=True, text=True,
-                              timeout=600, env=env)
-        proc.wall_s = time.perf_counter() - start
-        assert proc.returncode == 0, (f"{block.title!r}: {shlex.join(argv + block.overrides)}\n"
-                                      + proc.stdout[-3000:] + proc.stderr[-3000:])
-        print(f"{proc.wall_s:6.1f} s  {block.title}: {shlex.join(argv)}")  # shown with -s or on failure
-        procs.append(proc)
-    return procs
-
-
-def page_dir(tmp_path_factory, name: str) -> Path:
-    tmp = tmp_path_factory.mktemp(name)
-    copied_store(tmp / "outputs" / "mlflow.db")  # rl-lab's default store, made already (about 4 s saved)
-    return tmp
+    return doc_commands.blocks(TUTORIALS / page)
 
 
 def parents(client: MlflowClient) -> list:
