@@ -1,10 +1,16 @@
-"""Plugins end to end: the guide's own snippets as an installed package, broken and clashing plugins.
+"""Plugins end to end: the guide's own snippets as an installed package, its commands, broken and clashing plugins.
 
 Each throwaway plugin is really built and installed by pip (a wheel with its
 dist-info and entry points), but into a folder under ``tmp_path`` that the
 ``rl-lab`` subprocesses get on ``PYTHONPATH``, not into the shared venv:
 nothing has to be uninstalled afterwards, a crashed test leaves nothing
 behind, and a test run next to this one never sees a broken plugin.
+
+The guide's commands are its own ``bash`` blocks, run as the page writes them with the
+overrides of the ``<!-- test: ... -->`` comment before each (``tests/doc_commands.py``, the
+tutorials' convention), in one working dir with rl-lab's default store, and with the plugin
+on ``PYTHONPATH`` in place of the page's ``pip install -e`` (that block is marked skip). The
+page's ``src/my_nets/q.py`` is installed with the plugin, so section 9's network is importable.
 """
 
 from __future__ import annotations
@@ -18,20 +24,24 @@ import textwrap
 from pathlib import Path
 
 import pytest
+import numpy as np
+import pandas as pd
+import torch
 from mlflow.tracking import MlflowClient
 from tests.conftest import copied_store
+from tests.doc_commands import blocks, fences, page_dir, run_block
 
 REPO = Path(__file__).resolve().parents[1]
 GUIDE = REPO / "docs" / "writing-a-plugin.md"
 # a fenced block whose first line is `# file: <path>` is a file of the guide's plugin
-FENCE = re.compile(r"^```[\w-]*\n(.*?)^```$", re.M | re.S)
 FILE_MARK = re.compile(r"# file: (\S+)")
+GUIDE_PROGRAMS = ("rl-lab", "rl-lab-info")  # what the guide's run blocks may call
 
 
 def guide_files() -> dict[str, str]:
     files = {}
-    for block in FENCE.findall(GUIDE.read_text()):
-        first, _, body = block.partition("\n")
+    for fence in fences(GUIDE):
+        first, _, body = fence["body"].partition("\n")
         mark = FILE_MARK.fullmatch(first.strip())
         if mark:
             assert mark.group(1) not in files, f"the guide writes {mark.group(1)} twice"
@@ -58,12 +68,16 @@ def pip_install(package: Path, site: Path) -> Path:
     return site
 
 
-def run(exe: str, *args: str, sites: list[Path], cwd: Path) -> subprocess.CompletedProcess:
-    """An rl-lab console script with the given plugin folders installed (on its sys.path)."""
+def plugin_env(sites: list[Path]) -> dict[str, str]:
+    """The environment of a process that has the given plugin folders installed (on its sys.path)."""
     path = os.pathsep.join([*map(str, sites), os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    env = {**os.environ, "PYTHONPATH": path, "HYDRA_FULL_ERROR": "0"}
+    return {**os.environ, "PYTHONPATH": path, "HYDRA_FULL_ERROR": "0"}
+
+
+def run(exe: str, *args: str, sites: list[Path], cwd: Path) -> subprocess.CompletedProcess:
+    """An rl-lab console script with the given plugin folders installed."""
     return subprocess.run([str(Path(sys.executable).with_name(exe)), *args], cwd=cwd, capture_output=True,
-                          text=True, timeout=300, env=env)
+                          text=True, timeout=300, env=plugin_env(sites))
 
 
 def quick(*args: str) -> list[str]:
@@ -123,52 +137,121 @@ def clash_site(tmp_path_factory) -> Path:
     return pip_install(pkg, root / "site")
 
 
-def test_guide_commands_match_its_snippets():
-    text = GUIDE.read_text()
+def test_every_command_of_the_guide_is_run_or_says_why_not():
+    """Every command on the page is in a titled bash block with its test comment, so none goes
+    untested by accident; the page's other blocks are the plugin's files and its layout."""
+    for fence in fences(GUIDE):
+        info = (fence["info"].split() or [""])[0]
+        assert info in ("bash", "python", "toml", "yaml", "text"), f"a ```{fence['info']} block: {fence['body'][:80]!r}"
+        if info in ("python", "toml", "yaml"):
+            assert FILE_MARK.fullmatch(fence["body"].partition("\n")[0].strip()), fence["body"][:80]
+    found = blocks(GUIDE)
+    assert [t for t, b in found.items() if b.overrides is None] == ["Once it is installed", "Install it"]
+    for block in found.values():
+        assert block.commands, block.title
+        if block.overrides is not None:
+            assert all(argv[0] in GUIDE_PROGRAMS for argv in block.commands), block.title
+            assert all("=" in o for o in block.overrides), (block.title, block.spec)
+    # what the reader types is full size; only the tests' comments make it small
+    (train,) = found["Train it"].commands
+    assert train == ["rl-lab", "agent=sign_q", "runner.runs=5", "runner.episodes=300", "schedule.horizon=5000"]
+    assert found["Install it"].commands == [["pip", "install", "-e", "rl-lab-signq"]]
     files = guide_files()
-    assert "rl-lab agent=sign_q env=corridor" in text
     assert 'sign_q = "rl_lab_signq.agent:SignQ"' in files["pyproject.toml"]
     assert "/schema/agent/sign_q@_here_" in files["src/rl_lab_signq/conf/agent/sign_q.yaml"]
 
 
-@pytest.mark.slow  # rl-lab subprocesses end to end into MLflow, 10-15 s: make e2e
-def test_guide_plugin_agent_and_env_run_into_mlflow(guide_site, tmp_path):
-    uri = copied_store(tmp_path / "m.db")
-    proc = run("rl-lab", "agent=sign_q", "env=corridor", "runner.runs=2", "runner.episodes=5",
-               "runner.eval_episodes=2", "runner.progress=none", f"tracking.uri={uri}",
-               "runner.callbacks=[{_target_: rl_lab_signq.callbacks.LogLongEpisodes, every: 2}]",  # the guide's
-               sites=[guide_site], cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    assert "rl-lab: sign_q on corridor, 2 runs x 5 episodes" in proc.stdout
-    client = MlflowClient(uri)
-    runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
-    parents = [r for r in runs if "mlflow.parentRunId" not in r.data.tags]
-    assert len(parents) == 1 and len(runs) == 3
-    parent = parents[0]
-    children = [r for r in runs if r.data.tags.get("mlflow.parentRunId") == parent.info.run_id]
-    assert len(children) == 2
-    assert parent.data.tags["rl_lab.agent"] == "sign_q" and parent.data.tags["rl_lab.env"] == "corridor"
-    assert parent.data.params["agent.alpha"] == "0.1" and parent.data.params["env.max_steps"] == "100"
-    # reward -1 per step: each episode's return is minus its length, at most 100 steps
-    assert -100 <= parent.data.metrics["final_return_mean"] < 0
-    saved = {a.path for a in client.list_artifacts(parent.info.run_id, "agents")}
-    assert saved == {"agents/run-0.npz", "agents/run-1.npz"}
-    # the guide's callback logged at episodes 2 and 4 of the slowest run, a count of runs each time
-    logged = client.get_metric_history(parent.info.run_id, "runs_at_full_length")
-    assert sorted(m.step for m in logged) == [2, 4] and all(m.value in (0.0, 1.0, 2.0) for m in logged)
+@pytest.fixture(scope="module")
+def guide_dir(tmp_path_factory) -> Path:
+    """The working dir of the guide's commands, with rl-lab's default store (outputs/mlflow.db)."""
+    return page_dir(tmp_path_factory, "guide-commands")
 
 
-def test_guide_plugin_is_listed_with_its_package_and_config(guide_site, tmp_path):
-    proc = run("rl-lab-info", sites=[guide_site], cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr
-    rows = {tuple(line.split()[:5]) for line in proc.stdout.splitlines()}
-    assert ("agent", "sign_q", "rl-lab-signq", "0.1.0", "yes") in rows
+def run_guide_block(title: str, site: Path, cwd: Path) -> list[subprocess.CompletedProcess]:
+    return run_block(blocks(GUIDE)[title], cwd, env=plugin_env([site]), programs=GUIDE_PROGRAMS)
+
+
+def test_guide_check_commands_list_the_plugin_and_its_config(guide_site, guide_dir):
+    info, cfg, searchpath, plugins = run_guide_block("Check that rl-lab sees it", guide_site, guide_dir)
+    rows = {tuple(line.split()[:5]) for line in info.stdout.splitlines()}
+    assert ("agent", "sign_q", "rl-lab-signq", "0.1.0", "yes") in rows  # the page's comment shows this row
+    assert ("agent", "expected_sarsa", "rl-lab-signq", "0.1.0", "yes") in rows
     assert ("env", "corridor", "rl-lab-signq", "0.1.0", "yes") in rows
     assert ("agent", "tabular_q", "rl-lab", "0.1.0", "yes") in rows
-    cfg = run("rl-lab", "--cfg", "job", "agent=sign_q", "env=corridor", "env.noise=0.5", sites=[guide_site],
-              cwd=tmp_path)
-    assert cfg.returncode == 0, cfg.stderr
-    assert "name: sign_q" in cfg.stdout and "noise: 0.5" in cfg.stdout
+    assert "rl_lab_signq.agent:SignQ" in info.stdout
+    assert "name: sign_q" in cfg.stdout and "alpha: 0.1" in cfg.stdout and "gamma: 0.99" in cfg.stdout
+    assert re.search(r"rl-lab-signq\s*\|\s*pkg://rl_lab_signq.conf", searchpath.stdout), searchpath.stdout
+    assert "RlLabSignQSearchPathPlugin" in plugins.stdout
+
+
+def override(block, key: str) -> str:
+    """The value the test gives ``key`` (the last one: it wins)."""
+    return [o.split("=", 1)[1] for o in block.overrides if o.split("=", 1)[0] == key][-1]
+
+
+def summary(proc: subprocess.CompletedProcess, client: MlflowClient):
+    """The parent run, the curves and the saved-agents folder that an rl-lab summary names."""
+    run_id = re.search(r"parent run (\w+) ", proc.stdout)[1]
+    curves = pd.read_csv(re.search(r"^  curves: (\S+)$", proc.stdout, re.M)[1])
+    agents = Path(re.search(r"^  agents: (\S+) ", proc.stdout, re.M)[1])
+    return client.get_run(run_id), curves, agents
+
+
+def children(client: MlflowClient, parent) -> list:
+    return client.search_runs([parent.info.experiment_id], f"tags.mlflow.parentRunId = '{parent.info.run_id}'")
+
+
+@pytest.mark.slow  # the guide's five training commands, rl-lab processes into MLflow: 47 s on 2 shared cores (AMD EPYC)
+def test_guide_training_commands_run_into_mlflow(guide_site, guide_dir):
+    found = blocks(GUIDE)
+    client = MlflowClient(f"sqlite:///{guide_dir / 'outputs' / 'mlflow.db'}")
+
+    def ran(title):
+        (proc,) = run_guide_block(title, guide_site, guide_dir)
+        runs, episodes = int(override(found[title], "runner.runs")), int(override(found[title], "runner.episodes"))
+        parent, curves, agents = summary(proc, client)
+        assert parent.info.status == "FINISHED" and len(children(client, parent)) == runs
+        assert sorted(curves.groupby("run").size()) == [episodes] * runs  # one row per run and episode
+        return proc, parent, curves, agents
+
+    # section 6: the numpy agent on CartPole
+    proc, parent, curves, agents = ran("Train it")
+    assert "rl-lab: sign_q on cartpole, 2 runs x 20 episodes" in proc.stdout
+    assert parent.data.tags["rl_lab.agent"] == "sign_q" and parent.data.params["schedule.horizon"] == "5000"
+    assert all(eps.is_monotonic_decreasing for _, eps in curves.groupby("run")["epsilon"])  # the linear schedule
+    assert sorted(p.name for p in agents.iterdir()) == ["run-0.npz", "run-1.npz"]
+    assert np.load(agents / "run-0.npz")["q_RSA"].shape == (16, 2)  # 4 signs, 2 actions: run 0's table
+
+    # section 7: on the plugin's env; reward -1 per step, so each return is minus its length (at most 100)
+    proc, parent, curves, _ = ran("Train on the corridor")
+    assert "rl-lab: sign_q on corridor, 2 runs x 10 episodes" in proc.stdout
+    assert parent.data.tags["rl_lab.env"] == "corridor"
+    assert parent.data.params["env.max_steps"] == "100" and parent.data.params["env.noise"] == "0.02"
+    assert (curves["return"] == -curves["length"]).all() and curves["length"].max() <= 100
+    assert -100 <= parent.data.metrics["final_return_mean"] < 0
+
+    # section 9: DQN on the page's own torch module; its saved agent holds GatedQ's parameter names
+    proc, parent, _, agents = ran("DQN on your network")
+    assert "rl-lab: dqn on cartpole, 2 runs x 10 episodes" in proc.stdout
+    assert parent.data.params["agent.network._target_"] == "my_nets.q.GatedQ"
+    saved = torch.load(agents / "run-0.pt", weights_only=True)
+    assert saved["gate.weight"].shape == (32, 4) and saved["out.weight"].shape == (2, 32)  # width=32
+    assert int(saved["updates_R"]) > 0  # it trained past agent.learning_starts
+
+    # section 10: the page's callback logged at episodes 2 and 4 of the slowest run, a count of runs each time
+    proc, parent, _, agents = ran("Train with the callback")
+    assert "rl-lab: sign_q on corridor, 2 runs x 5 episodes" in proc.stdout
+    logged = client.get_metric_history(parent.info.run_id, "runs_at_full_length")
+    assert sorted(m.step for m in logged) == [2, 4] and all(m.value in (0.0, 1.0, 2.0) for m in logged)
+    assert {a.path for a in client.list_artifacts(parent.info.run_id, "agents")} == {"agents/run-0.npz",
+                                                                                      "agents/run-1.npz"}
+
+    # section 11: the torch agent on the kit, exploring with the runner's epsilon schedule
+    proc, parent, curves, _ = ran("Train expected SARSA")
+    assert "rl-lab: expected_sarsa on cartpole, 2 runs x 10 episodes" in proc.stdout
+    assert parent.data.params["schedule.horizon"] == "20000"
+    assert curves["epsilon"].between(0.0, 1.0, inclusive="right").all() and curves["epsilon"].min() < 1.0
+    assert np.isfinite(parent.data.metrics["final_return_mean"])
 
 
 @pytest.mark.slow  # an rl-lab process with checkpoints every episode: make e2e
