@@ -1,7 +1,7 @@
 """The docs' images of a page's own commands, made by running those commands.
 
-    python tools/docs_images.py quickstart    # docs/images/quickstart-learning-curve.png: about 2 min on 2 cores
-    python tools/docs_images.py ppo-vs-dqn    # docs/tutorials/images/ppo-vs-dqn-compare.png: about 4 min
+    python tools/docs_images.py quickstart    # docs/images/quickstart-learning-curve.png: about 35 s on 2 cores
+    python tools/docs_images.py ppo-vs-dqn    # docs/tutorials/images/ppo-vs-dqn-compare.png: about 2 min
     python tools/docs_images.py               # both
 
 ``quickstart``: the Quickstart's command, ``make run``, which is ``.venv/bin/rl-lab`` with no
@@ -11,9 +11,12 @@ arguments: the default experiment, tabular Q on CartPole-v1, 20 runs x 1000 epis
 ``ppo-vs-dqn``: the tutorial's two commands as ``docs/tutorials/ppo-vs-dqn.md`` writes them (its
 blocks "1. Run the sweep" and "2. Compare them on env steps"), the sweep at the size the page states
 for its outputs, ``runner.runs=4 runner.steps=20000 runner.threads=1`` (4 runs x 20,000 env steps
-per agent: the sweep took 3 min and the comparison 39 s on 2 cores, as recorded in 8999748). Its
-``compare.png`` is shown by the tutorial. The full 20-run sweep (20 runs x 100,000 env steps per
-agent, about an hour of CPU) is not what the page shows; this script does not run it.
+per agent). Its ``compare.png`` is shown by the tutorial. The full sweep (20 runs x 100,000 env
+steps per agent) is not what the page shows, and this script does not run it.
+
+At c055ace (AMD EPYC, 2 cores, 2026-12-21, a benchmark on the other core) both gave the committed
+images byte for byte and the pages' numbers: the quickstart 34.7 s, the sweep 90 s and the
+comparison 10 s.
 
 Each runs in a temporary directory (its own ``outputs/`` and MLflow store), on the code of a commit
 (``--commit``, default HEAD) checked out in a git worktree, so uncommitted work in the tree does
