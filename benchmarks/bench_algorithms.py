@@ -41,7 +41,7 @@ PAGES: dict[str, list[str]] = {
     "reinforce": ["cartpole_reinforce"],
     "a2c": ["cartpole_a2c"],
     "ppo": ["cartpole_ppo", "pendulum_ppo", "hopper_ppo"],
-    "sac": ["pendulum_sac", "hopper_sac", "dpoac_sac"],
+    "sac": ["pendulum_sac", "mountaincar_continuous_sac", "hopper_sac", "dpoac_sac"],
     "td3": ["pendulum_td3"],
 }
 
