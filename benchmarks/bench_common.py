@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+OUTPUTS = (":!benchmarks/results", ":!docs/algorithms/images")  # git pathspecs: what benchmarks write
 
 
 def machine() -> str:
@@ -19,8 +20,10 @@ def machine() -> str:
     model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
                   if line.startswith("model name")), "unknown CPU")
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout
-    changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO, capture_output=True,
-                             text=True).stdout.strip()  # a figure of uncommitted code says so
+    # a figure of uncommitted code says so; the benchmarks' own outputs (results tables, the pages'
+    # images) are not code, so a run of several presets does not mark the later ones by the earlier
+    changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no", "--", ".", *OUTPUTS], cwd=REPO,
+                             capture_output=True, text=True).stdout.strip()
     return (f"{model}, {os.cpu_count()} cores, {time.strftime('%Y-%m-%d %H:%M')}, commit {commit.strip()}"
             f"{' with uncommitted changes' if changed else ''}")
 
