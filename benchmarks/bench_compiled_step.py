@@ -10,9 +10,13 @@ generators, as rl-lab's streams are, so the function itself draws nothing.
 
 The step is three functions (act and step the env; the TD loss and gradient of a sampled
 minibatch; Adam and the target's sync), with the replay's insert between the first two.
-Three variants run, each on one torch thread: all eager; each function under
-``torch.compile(fullgraph=True)`` (Inductor's C++ on the CPU); and compiled but with Adam as
-torch's fused kernel updating the parameters in place, outside the graphs. Beside them,
+Six variants run, each on one torch thread: all eager; each function under
+``torch.compile(fullgraph=True)`` (Inductor's C++ on the CPU); compiled but with Adam as
+torch's fused kernel updating the parameters in place, outside the graphs; and the whole step as
+one graph that writes parameters, Adam's moments, the replay and the envs in place
+(:class:`OneGraph`), with Adam in it, with Adam as the fused kernel after it, and with 4 steps
+in each call (as ``lax.scan`` runs many). They take turns (``--rounds``), a share of the steps
+each, so that the machine's drifts fall on all alike. Beside them,
 in the same invocation, rl-lab's own command for the same runs on one core
 (``experiment=cartpole_dqn_article runner.threads=1 agent.workers=1``, its training loop's
 env steps/s from the summary). Printed: env steps/s of each, the compile time, and each
@@ -21,7 +25,8 @@ what the design gives rather than a port: the target network is synced every 400
 steps of a run instead of every 20th episode, and a step that only resets a sub-env is
 still written to its replay (rl-lab masks it).
 
-    python benchmarks/bench_compiled_step.py [--runs 10] [--steps 3000] [--skip-rl-lab]
+    python benchmarks/bench_compiled_step.py [--runs 10] [--steps 3000] [--rounds 5] [--skip-rl-lab]
+        [--jax /tmp/jaxvenv/bin/python ../shared/yardsticks/jax_dqn.py]
 """
 
 from __future__ import annotations
@@ -138,9 +143,8 @@ def adam_and_sync(params, grads, target, m, v, t):
 
 class Prototype:
     """R runs of the prototype; ``compiled``: its three functions each under ``torch.compile(fullgraph=True)``.
-    The replay's insert is eager (in place, one row per run), between them: a graph input written in
-    place comes back as a copy of the whole tensor. Three graphs, not one: the TD step and Adam in
-    one graph ran slower than the two apart (measured by this script's first version)."""
+    The replay's insert is eager (in place, one row per run), between them; Adam out of place makes
+    fresh parameter tensors every step. :class:`OneGraph` is the whole step as one graph instead."""
 
     def __init__(self, runs: int, compiled: bool, fused_adam: bool = False, seed: int = 0):
         wrap = (lambda f: torch.compile(f, fullgraph=True, dynamic=False)) if compiled else (lambda f: f)
@@ -207,6 +211,119 @@ class Prototype:
         return time.perf_counter() - start
 
 
+def whole_step(params, target, m, v, replay, ptr, size, state, steps, prev_done, next_start, ep_return, u,
+               step_size, bias2_sqrt):
+    """The whole env step as one function that writes its state in place: acting and CartPole's
+    step, the replay's insert (``index_copy_`` at ``ptr``), the sampled TD gradient and Adam. Adam's
+    bias corrections come in as numbers computed outside: inside the graph, Inductor recomputed
+    ``beta ** t`` in every iteration of the parameter loop, which made Adam the step's slowest kernel."""
+    obs, action, reward, new_state, term, new_steps, done, new_return = act_and_step(
+        state, steps, prev_done, next_start, ep_return, params, u)
+    at = ptr.reshape(1)
+    for buf, row in zip(replay, (obs, action, reward, new_state.to(torch.float32), term.to(torch.float32))):
+        buf.index_copy_(1, at, row[:, None])
+    size.copy_(torch.clamp(size + 1, max=CAPACITY))
+    ptr.copy_((ptr + 1) % CAPACITY)
+    _, grads = sampled_td(params, target, *replay, size, u)
+    if m is None:  # Adam outside, torch's fused kernel
+        state.copy_(new_state)
+        steps.copy_(new_steps)
+        prev_done.copy_(done)
+        ep_return.copy_(new_return)
+        return done, grads
+    for p, g, mi, vi in zip(params, grads, m, v):
+        mi.lerp_(g, 1 - BETA1)
+        vi.mul_(BETA2).addcmul_(g, g, value=1 - BETA2)
+        p.sub_(step_size * mi / (vi.sqrt() / bias2_sqrt + ADAM_EPS))
+    state.copy_(new_state)
+    steps.copy_(new_steps)
+    prev_done.copy_(done)
+    ep_return.copy_(new_return)
+    return done, None
+
+
+def whole_steps(params, target, m, v, replay, ptr, size, state, steps, prev_done, next_start, ep_return, u_K,
+                step_size_K, bias2_sqrt_K):
+    """:func:`whole_step` K times in one graph (K = ``u_K.shape[0]``), as ``lax.scan`` runs the
+    yardstick's steps: the call's own cost is paid once for K steps. Each step's done flags and
+    returns come back, ``(K, R)``."""
+    done_K, return_K = [], []
+    for k in range(u_K.shape[0]):
+        done_K.append(whole_step(params, target, m, v, replay, ptr, size, state, steps, prev_done, next_start,
+                                 ep_return, u_K[k], step_size_K[k], bias2_sqrt_K[k])[0])
+        return_K.append(ep_return.clone())
+    return torch.stack(done_K), torch.stack(return_K)
+
+
+class OneGraph(Prototype):
+    """The prototype's step as one ``torch.compile`` graph (:func:`whole_step`) that updates the
+    parameters, Adam's moments, the replay and the envs in place; the target's periodic copy, rare,
+    stays outside. Tests the premise of :class:`Prototype` that a graph input written in place comes
+    back as a whole copy: the replay's ``index_copy_`` along the slot axis compiles into a write of
+    one row per run (no loop over the buffer in Inductor's code)."""
+
+    def __init__(self, runs: int, fused_adam: bool = False, per_call: int = 1, seed: int = 0):
+        super().__init__(runs, compiled=False, fused_adam=fused_adam, seed=seed)
+        self.fused_adam, self.per_call = fused_adam, per_call
+        self.step = torch.compile(whole_step, fullgraph=True, dynamic=False)
+        self.steps_k = torch.compile(whole_steps, fullgraph=True, dynamic=False)
+        self.ptr = torch.zeros((), dtype=torch.int64)
+
+    def run(self, steps: int, block: int = 500) -> float:
+        if self.per_call > 1:
+            return self._run_k(steps, block)
+        start = time.perf_counter()
+        for first in range(0, steps, block):
+            n = min(block, steps - first)
+            u = torch.tensor(np.stack([g.random((n, 2 + BATCH)) for g in self.rngs], axis=1), dtype=torch.float32)
+            for i in range(n):
+                t = float(self.t) + 1
+                self.t += 1
+                step_size = torch.tensor(LR / (1 - BETA1 ** t))
+                bias2_sqrt = torch.tensor((1 - BETA2 ** t) ** 0.5)
+                done, grads = self.step(self.params, self.target, None if self.fused_adam else self.m, self.v,
+                                        self.replay, self.ptr, self.size, self.state, self.steps, self.prev_done,
+                                        self.next_start, self.ep_return, u[i], step_size, bias2_sqrt)
+                if grads is not None:
+                    torch._foreach_add_(self._adam_steps, 1)
+                    torch._fused_adam_(self.params, list(grads), self.m, self.v, [], self._adam_steps, lr=LR,
+                                       beta1=BETA1, beta2=BETA2, weight_decay=0.0, eps=ADAM_EPS, amsgrad=False,
+                                       maximize=False)
+                if int(t) % SYNC_EVERY == 0:
+                    for tp, p in zip(self.target, self.params):
+                        tp.copy_(p)
+                if bool(done.any()):
+                    self.returns += self.ep_return[done].tolist()
+                    self.next_start = torch.where(done[:, None], self._starts(), self.next_start)
+        self.seconds["TD loss and gradient"] += time.perf_counter() - start  # one graph: not split
+        return time.perf_counter() - start
+
+    def _run_k(self, steps: int, block: int) -> float:
+        """K steps a call (``per_call``): a run ends at most one episode within K steps (CartPole's
+        shortest episodes are longer), so the starts drawn ahead between calls suffice."""
+        K, start = self.per_call, time.perf_counter()
+        steps = max(K, steps // K * K)
+        for first in range(0, steps, block):
+            n = min(block, steps - first) // K * K
+            u = torch.tensor(np.stack([g.random((n, 2 + BATCH)) for g in self.rngs], axis=1), dtype=torch.float32)
+            for i in range(0, n, K):
+                t = float(self.t) + 1 + np.arange(K)
+                self.t += K
+                sizes = torch.tensor(LR / (1 - BETA1 ** t), dtype=torch.float32)
+                sqrt2 = torch.tensor((1 - BETA2 ** t) ** 0.5, dtype=torch.float32)
+                done_K, return_K = self.steps_k(self.params, self.target, self.m, self.v, self.replay, self.ptr,
+                                                self.size, self.state, self.steps, self.prev_done, self.next_start,
+                                                self.ep_return, u[i:i + K], sizes, sqrt2)
+                if int(t[-1]) % SYNC_EVERY == 0:
+                    for tp, p in zip(self.target, self.params):
+                        tp.copy_(p)
+                if bool(done_K.any()):
+                    self.returns += return_K[done_K].tolist()
+                    self.next_start = torch.where(done_K.any(0)[:, None], self._starts(), self.next_start)
+        self.seconds["TD loss and gradient"] += time.perf_counter() - start
+        return time.perf_counter() - start
+
+
 def rl_lab_rate(runs: int) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         proc = subprocess.run([RL_LAB, "experiment=cartpole_dqn_article", f"runner.runs={runs}", "runner.episodes=40",
@@ -222,6 +339,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--steps", type=int, default=3000, help="env steps per run, timed after a warm-up")
+    ap.add_argument("--rounds", type=int, default=5, help="turns the variants take, each a share of the steps")
     ap.add_argument("--skip-rl-lab", action="store_true")
     ap.add_argument("--jax", nargs=2, metavar=("PYTHON", "JAX_DQN_PY"),
                     help="also the JAX yardstick (../shared/yardsticks/jax_dqn.py, its own venv's python), one "
@@ -234,16 +352,31 @@ def main() -> None:
     rates = {}
     variants = {"eager": dict(compiled=False), "compiled": dict(compiled=True),
                 "compiled, Adam fused in place": dict(compiled=True, fused_adam=True)}
+    variants["one graph, in place"] = dict(compiled=True, one_graph=True)
+    variants["one graph, Adam fused in place"] = dict(compiled=True, one_graph=True, fused_adam=True)
+    variants["one graph, 4 steps a call"] = dict(compiled=True, one_graph=True, per_call=4)
+    protos, compile_s = {}, {}
     for name, how in variants.items():
-        proto = Prototype(args.runs, **how)
-        compile_s = proto.run(2)  # the first calls compile
-        proto.seconds = dict.fromkeys(PIECES, 0.0)
-        seconds = proto.run(args.steps)
-        rates[name] = args.runs * args.steps / seconds
-        extra = f", first calls {compile_s:.1f} s (compiling)" if how["compiled"] else ""
-        print(f"prototype, {name:29s} {rates[name]:9,.0f} env steps/s  ({seconds / args.steps * 1e3:.3f} ms per step"
+        how = dict(how)
+        if how.pop("one_graph", False):
+            protos[name] = OneGraph(args.runs, fused_adam=how.get("fused_adam", False), per_call=how.get("per_call", 1))
+        else:
+            protos[name] = Prototype(args.runs, **how)
+        compile_s[name] = protos[name].run(4)  # the first calls compile
+        protos[name].seconds = dict.fromkeys(PIECES, 0.0)
+    # the variants take turns, a share of the steps each round, so that a drift of the machine's
+    # speed (here up to 1.5x within minutes) falls on all of them alike
+    seconds = dict.fromkeys(variants, 0.0)
+    for _ in range(args.rounds):
+        for name, proto in protos.items():
+            seconds[name] += proto.run(args.steps // args.rounds)
+    steps = args.steps // args.rounds * args.rounds
+    for name, proto in protos.items():
+        rates[name] = args.runs * steps / seconds[name]
+        extra = f", first calls {compile_s[name]:.1f} s (compiling)" if variants[name]["compiled"] else ""
+        print(f"prototype, {name:30s} {rates[name]:9,.0f} env steps/s  ({seconds[name] / steps * 1e3:.3f} ms per step"
               f"{extra}; {len(proto.returns)} episodes, last 20 mean {np.mean(proto.returns[-20:]):.1f})")
-        print("    per step: " + ", ".join(f"{piece} {t / args.steps * 1e3:.3f} ms" for piece, t in proto.seconds.items()))
+        print("    per step: " + ", ".join(f"{piece} {t / steps * 1e3:.3f} ms" for piece, t in proto.seconds.items()))
     if args.jax:
         flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
         proc = subprocess.run([args.jax[0], args.jax[1], str(args.runs), str(args.steps)], capture_output=True, text=True,

@@ -15,10 +15,11 @@ What this module keeps to (the contract of :mod:`rl_lab.batched`, with one chang
   eager kernels; tests hold one compiled update to the eager one within a stated tolerance,
   and ``benchmarks/bench_compile.py`` holds the compiled path's summary inside the eager path's
   confidence interval. ``benchmarks/digests.json`` keeps the eager path's digests.
-* *Only the arithmetic is a graph.* Parameters, optimizer state and the replay stay tensors
-  updated in place outside it: a graph input written in place comes back as a copy, which for
-  the replay would be the whole buffer (``benchmarks/bench_compiled_step.py`` measured it). The
-  one input a graph writes is the gradient buffer, once and whole.
+* *Only the update's arithmetic is a graph.* Parameters, optimizer state (torch's fused Adam)
+  and the replay stay outside it; the one input the graph writes is the gradient buffer, once and
+  whole. (``benchmarks/bench_compiled_step.py`` measures the next design: the whole env step as
+  one graph, which writes parameters, moments and the replay in place, the replay's insert as
+  an ``index_copy_`` of one row per run, not a copy of the buffer.)
 * *Compiled once per shape, cached on disk.* Inductor's caches go to ``outputs/compile_cache``
   of the directory rl-lab was started in (``TORCHINDUCTOR_CACHE_DIR`` set by the user wins), so a
   second experiment of the same shapes loads its kernels instead of compiling them; a change of
