@@ -225,21 +225,16 @@ def whole_step(params, target, m, v, replay, ptr, size, state, steps, prev_done,
     size.copy_(torch.clamp(size + 1, max=CAPACITY))
     ptr.copy_((ptr + 1) % CAPACITY)
     _, grads = sampled_td(params, target, *replay, size, u)
-    if m is None:  # Adam outside, torch's fused kernel
-        state.copy_(new_state)
-        steps.copy_(new_steps)
-        prev_done.copy_(done)
-        ep_return.copy_(new_return)
-        return done, grads
-    for p, g, mi, vi in zip(params, grads, m, v):
-        mi.lerp_(g, 1 - BETA1)
-        vi.mul_(BETA2).addcmul_(g, g, value=1 - BETA2)
-        p.sub_(step_size * mi / (vi.sqrt() / bias2_sqrt + ADAM_EPS))
+    if m is not None:  # Adam in the graph; m None: the gradients go back to torch's fused kernel after it
+        for p, g, mi, vi in zip(params, grads, m, v):
+            mi.lerp_(g, 1 - BETA1)
+            vi.mul_(BETA2).addcmul_(g, g, value=1 - BETA2)
+            p.sub_(step_size * mi / (vi.sqrt() / bias2_sqrt + ADAM_EPS))
     state.copy_(new_state)
     steps.copy_(new_steps)
     prev_done.copy_(done)
     ep_return.copy_(new_return)
-    return done, None
+    return done, (grads if m is None else None)
 
 
 def whole_steps(params, target, m, v, replay, ptr, size, state, steps, prev_done, next_start, ep_return, u_K,
@@ -258,9 +253,8 @@ def whole_steps(params, target, m, v, replay, ptr, size, state, steps, prev_done
 class OneGraph(Prototype):
     """The prototype's step as one ``torch.compile`` graph (:func:`whole_step`) that updates the
     parameters, Adam's moments, the replay and the envs in place; the target's periodic copy, rare,
-    stays outside. Tests the premise of :class:`Prototype` that a graph input written in place comes
-    back as a whole copy: the replay's ``index_copy_`` along the slot axis compiles into a write of
-    one row per run (no loop over the buffer in Inductor's code)."""
+    stays outside. The replay's ``index_copy_`` along the slot axis compiles into a write of one row
+    per run, not a copy of the buffer (Inductor's code has no loop over it)."""
 
     def __init__(self, runs: int, fused_adam: bool = False, per_call: int = 1, seed: int = 0):
         super().__init__(runs, compiled=False, fused_adam=fused_adam, seed=seed)
@@ -295,7 +289,6 @@ class OneGraph(Prototype):
                 if bool(done.any()):
                     self.returns += self.ep_return[done].tolist()
                     self.next_start = torch.where(done[:, None], self._starts(), self.next_start)
-        self.seconds["TD loss and gradient"] += time.perf_counter() - start  # one graph: not split
         return time.perf_counter() - start
 
     def _run_k(self, steps: int, block: int) -> float:
@@ -320,7 +313,6 @@ class OneGraph(Prototype):
                 if bool(done_K.any()):
                     self.returns += return_K[done_K].tolist()
                     self.next_start = torch.where(done_K.any(0)[:, None], self._starts(), self.next_start)
-        self.seconds["TD loss and gradient"] += time.perf_counter() - start
         return time.perf_counter() - start
 
 
@@ -376,7 +368,8 @@ def main() -> None:
         extra = f", first calls {compile_s[name]:.1f} s (compiling)" if variants[name]["compiled"] else ""
         print(f"prototype, {name:30s} {rates[name]:9,.0f} env steps/s  ({seconds[name] / steps * 1e3:.3f} ms per step"
               f"{extra}; {len(proto.returns)} episodes, last 20 mean {np.mean(proto.returns[-20:]):.1f})")
-        print("    per step: " + ", ".join(f"{piece} {t / steps * 1e3:.3f} ms" for piece, t in proto.seconds.items()))
+        if not isinstance(proto, OneGraph):  # one graph's step is not split into pieces
+            print("    per step: " + ", ".join(f"{piece} {t / steps * 1e3:.3f} ms" for piece, t in proto.seconds.items()))
     if args.jax:
         flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
         proc = subprocess.run([args.jax[0], args.jax[1], str(args.runs), str(args.steps)], capture_output=True, text=True,

@@ -43,6 +43,9 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_common import machine, remove_worktree, worktree  # noqa: E402
 
+sys.path.insert(0, str(REPO))
+from tests.doc_commands import blocks  # noqa: E402  (the test stack: make install-test)
+
 TUTORIAL = REPO / "docs" / "tutorials" / "ppo-vs-dqn.md"
 # the size of the tutorial's shown outputs, typed after the sweep's command (the page's caption says so)
 SMALLER_SWEEP = ["runner.runs=4", "runner.steps=20000", "runner.threads=1"]
@@ -51,10 +54,9 @@ IMAGES = {"quickstart": REPO / "docs" / "images" / "quickstart-learning-curve.pn
 
 
 def page_command(page: Path, title: str) -> list[str]:
-    """The one command of the page's ```bash block titled ``title``, split like a shell would."""
-    m = re.search(rf'^```bash title="{re.escape(title)}"\n(.*?)^```$', page.read_text(), re.M | re.S)
-    assert m, f"{page.relative_to(REPO)}: no bash block titled {title!r}"
-    (argv,) = [a for a in (shlex.split(line, comments=True) for line in m[1].replace("\\\n", " ").splitlines()) if a]
+    """The one command of the page's ```bash block titled ``title``, read by the tests' own parser
+    (tests/doc_commands.py: so the image comes from the command the tests run)."""
+    (argv,) = blocks(page)[title].commands
     return argv
 
 
