@@ -593,8 +593,8 @@ class DQNConfig(OffPolicyConfig):
     # processes sharing the gradient step, each with its share of the runs (rl_lab/batched/workers.py);
     # null: the job's threads (a lone CLI job: all cores) with >= 4 runs each, on CPU; 1: this process only
     workers: Optional[int] = field(None, ge=1)
-    # experimental: the update's arithmetic as one torch.compile graph (rl_lab/batched/compiled.py; needs g++), equal
-    # to the eager path within float tolerance, not bit for bit; not yet faster (benchmarks/bench_compile.py)
+    # torch.compile (needs g++): on CartPole the whole env step as one graph (rl_lab/batched/fused.py), elsewhere the
+    # update's arithmetic (rl_lab/batched/compiled.py); equal to the eager path within float tolerance, not bit for bit
     compile: bool = False
 
     def network_spec(self) -> dict[str, Any]:

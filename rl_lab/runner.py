@@ -118,15 +118,20 @@ class Training:
         self._settled_R: Optional[np.ndarray] = None
 
     def __call__(self, obs_RO: np.ndarray, runner: "Runner") -> tuple[np.ndarray, np.ndarray]:
+        epsilon_R = self.epsilon(runner)
+        return self.agent.act(obs_RO, epsilon_R), epsilon_R
+
+    def epsilon(self, runner: "Runner") -> np.ndarray:
+        """Every run's epsilon for this step (NaN for an agent that explores through its policy)."""
         if not self.uses_epsilon:
-            return self.agent.act(obs_RO, self.no_epsilon_R), self.no_epsilon_R
+            return self.no_epsilon_R
         epsilon_R = self._settled_R
         if epsilon_R is None:
             n_R = runner.episodes_R if self.by_episode else runner.steps_R
             epsilon_R = self.schedule(n_R)
             if self._settled_from is not None and np.minimum.reduce(n_R) >= self._settled_from:
                 self._settled_R = epsilon_R
-        return self.agent.act(obs_RO, epsilon_R), epsilon_R
+        return epsilon_R
 
     def all_envs(self, obs_REO: np.ndarray, runner: "Runner") -> tuple[np.ndarray, np.ndarray] | None:
         """Every env's action ``(R, E)`` in one call and the (one) epsilon, for an agent that
@@ -224,6 +229,9 @@ class Runner:
         self.live_R = np.ones(runs, dtype=bool)  # run still has budget left
         self.autoreset_N = np.zeros(n_envs, dtype=bool)  # the next step only resets that sub-env
         self.learning_R = np.ones(runs, dtype=bool)  # false: the run plays on without learning (early stop)
+        # agent.compile=true on an env with tensor physics: the whole step as one compiled call
+        fused = isinstance(self.acting, Training) and self.envs_per_run == 1
+        self._fused = agent.fused_step(env) if fused else None
         self.vector_steps = 0
         self.elapsed_s = 0.0  # training time before a resume
         self._start: Optional[float] = None
@@ -261,6 +269,8 @@ class Runner:
 
         A group's rows are basic slices of the sub-env axis (``slice(e, None, E)``: views, no
         copies), which is what keeps the step's own Python small next to the agent's and the env's."""
+        if self._fused is not None and self._fused.takes(self.live_R & self.learning_R):
+            return self._fused_step()
         E = self.envs_per_run
         obs_NO = self.obs_NO
         obs_G = self._groups(obs_NO) if E > 1 else None  # each group's observations, for acting and learning
@@ -297,6 +307,26 @@ class Runner:
         if self.callbacks.per_step:
             self.callbacks.on_step(self)
 
+    def _fused_step(self) -> None:
+        """:meth:`_step` as the agent's one compiled call (``agent.compile=true``,
+        :mod:`rl_lab.batched.fused`): acting, the env's step and learning happen inside it, from
+        the same masks; the episode accounting and the callbacks are :meth:`_step`'s."""
+        epsilon_R = self.acting.epsilon(self)
+        fresh_N = ~self.autoreset_N
+        obs_NO = self.obs_NO
+        next_obs_NO, reward_N, term_N, trunc_N = self._fused.step(obs_NO, epsilon_R,
+                                                                  self.live_R & fresh_N & self.learning_R)
+        self.vector_steps += 1
+        self.autoreset_N = term_N | trunc_N
+        self.obs_NO = next_obs_NO
+        ended: list[tuple[np.ndarray, np.ndarray]] = []
+        self._group(0, obs_NO, None, reward_N, next_obs_NO, term_N, trunc_N, fresh_N, self.autoreset_N, epsilon_R,
+                    self._fused.settle, ended)
+        if ended:
+            self.callbacks.on_episodes(self, *(np.concatenate(parts) for parts in zip(*ended)))
+        if self.callbacks.per_step:
+            self.callbacks.on_step(self)
+
     def _groups(self, x_N: np.ndarray) -> list[np.ndarray]:
         """Each env group's rows of ``x_N``: views (``slice(e, None, E)``), the array itself for E = 1."""
         return [x_N] if self.envs_per_run == 1 else [x_N[group] for group in self._group_slices]
@@ -308,13 +338,16 @@ class Runner:
         return np.clip(action_RE.reshape(-1, *self._box.shape), self._box.low, self._box.high)
 
     def _group(self, e: int, obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, fresh_R, over_R,
-               epsilon_R, learn: bool, ended: list) -> np.ndarray:
-        """Env e of every run (``over_R``: terminated or truncated): learn (if ``learn``), count,
-        end episodes (appended to ``ended`` as (runs, episodes)); returns the mask of its transitions."""
+               epsilon_R, learn: bool | Callable[[], None], ended: list) -> np.ndarray:
+        """Env e of every run (``over_R``: terminated or truncated): learn (if ``learn``; a callable:
+        a fused step's ``settle``, which learned already), count, end episodes (appended to ``ended``
+        as (runs, episodes)); returns the mask of its transitions."""
         mask_R = self.live_R & fresh_R  # an autoreset step or a run past its budget is no transition
-        if learn:
+        if learn is True:
             self._learn(Transitions(obs_RO, action_R, reward_R, next_obs_RO, term_R, trunc_R, mask_R & self.learning_R,
                                     epsilon_R))
+        elif learn:
+            self._learn(None, learn)
         group = self._group_slices[e]
         ep_return_R = self.ep_return_N[group]  # views: updated in place, only where mask_R
         np.add(ep_return_R, reward_R, out=ep_return_R, where=mask_R)
@@ -357,9 +390,13 @@ class Runner:
             self.agent.end_episodes(done_R)
         return k, e
 
-    def _learn(self, batch: Transitions) -> None:
+    def _learn(self, batch: Transitions | None, learn: Callable[..., None] | None = None) -> None:
+        """``agent.learn(batch)`` (or ``learn()``), a divergence it raises handled by ``runner.on_divergence``."""
         try:
-            self.agent.learn(batch)
+            if learn is None:
+                self.agent.learn(batch)
+            else:
+                learn()
         except DivergenceError as exc:
             # the agent knows the runs, the runner knows their episodes
             err = exc if exc.episodes is not None else DivergenceError(exc.runs, exc.quantity, self.episodes_R[exc.runs])

@@ -36,6 +36,7 @@ from rl_lab.agents.base import (DivergenceError, Transitions, UniformStreams, ch
                                 require_discrete)
 from rl_lab.agents.networks import NetworkError, q_network
 from rl_lab.agents.value_based import epsilon_greedy
+from rl_lab.batched.fused import FusedDQNStep
 from rl_lab.batched.regression import TDStep
 from rl_lab.batched.stacked import stack_module
 from rl_lab.batched.workers import SharedStep, share_for_workers
@@ -187,6 +188,9 @@ class DQN(OffPolicyAgent):
         if self.cfg.target_update == "episodes":  # the article syncs after every 20th episode of the run
             sync_(self.target, self.online, self.cfg.tau, done_R & (self.episodes_R % self.cfg.target_every == 0))
         check_finite(self.online, done_R, "dqn weights")
+
+    def fused_step(self, env: Any) -> FusedDQNStep | None:
+        return FusedDQNStep.build(self, env) if self.cfg.compile else None  # the whole step as one graph
 
     def close(self) -> None:
         """Stops the update helpers (``agent.workers``); the agent still acts afterwards."""

@@ -17,9 +17,8 @@ What this module keeps to (the contract of :mod:`rl_lab.batched`, with one chang
   confidence interval. ``benchmarks/digests.json`` keeps the eager path's digests.
 * *Only the update's arithmetic is a graph.* Parameters, optimizer state (torch's fused Adam)
   and the replay stay outside it; the one input the graph writes is the gradient buffer, once and
-  whole. (``benchmarks/bench_compiled_step.py`` measures the next design: the whole env step as
-  one graph, which writes parameters, moments and the replay in place, the replay's insert as
-  an ``index_copy_`` of one row per run, not a copy of the buffer.)
+  whole. On an env with tensor physics (CartPole) :mod:`rl_lab.batched.fused` takes the whole
+  env step as one graph instead, which writes parameters, moments, the env and the replay in place.
 * *Compiled once per shape, cached on disk.* Inductor's caches go to ``outputs/compile_cache``
   of the directory rl-lab was started in (``TORCHINDUCTOR_CACHE_DIR`` set by the user wins), so a
   second experiment of the same shapes loads its kernels instead of compiling them; a change of

@@ -96,6 +96,12 @@ class TDStep:
             setattr(self, name, tensors[name])
         self.per_w, self.per_td = (tensors.get(name) for name in self.PER_TENSORS)  # None without agent.prioritized
 
+    def uncompiled(self) -> None:
+        """The update's arithmetic eager again: where a fused step (:mod:`rl_lab.batched.fused`)
+        has taken the whole step, the steps it leaves to the eager path are few-run ones, where the
+        eager arithmetic is the faster."""
+        self.__dict__.pop("_regress", None)
+
     def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None,
                weights: torch.Tensor | None = None, discount: torch.Tensor | None = None) -> torch.Tensor:
         """Per-run mean losses on minibatches ``(n, B, ...)``; fills the gradient rows of

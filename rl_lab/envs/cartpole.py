@@ -178,6 +178,51 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
             terminated.append(abs(x) > x_max or abs(theta) > theta_max)  # NaN: both false, as in the arrays
         return np.array(rows).T, np.array(terminated)
 
+    # ------------------------------------------------------------ as tensors (rl_lab.batched.fused)
+    def draw_resets(self, starts_4N: np.ndarray) -> None:
+        """Before :meth:`step_tensors`: the start states of the sub-envs whose next step resets them,
+        into their columns of ``starts_4N``; the same draws, from the same generators, as :meth:`step`
+        makes for them (a step draws nothing else, so drawing before the physics changes no number)."""
+        resetting = self.prev_done.nonzero()[0]
+        if resetting.size:
+            starts_4N[:, resetting] = self._draw_starts(resetting)
+
+    def step_tensors(self, state, steps, prev_done, starts, action):
+        """:meth:`step` as torch operations, for a step traced into one ``torch.compile`` graph
+        (``agent.compile=true``): ``state`` ``(4, N)`` float64, ``steps`` and ``prev_done`` are
+        tensors sharing this env's own arrays (``torch.from_numpy``), written in place; ``starts``
+        the resetting sub-envs' starts (:meth:`draw_resets`); ``action`` ``(N,)`` int64. Returns
+        the observations ``(N, 4)`` float32, rewards, terminations and truncations. Gymnasium's
+        expressions in float64, as :meth:`_physics_arrays`; Inductor's vectorised ``cos``/``sin``
+        may round the last bit otherwise than the C library (tests/test_fused.py bounds it)."""
+        import torch  # only the compiled path needs it
+
+        g, mp, tm, length, pml, tau, x_max, theta_max, force_mag = self._row_constants
+        x, x_dot, theta, theta_dot = state.unbind(0)
+        force = torch.where(action == 1, force_mag, -force_mag).to(state.dtype)
+        costheta, sintheta = torch.cos(theta), torch.sin(theta)
+        temp = (force + pml * theta_dot.square() * sintheta) / tm
+        thetaacc = (g * sintheta - costheta * temp) / (length * (4.0 / 3.0 - mp * costheta.square() / tm))
+        xacc = temp - pml * thetaacc * costheta / tm
+        if self.kinematics_integrator == "euler":
+            stepped = torch.stack([x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot,
+                                   theta_dot + tau * thetaacc])
+        else:  # semi-implicit euler
+            x_dot = x_dot + tau * xacc
+            theta_dot = theta_dot + tau * thetaacc
+            stepped = torch.stack([x + tau * x_dot, x_dot, theta + tau * theta_dot, theta_dot])
+        terminated = (stepped[0].abs() > x_max) | (stepped[2].abs() > theta_max)
+        new_steps = steps + 1
+        truncated = new_steps >= self.max_episode_steps
+        reward = -terminated.to(torch.float32) if self._sutton_barto_reward else torch.ones_like(stepped[0], dtype=torch.float32)
+        # next-step autoreset: the sub-envs done last step start their next episode instead
+        state.copy_(torch.where(prev_done, starts, stepped))
+        steps.copy_(torch.where(prev_done, 0, new_steps))
+        reward = torch.where(prev_done, 0.0, reward)
+        terminated, truncated = terminated & ~prev_done, truncated & ~prev_done
+        prev_done.copy_(terminated | truncated)
+        return state.t().to(torch.float32), reward, terminated, truncated
+
     def side_by_side(self, seeds: Sequence[int], episodes: int) -> tuple["PerRunCartPoleVectorEnv", np.ndarray]:
         """A new env of ``len(seeds) * episodes`` sub-envs, sub-env ``k * episodes + m`` at the
         start of episode m of a sub-env reset with ``seeds[k]``, and its observations.

@@ -1,0 +1,218 @@
+"""The whole env step as one compiled graph: ``agent.compile=true`` on an env with tensor physics.
+
+Where the env can step as torch operations (``env.step_tensors``: CartPole) and the agent can
+write its step as tensors (``agent.fused_step``: DQN with a plain ReLU MLP), the runner hands a
+step to one call of one ``torch.compile(fullgraph=True)`` graph: the epsilon-greedy action, the
+env's physics and autoreset, the replay's insert, the minibatch's gather, the TD loss and its
+gradient, and Adam. The step's own Python (a few dozen array calls of the eager path, each with
+its fixed cost) is gone, and Inductor fuses the elementwise work between the products.
+
+What it keeps to (the contract of :mod:`rl_lab.batched`, and :mod:`rl_lab.batched.compiled`'s):
+
+* *The eager path's state, in place.* The graph reads and writes the very arrays the eager path
+  keeps: the env's ``state``, ``steps`` and ``prev_done``, the replay's arrays and positions
+  (through ``torch.from_numpy`` views), the agent's flat parameters and Adam's moments. So
+  checkpoints, evaluation, callbacks and every other reader see nothing new, and a run resumes
+  on either path from a checkpoint of either.
+* *The eager path's draws.* Every random number comes from the same per-run streams, drawn
+  outside the graph in the same order and at the same calls as on the eager path (the
+  exploration uniforms, the minibatch uniforms, each resetting sub-env's start state). The two
+  paths therefore differ only in float rounding: the same seed on the same path repeats itself
+  bit for bit, and between paths tests/test_fused.py bounds the difference.
+* *Only what it computes exactly as the eager path would, up to rounding.* A configuration the
+  graph does not cover (prioritized or n-step replay, another network, several updates a step)
+  keeps the eager step with its update compiled, and says why, once.
+
+The graph computes every run, the finished ones masked. So it takes the steps while more than
+half the runs learn (:meth:`FusedDQNStep.takes`), and the tail of an experiment, a few runs still
+live, goes back to the eager step, whose update computes the live runs only.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable
+
+import numpy as np
+import torch
+
+from rl_lab.batched.compiled import compile_step
+from rl_lab.batched.numerics import flush_denormals
+from rl_lab.kit.target import sync_
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------ pieces traced into a graph
+def replay_insert_(fields: dict[str, torch.Tensor], pos: torch.Tensor, size: torch.Tensor, learn: torch.Tensor,
+                   rows: dict[str, torch.Tensor]) -> None:
+    """Stores row k of each of ``rows`` at slot ``pos[k]`` of run k's ring, for the runs in
+    ``learn`` (:meth:`rl_lab.kit.replay.ReplayBuffer.add`, in place). A run that does not store
+    writes its slot's own value back: one ``index_copy_`` of R rows per field, which Inductor
+    compiles to R row writes, not a copy of the buffer."""
+    R, C = fields["reward"].shape
+    at = torch.arange(R, device=pos.device) * C + pos
+    for name, row in rows.items():
+        flat = fields[name].view(R * C, *fields[name].shape[2:])
+        keep = learn.view(R, *[1] * (row.dim() - 1))
+        flat.index_copy_(0, at, torch.where(keep, row.to(flat.dtype), flat[at]))
+    pos.copy_(torch.where(learn, (pos + 1) % C, pos))
+    size.copy_(torch.where(learn, torch.clamp(size + 1, max=C), size))
+
+
+def replay_gather(fields: dict[str, torch.Tensor], size: torch.Tensor, u_RB: torch.Tensor) -> dict[str, torch.Tensor]:
+    """A uniform minibatch of each run's filled slots, ``int(u size)`` of the uniforms ``u_RB``
+    (:meth:`rl_lab.kit.replay.ReplayBuffer.slots`, float64 as there), each field ``(R, B, ...)``."""
+    R, C = fields["reward"].shape
+    n = torch.clamp(size, min=1)[:, None]
+    slots = torch.minimum((u_RB * n).to(torch.int64), n - 1)
+    at = torch.arange(R, device=size.device)[:, None] * C + slots
+    return {name: t.view(R * C, *t.shape[2:])[at] for name, t in fields.items() if name != "ended"}
+
+
+def adam_rows_(params: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+               step_R: torch.Tensor, step_size_R: torch.Tensor, bias2_sqrt_R: torch.Tensor, *,
+               betas: tuple[float, float], eps: float) -> None:
+    """One Adam step of the rows ``step_R`` of ``(R, P)`` tensors, in place (torch's single-tensor
+    Adam's operations, :class:`rl_lab.batched.stacked.StackedAdam`); the others keep theirs. The bias
+    corrections come in per run, computed outside: traced, ``beta ** t`` was recomputed in every
+    iteration of the parameter loop, which made Adam the step's slowest kernel
+    (benchmarks/bench_compiled_step.py)."""
+    b1, b2 = betas
+    keep = step_R[:, None]
+    m = torch.lerp(exp_avg, grad, 1 - b1)
+    v = exp_avg_sq * b2 + (1 - b2) * grad * grad
+    p = params - step_size_R[:, None] * (m / (v.sqrt() / bias2_sqrt_R[:, None] + eps))
+    exp_avg.copy_(torch.where(keep, m, exp_avg))
+    exp_avg_sq.copy_(torch.where(keep, v, exp_avg_sq))
+    params.copy_(torch.where(keep, p, params))
+
+
+def bias_corrections(lr_R: np.ndarray, t_R: np.ndarray, betas: tuple[float, float]) -> tuple[torch.Tensor, torch.Tensor]:
+    """Adam's step sizes ``lr / (1 - beta1^t)`` and ``sqrt(1 - beta2^t)`` per run, as float32
+    tensors (a run that has not stepped yet counts as t = 1: masked, but finite)."""
+    t = np.maximum(np.asarray(t_R, dtype=np.float64), 1.0)
+    b1, b2 = betas
+    step_size = np.asarray(lr_R, dtype=np.float64) / (1 - b1 ** t)
+    return (torch.from_numpy(step_size.astype(np.float32)), torch.from_numpy(np.sqrt(1 - b2 ** t).astype(np.float32)))
+
+
+def tensor(x: np.ndarray) -> torch.Tensor:
+    """A small per-step array as a tensor of its own (a schedule's output may be read-only)."""
+    return torch.from_numpy(np.array(x))
+
+
+# ------------------------------------------------------------------ DQN
+class FusedDQNStep:
+    """DQN's whole step on a tensor-physics env (see the module docstring). ``step`` takes the
+    runner's observations, epsilons and the runs whose transition is learned from (live, not an
+    autoreset step, still learning) and returns the env's ``(obs, reward, terminated, truncated)``
+    as numpy; :meth:`settle` then records the losses and raises the step's divergence, if any, where
+    the runner catches an agent's."""
+
+    @classmethod
+    def build(cls, agent: Any, env: Any) -> "FusedDQNStep | None":
+        """The fused step of ``agent`` on ``env``, or None (and why, logged once) where the graph does
+        not cover the configuration: the eager step then runs, its update compiled."""
+        why = cls.not_covered(agent, env)
+        if why:
+            log.info("agent.compile: %s, so only the update is compiled (rl_lab/batched/fused.py)", why)
+            return None
+        return cls(agent, env)
+
+    @staticmethod
+    def not_covered(agent: Any, env: Any) -> str | None:
+        cfg = agent.cfg
+        checks = [
+            (hasattr(env, "step_tensors") and getattr(env, "num_envs", None) == agent.num_runs,
+             f"the whole step as one graph needs an env with tensor physics (CartPole), not {type(env).__name__}"),
+            (agent.net.hand, "the whole step as one graph needs the plain ReLU MLP (agent.network's MLP, relu)"),
+            (agent.n_actions == 2, "the whole step as one graph acts on two actions"),
+            (agent.replay.per is None and cfg.n_step == 1, "agent.prioritized and agent.n_step > 1 are not in the graph"),
+            (cfg.train_freq == 1 and cfg.gradient_steps == 1, "the graph takes one update per env step"),
+            (str(agent.device) == "cpu", "the graph runs on the CPU"),
+        ]
+        return next((why for ok, why in checks if not ok), None)
+
+    def __init__(self, agent: Any, env: Any):
+        self.agent, self.env = agent, env
+        self.betas, self.eps = agent.adam.betas, agent.adam.eps
+        self.starts = np.zeros((4, env.num_envs))  # the resetting sub-envs' starts, drawn before each step
+        self.fields = {name: torch.from_numpy(getattr(agent.replay, name))
+                       for name in ("obs", "action", "reward", "next_obs", "terminated", "ended")}
+        self.pos, self.size = torch.from_numpy(agent.replay.pos_R), torch.from_numpy(agent.replay.size_R)
+        self._graph: Callable[..., Any] = compile_step(self._step_graph)
+        agent.learner.uncompiled()  # the graph traces the update's arithmetic itself
+        self._pending: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
+
+    def takes(self, learning_R: np.ndarray) -> bool:
+        """Whether the graph takes this step: while more than half the runs learn. The graph
+        computes every run; below that share the eager step, which computes the learning runs
+        only, is the faster (``benchmarks/bench_compile.py --steady`` prints both), and the two
+        can alternate step by step, since they keep the same state."""
+        return 2 * np.count_nonzero(learning_R) > len(learning_R)
+
+    def _step_graph(self, update: bool, obs, u_act, epsilon, learn, active, u_slots, step_size, bias2_sqrt,
+                    state, steps, prev_done, starts, online, target, grad, exp_avg, exp_avg_sq):
+        """The step's arithmetic (``update``: whether any run takes a gradient step: two graphs)."""
+        agent = self.agent
+        q = agent.net.forward(agent.net.views(online), obs[:, None])[:, 0]
+        q0, q1 = q[:, 0], q[:, 1]
+        # rl_lab.agents.value_based.two_action_epsilon_greedy, as tensors
+        action = torch.where((u_act[:, 0] < epsilon) | (q0 == q1), u_act[:, 1] >= 0.5, q1 > q0).to(torch.int64)
+        next_obs, reward, terminated, truncated = self.env.step_tensors(state, steps, prev_done, starts, action)
+        replay_insert_(self.fields, self.pos, self.size, learn,
+                       {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs,
+                        "terminated": terminated, "ended": terminated | truncated})
+        loss = torch.full_like(epsilon, float("nan"), dtype=torch.float32)
+        if update:
+            b = replay_gather(self.fields, self.size, u_slots)
+            loss, _ = agent.learner._regress(online, target, grad, b["obs"], b["action"], b["reward"], b["next_obs"],
+                                             b["terminated"].to(torch.float32), None, None)
+            loss = torch.where(active, loss, float("nan"))
+            adam_rows_(online, grad, exp_avg, exp_avg_sq, active & torch.isfinite(loss), step_size, bias2_sqrt,
+                       betas=self.betas, eps=self.eps)
+        return next_obs, reward, terminated, truncated, loss
+
+    def step(self, obs_NO: np.ndarray, epsilon_R: np.ndarray, learn_R: np.ndarray):
+        """One env step of every run; the eager path's draws and counters (OffPolicyAgent.learn, DQN.update)."""
+        agent, env = self.agent, self.env
+        u_act = agent._explore.next()
+        env.draw_resets(self.starts)
+        if not env.state.flags.c_contiguous:  # a reset leaves it transposed; the graph wants one layout
+            env.state = np.ascontiguousarray(env.state)
+        agent.env_steps_R += learn_R
+        agent.epsilon_R = np.asarray(epsilon_R, dtype=np.float64)
+        agent.vector_steps += 1
+        active = learn_R & (agent.env_steps_R >= agent.learning_starts)
+        u_slots = agent._slots_u.next()  # drawn for every run at every step, learning or not
+        update = bool(active.any())
+        lr_R, t_R = agent._count_step(active) if update else (np.zeros(agent.num_runs), agent.updates_R)
+        step_size, bias2_sqrt = bias_corrections(lr_R, t_R, self.betas)
+        with torch.no_grad(), flush_denormals():
+            out = self._graph(update, torch.from_numpy(np.ascontiguousarray(obs_NO, dtype=np.float32)), tensor(u_act),
+                              tensor(epsilon_R), torch.from_numpy(learn_R), torch.from_numpy(active), tensor(u_slots),
+                              step_size, bias2_sqrt, torch.from_numpy(env.state), torch.from_numpy(env.steps),
+                              torch.from_numpy(env.prev_done), torch.from_numpy(self.starts), agent.online,
+                              agent.target, agent.grad, agent.adam_m, agent.adam_v)
+        next_obs, reward, terminated, truncated, loss = (t.numpy() for t in out)
+        agent.gradient_steps += 1  # as OffPolicyAgent.learn counts them: every step, learning or not
+        if update:
+            loss = loss.astype(np.float64)
+            stepped = active & np.isfinite(loss)  # the others kept their step counts (StackedAdam.step)
+            agent.adam_t.copy_(torch.from_numpy(np.where(stepped | ~active, t_R, t_R - 1)).to(agent.adam_t.dtype))
+        self._pending = (learn_R, active, loss if update else None)
+        return next_obs, reward, terminated, truncated
+
+    def settle(self) -> None:
+        """The step's losses recorded (DQN's ``_settle``: a run whose loss is not finite took no
+        step and raises :class:`~rl_lab.agents.base.DivergenceError`), then the target's sync by
+        env steps (``agent.target_update=steps``; by episodes it follows the runner's episode ends),
+        in DQN.learn's order."""
+        agent = self.agent
+        learn_R, active, loss = self._pending
+        self._pending = None
+        if loss is not None:
+            agent.metrics = {"loss": agent._settle(active, loss)}
+        if agent.cfg.target_update == "steps":
+            sync_(agent.target, agent.online, agent.cfg.tau, learn_R & (agent.env_steps_R % agent.cfg.target_every == 0))

@@ -1,0 +1,145 @@
+"""agent.compile=true on CartPole: DQN's whole env step as one compiled graph (rl_lab/batched/fused.py).
+
+The graph reads and writes the eager path's own state and makes the eager path's draws, so the
+two paths differ only in float rounding: the same episodes (CartPole's rewards are whole
+numbers), the same replay contents, and weights within a stated tolerance. On the fused path a
+seed repeats itself and resumes bit for bit."""
+
+from __future__ import annotations
+
+import logging
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from rl_lab.agents.dqn import DQN
+from rl_lab.batched.fused import FusedDQNStep
+from rl_lab.config import DQNConfig
+from rl_lab.envs.cartpole import PerRunCartPoleVectorEnv
+from rl_lab.runner import Runner
+from rl_lab.schedules import make_schedule
+
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
+
+RUNS = 4
+# ~300 Adam steps of a 16 x 16 MLP at lr 5e-4: the paths' weights drift apart by float32 roundings of
+# reordered sums (a few 1e-8 here); a wrong gradient, a missed step or another run's row moves a
+# weight by 1e-4 or more
+ATOL, RTOL = 1e-6, 1e-5
+
+
+def cartpole_dqn(compile: bool, episodes: int = 30, **overrides):
+    """A runner of RUNS DQN runs on CartPole (one env per run), the path chosen by ``compile``."""
+    cfg = DQNConfig(**{"hidden": [16, 16], "workers": 1, "compile": compile, **overrides})
+    env = PerRunCartPoleVectorEnv(num_envs=RUNS)
+    agent = DQN(config=cfg, observation_space=env.single_observation_space, action_space=env.single_action_space,
+                num_runs=RUNS, rngs=[np.random.default_rng(100 + k) for k in range(RUNS)])
+    return Runner(env=env, agent=agent, schedule=make_schedule(0.1, "schedule"), episodes=episodes,
+                  seeds=np.arange(RUNS), env_seeds=list(range(10, 10 + RUNS)))
+
+
+def counting(runner: Runner) -> list[int]:
+    """Counts the steps the fused graph takes (a list that grows by one per step)."""
+    calls, step = [], runner._fused.step
+
+    def counted(*args):
+        calls.append(1)
+        return step(*args)
+
+    runner._fused.step = counted
+    return calls
+
+
+def test_cartpole_as_tensors_steps_as_the_numpy_env_does():
+    """From the numpy env's own state, step by step over random actions and its autoresets: the same
+    rewards, terminations, truncations and resets, and the observations within float32's last bit."""
+    N, rng = 6, np.random.default_rng(0)
+    env = PerRunCartPoleVectorEnv(num_envs=N, max_episode_steps=40)  # truncations too
+    twin = PerRunCartPoleVectorEnv(num_envs=N, max_episode_steps=40)
+    env.reset(seed=list(range(N)))
+    twin.reset(seed=list(range(N)))
+    starts, ends, worst = np.zeros((4, N)), 0, 0.0
+    for _ in range(3000):
+        action = rng.integers(2, size=N)
+        twin.set_state(env.get_state())
+        twin.draw_resets(starts)
+        state, steps, prev_done = (torch.from_numpy(np.ascontiguousarray(a)) for a in (twin.state, twin.steps, twin.prev_done))
+        out = twin.step_tensors(state, steps, prev_done, torch.from_numpy(starts), torch.from_numpy(action))
+        obs, reward, term, trunc, _ = env.step(action)
+        for got, want in zip(out[1:], (reward, term, trunc)):
+            np.testing.assert_array_equal(got.numpy(), want)
+        np.testing.assert_array_equal(steps.numpy(), env.steps)
+        np.testing.assert_array_equal(prev_done.numpy(), env.prev_done)
+        np.testing.assert_allclose(out[0].numpy(), obs, rtol=2 ** -23, atol=1e-30)
+        worst = max(worst, float(np.abs(state.numpy() - env.state).max()))
+        ends += int(term.sum() + trunc.sum())
+    assert ends > 300  # hundreds of episode ends and autoresets were compared
+    assert worst <= 1e-15  # float64 state: at most a last-bit difference
+
+
+def test_the_fused_step_equals_the_eager_one_within_float_tolerance():
+    """Whole runs on both paths: the same episodes and replay, the weights within ATOL/RTOL, the same
+    counters; the graph took the steps while more than half the runs learned."""
+    eager, fused = cartpole_dqn(False), cartpole_dqn(True)
+    assert eager._fused is None and isinstance(fused._fused, FusedDQNStep)
+    calls = counting(fused)
+    a, b = eager.run(), fused.run()
+    assert len(calls) > 0.5 * b.vector_steps  # most steps were the graph's, the tail the eager path's
+    np.testing.assert_array_equal(a.lengths_RE, b.lengths_RE)
+    np.testing.assert_array_equal(a.returns_RE, b.returns_RE)
+    ea, fa = eager.agent, fused.agent
+    np.testing.assert_array_equal(ea.replay.action, fa.replay.action)
+    np.testing.assert_array_equal(ea.replay.obs, fa.replay.obs)
+    np.testing.assert_array_equal(ea.updates_R, fa.updates_R)
+    assert ea.updates_R.min() > 200 and torch.equal(ea.adam_t, fa.adam_t)
+    assert (ea.online - ea.target).abs().max() > 1e-3  # the weights moved: the comparison means something
+    torch.testing.assert_close(fa.online, ea.online, atol=ATOL, rtol=RTOL)
+    torch.testing.assert_close(fa.target, ea.target, atol=ATOL, rtol=RTOL)
+    torch.testing.assert_close(fa.adam_v, ea.adam_v, atol=1e-12, rtol=1e-4)
+    np.testing.assert_allclose(fa.last_loss_R, ea.last_loss_R, rtol=1e-4)
+
+
+def test_one_fused_update_equals_the_eager_one():
+    """The first gradient steps (learning starts at batch_size transitions), Double DQN, Huber,
+    clipping and target sync by steps: every branch of the update's arithmetic in the graph."""
+    options = {"double": True, "loss": "huber", "max_grad_norm": 0.5, "target_update": "steps", "target_every": 5}
+    runners = [cartpole_dqn(c, **options) for c in (False, True)]
+    for runner in runners:
+        runner.obs_NO, _ = runner.env.reset(seed=runner.env_seeds)
+        while runner.agent.updates_R.min() < 1:
+            runner._step()
+    eager, fused = (r.agent for r in runners)
+    # a run whose first episode ended later reached batch_size transitions sooner: a few steps ahead
+    assert eager.updates_R.tolist() == fused.updates_R.tolist() and fused.updates_R.min() == 1
+    torch.testing.assert_close(fused.online, eager.online, atol=1e-7, rtol=1e-5)
+    torch.testing.assert_close(fused.target, eager.target, atol=1e-7, rtol=1e-5)
+    np.testing.assert_allclose(fused.last_loss_R, eager.last_loss_R, rtol=1e-5)
+
+
+def test_a_configuration_outside_the_graph_keeps_the_eager_step_and_says_why(caplog):
+    with caplog.at_level(logging.INFO, logger="rl_lab.batched.fused"):
+        runner = cartpole_dqn(True, prioritized=True)
+    assert runner._fused is None
+    assert "agent.prioritized and agent.n_step > 1 are not in the graph" in caplog.text
+
+
+@pytest.mark.slow  # two more fused agents compiled: make e2e
+def test_the_fused_path_repeats_itself_and_resumes_bit_for_bit():
+    """The same seed twice, and once checkpointed mid-run (pickled, as a checkpoint file holds it) and
+    restored into a new runner: the same episodes and weights, bit for bit."""
+    whole = cartpole_dqn(True, episodes=20)
+    reference = whole.run()
+    first = cartpole_dqn(True, episodes=20)
+    first.obs_NO, _ = first.env.reset(seed=first.env_seeds)
+    for _ in range(300):
+        first._step()
+    state = pickle.loads(pickle.dumps(first.checkpoint_state()))
+    resumed = cartpole_dqn(True, episodes=20)
+    resumed.restore(state)
+    again = resumed.run()
+    np.testing.assert_array_equal(again.returns_RE, reference.returns_RE)
+    assert torch.equal(resumed.agent.online, whole.agent.online)
+    assert torch.equal(resumed.agent.adam_m, whole.agent.adam_m)
+    np.testing.assert_array_equal(resumed.agent.replay.obs, whole.agent.replay.obs)
