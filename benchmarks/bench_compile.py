@@ -1,5 +1,6 @@
-"""The article's DQN with its update compiled (``agent.compile=true``) against the eager path, and
-the JAX yardstick, printed from one invocation (issue 33).
+"""The article's DQN compiled (``agent.compile=true``: on CartPole the whole env step as one graph,
+rl_lab/batched/fused.py) against the eager path, and the JAX yardstick, printed from one invocation
+(issue 33).
 
 Each rl-lab figure is the whole command a user runs, ``rl-lab experiment=cartpole_dqn_article
 runner.episodes=300 runner.eval_episodes=0`` (its own sqlite store, its periodic checks, both cores),

@@ -54,10 +54,6 @@ from bench_common import command, machine  # benchmarks/
 HERE = Path(__file__).resolve().parent
 
 
-class _Budget(Exception):
-    pass
-
-
 def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops: bool = True,
          backprop: str = "auto", compile: bool = False) -> dict:
     import torch
@@ -78,21 +74,12 @@ def ours(steps: int, threads: int, runs: int | None = None, seed: int = 0, flops
                                                      f"agent.compile={str(compile).lower()}", *extra]))
     built = build(cfg)
     agent = built.agent
-    learn = agent.learn
-
-    def learn_with_budget(batch):
-        learn(batch)
-        if agent.env_steps_R.min() >= steps:
-            raise _Budget
-
-    agent.learn = learn_with_budget  # the runner calls it once per step; stop when every run has `steps`
-    runner = Runner(env=built.env, agent=agent, schedule=built.schedule, episodes=cfg.runner.episodes,
+    # a step budget: every run takes `steps` transitions (agent.compile's fused step included, which
+    # does not go through agent.learn)
+    runner = Runner(env=built.env, agent=agent, schedule=built.schedule, episodes=None, steps=steps,
                     seeds=built.seeds, env_seeds=built.env_seeds)
     start = time.perf_counter()
-    try:
-        runner.run()
-    except _Budget:
-        pass
+    runner.run()
     wall = time.perf_counter() - start
     total = int(agent.env_steps_R.sum())
     episodes = int(agent.episodes_R.sum())
