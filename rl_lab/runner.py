@@ -269,7 +269,7 @@ class Runner:
 
         A group's rows are basic slices of the sub-env axis (``slice(e, None, E)``: views, no
         copies), which is what keeps the step's own Python small next to the agent's and the env's."""
-        if self._fused is not None and self._fused.takes(self.live_R & self.learning_R):
+        if self._fused is not None:
             return self._fused_step()
         E = self.envs_per_run
         obs_NO = self.obs_NO
@@ -315,7 +315,7 @@ class Runner:
         fresh_N = ~self.autoreset_N
         obs_NO = self.obs_NO
         next_obs_NO, reward_N, term_N, trunc_N = self._fused.step(obs_NO, epsilon_R,
-                                                                  self.live_R & fresh_N & self.learning_R)
+                                                                  self.live_R & fresh_N & self.learning_R, self.live_R)
         self.vector_steps += 1
         self.autoreset_N = term_N | trunc_N
         self.obs_NO = next_obs_NO

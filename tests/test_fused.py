@@ -41,11 +41,11 @@ def cartpole_dqn(compile: bool, episodes: int = 30, **overrides):
 
 
 def counting(runner: Runner) -> list[int]:
-    """Counts the steps the fused graph takes (a list that grows by one per step)."""
+    """The number of live runs at each step the fused graph takes."""
     calls, step = [], runner._fused.step
 
     def counted(*args):
-        calls.append(1)
+        calls.append(int(args[-1].sum()))
         return step(*args)
 
     runner._fused.step = counted
@@ -81,12 +81,13 @@ def test_cartpole_as_tensors_steps_as_the_numpy_env_does():
 
 def test_the_fused_step_equals_the_eager_one_within_float_tolerance():
     """Whole runs on both paths: the same episodes and replay, the weights within ATOL/RTOL, the same
-    counters; the graph took the steps while more than half the runs learned."""
+    counters; the graph took every step, those after the first run's last episode compacted."""
     eager, fused = cartpole_dqn(False), cartpole_dqn(True)
     assert eager._fused is None and isinstance(fused._fused, FusedDQNStep)
     calls = counting(fused)
     a, b = eager.run(), fused.run()
-    assert len(calls) > 0.5 * b.vector_steps  # most steps were the graph's, the tail the eager path's
+    assert len(calls) == b.vector_steps and calls[0] == RUNS
+    assert {1, 2, 3} <= set(calls)  # the tail: the compacted graph at 3, 2 and 1 live runs
     np.testing.assert_array_equal(a.lengths_RE, b.lengths_RE)
     np.testing.assert_array_equal(a.returns_RE, b.returns_RE)
     ea, fa = eager.agent, fused.agent

@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Callable, TypeVar
+from typing import Any, Callable, TypeVar
 
 import torch
 
@@ -59,7 +59,7 @@ def cache_dir() -> Path:
     return Path(os.environ.get(CACHE_ENV) or Path.cwd() / "outputs" / "compile_cache")
 
 
-def compile_step(fn: F) -> F:
+def compile_step(fn: F, options: dict[str, Any] | None = None) -> F:
     """``fn`` under ``torch.compile(fullgraph=True)``, its kernels cached under :func:`cache_dir`.
 
     Inductor compiles in this process (no compile workers): agents' helper processes are forked
@@ -75,4 +75,4 @@ def compile_step(fn: F) -> F:
     # one graph per agent config and shape: a process that builds many (a search's trials) must
     # not run past Dynamo's limit of 8, where it would silently go back to eager arithmetic
     dynamo.recompile_limit = max(dynamo.recompile_limit, 64)
-    return torch.compile(fn, fullgraph=True)
+    return torch.compile(fn, fullgraph=True, options=options)  # options: Inductor's settings for this graph

@@ -23,9 +23,12 @@ What it keeps to (the contract of :mod:`rl_lab.batched`, and :mod:`rl_lab.batche
   graph does not cover (prioritized or n-step replay, another network, several updates a step)
   keeps the eager step with its update compiled, and says why, once.
 
-The graph computes every run, the finished ones masked. So it takes the steps while more than
-half the runs learn (:meth:`FusedDQNStep.takes`), and the tail of an experiment, a few runs still
-live, goes back to the eager step, whose update computes the live runs only.
+Runs finish at different times. While every run is live the graph works on the arrays
+themselves; once some have finished, a second graph (its number of runs dynamic) gathers the
+live runs' rows, steps them and writes them back, so the tail of an experiment costs what its
+live runs cost. A finished run's env is no longer stepped (the eager path steps it, masked).
+The graphs' C++ wrapper (Inductor's ``cpp_wrapper``) calls the kernels without the Python
+wrapper's per-call cost.
 """
 
 from __future__ import annotations
@@ -45,29 +48,48 @@ log = logging.getLogger(__name__)
 
 # ------------------------------------------------------------------ pieces traced into a graph
 def replay_insert_(fields: dict[str, torch.Tensor], pos: torch.Tensor, size: torch.Tensor, learn: torch.Tensor,
-                   rows: dict[str, torch.Tensor]) -> None:
-    """Stores row k of each of ``rows`` at slot ``pos[k]`` of run k's ring, for the runs in
-    ``learn`` (:meth:`rl_lab.kit.replay.ReplayBuffer.add`, in place). A run that does not store
-    writes its slot's own value back: one ``index_copy_`` of R rows per field, which Inductor
-    compiles to R row writes, not a copy of the buffer."""
+                   rows: dict[str, torch.Tensor], runs: torch.Tensor | None = None) -> None:
+    """Stores row i of each of ``rows`` at the next slot of run ``runs[i]``'s ring (None: run i),
+    where ``learn[i]`` (:meth:`rl_lab.kit.replay.ReplayBuffer.add`, in place). A run that does not
+    store writes its slot's own value back: one ``index_copy_`` of a row per run and field, which
+    Inductor compiles to row writes, not a copy of the buffer."""
     R, C = fields["reward"].shape
-    at = torch.arange(R, device=pos.device) * C + pos
+    run = torch.arange(R, device=pos.device) if runs is None else runs
+    slot = pos if runs is None else pos[runs]
+    at = run * C + slot
     for name, row in rows.items():
         flat = fields[name].view(R * C, *fields[name].shape[2:])
-        keep = learn.view(R, *[1] * (row.dim() - 1))
+        keep = learn.view(-1, *[1] * (row.dim() - 1))
         flat.index_copy_(0, at, torch.where(keep, row.to(flat.dtype), flat[at]))
-    pos.copy_(torch.where(learn, (pos + 1) % C, pos))
-    size.copy_(torch.where(learn, torch.clamp(size + 1, max=C), size))
+    filled = size if runs is None else size[runs]
+    write_rows_(pos, runs, torch.where(learn, (slot + 1) % C, slot))
+    write_rows_(size, runs, torch.where(learn, torch.clamp(filled + 1, max=C), filled))
 
 
-def replay_gather(fields: dict[str, torch.Tensor], size: torch.Tensor, u_RB: torch.Tensor) -> dict[str, torch.Tensor]:
-    """A uniform minibatch of each run's filled slots, ``int(u size)`` of the uniforms ``u_RB``
-    (:meth:`rl_lab.kit.replay.ReplayBuffer.slots`, float64 as there), each field ``(R, B, ...)``."""
+def replay_gather(fields: dict[str, torch.Tensor], size: torch.Tensor, u_RB: torch.Tensor,
+                  runs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+    """A uniform minibatch of each run's filled slots (of run ``runs[i]`` for row i), ``int(u size)``
+    of the uniforms ``u_RB`` (:meth:`rl_lab.kit.replay.ReplayBuffer.slots`, float64 as there), each
+    field ``(n, B, ...)``."""
     R, C = fields["reward"].shape
-    n = torch.clamp(size, min=1)[:, None]
+    run = torch.arange(R, device=size.device) if runs is None else runs
+    n = torch.clamp(size[run], min=1)[:, None]
     slots = torch.minimum((u_RB * n).to(torch.int64), n - 1)
-    at = torch.arange(R, device=size.device)[:, None] * C + slots
+    at = run[:, None] * C + slots
     return {name: t.view(R * C, *t.shape[2:])[at] for name, t in fields.items() if name != "ended"}
+
+
+def pick(t: torch.Tensor, runs: torch.Tensor | None, dim: int = 0) -> torch.Tensor:
+    """The rows of ``runs`` along ``dim`` (a copy), or ``t`` itself for None (every run)."""
+    return t if runs is None else t.index_select(dim, runs)
+
+
+def write_rows_(t: torch.Tensor, runs: torch.Tensor | None, rows: torch.Tensor, dim: int = 0) -> None:
+    """``rows`` written back into the rows ``runs`` of ``t`` (None: all of ``t``)."""
+    if runs is None:
+        t.copy_(rows)
+    else:
+        t.index_copy_(dim, runs, rows)
 
 
 def adam_rows_(params: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
@@ -141,44 +163,53 @@ class FusedDQNStep:
         self.fields = {name: torch.from_numpy(getattr(agent.replay, name))
                        for name in ("obs", "action", "reward", "next_obs", "terminated", "ended")}
         self.pos, self.size = torch.from_numpy(agent.replay.pos_R), torch.from_numpy(agent.replay.size_R)
-        self._graph: Callable[..., Any] = compile_step(self._step_graph)
+        self._graph: Callable[..., Any] = compile_step(self._step_graph, options={"cpp_wrapper": True})
         agent.learner.uncompiled()  # the graph traces the update's arithmetic itself
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
 
-    def takes(self, learning_R: np.ndarray) -> bool:
-        """Whether the graph takes this step: while more than half the runs learn. The graph
-        computes every run; below that share the eager step, which computes the learning runs
-        only, is the faster (``benchmarks/bench_compile.py --steady`` prints both), and the two
-        can alternate step by step, since they keep the same state."""
-        return 2 * np.count_nonzero(learning_R) > len(learning_R)
-
-    def _step_graph(self, update: bool, obs, u_act, epsilon, learn, active, u_slots, step_size, bias2_sqrt,
+    def _step_graph(self, runs, obs, u_act, epsilon, learn, active, u_slots, step_size, bias2_sqrt,
                     state, steps, prev_done, starts, online, target, grad, exp_avg, exp_avg_sq):
-        """The step's arithmetic (``update``: whether any run takes a gradient step: two graphs)."""
+        """The step's arithmetic for the runs ``runs`` (None: all; else a gathered, compacted step of
+        the live ones, their rows written back): acting, the env, the replay, the update, Adam."""
         agent = self.agent
-        q = agent.net.forward(agent.net.views(online), obs[:, None])[:, 0]
+        obs, u_act, epsilon, learn, active, u_slots, step_size, bias2_sqrt = (
+            pick(t, runs) for t in (obs, u_act, epsilon, learn, active, u_slots, step_size, bias2_sqrt))
+        env_rows = (pick(state, runs, 1), pick(steps, runs), pick(prev_done, runs))
+        weights = [pick(t, runs) for t in (online, target, exp_avg, exp_avg_sq)]
+        q = agent.net.forward(agent.net.views(weights[0]), obs[:, None])[:, 0]
         q0, q1 = q[:, 0], q[:, 1]
         # rl_lab.agents.value_based.two_action_epsilon_greedy, as tensors
         action = torch.where((u_act[:, 0] < epsilon) | (q0 == q1), u_act[:, 1] >= 0.5, q1 > q0).to(torch.int64)
-        next_obs, reward, terminated, truncated = self.env.step_tensors(state, steps, prev_done, starts, action)
+        next_obs, reward, terminated, truncated = self.env.step_tensors(*env_rows, pick(starts, runs, 1), action)
         replay_insert_(self.fields, self.pos, self.size, learn,
                        {"obs": obs, "action": action, "reward": reward, "next_obs": next_obs,
-                        "terminated": terminated, "ended": terminated | truncated})
-        loss = torch.full_like(epsilon, float("nan"), dtype=torch.float32)
-        if update:
-            b = replay_gather(self.fields, self.size, u_slots)
-            loss, _ = agent.learner._regress(online, target, grad, b["obs"], b["action"], b["reward"], b["next_obs"],
-                                             b["terminated"].to(torch.float32), None, None)
-            loss = torch.where(active, loss, float("nan"))
-            adam_rows_(online, grad, exp_avg, exp_avg_sq, active & torch.isfinite(loss), step_size, bias2_sqrt,
-                       betas=self.betas, eps=self.eps)
+                        "terminated": terminated, "ended": terminated | truncated}, runs)
+        # the update of every run computed, the active ones' kept: one graph whether or not any learns
+        b = replay_gather(self.fields, self.size, u_slots, runs)
+        grad = grad if runs is None else torch.empty_like(weights[0])
+        loss, _ = agent.learner._regress(weights[0], weights[1], grad, b["obs"], b["action"], b["reward"],
+                                         b["next_obs"], b["terminated"].to(torch.float32), None, None)
+        loss = torch.where(active, loss, float("nan"))
+        adam_rows_(weights[0], grad, weights[2], weights[3], active & torch.isfinite(loss), step_size, bias2_sqrt,
+                   betas=self.betas, eps=self.eps)
+        if runs is not None:
+            for whole, rows, dim in zip((state, steps, prev_done), env_rows, (1, 0, 0)):
+                write_rows_(whole, runs, rows, dim)
+            for whole, rows in zip((online, exp_avg, exp_avg_sq), (weights[0], weights[2], weights[3])):
+                write_rows_(whole, runs, rows)
         return next_obs, reward, terminated, truncated, loss
 
-    def step(self, obs_NO: np.ndarray, epsilon_R: np.ndarray, learn_R: np.ndarray):
-        """One env step of every run; the eager path's draws and counters (OffPolicyAgent.learn, DQN.update)."""
+    def step(self, obs_NO: np.ndarray, epsilon_R: np.ndarray, learn_R: np.ndarray, live_R: np.ndarray):
+        """One env step of the live runs (the others' envs stay as they are); the eager path's draws
+        and counters (OffPolicyAgent.learn, DQN.update). Returns every sub-env's rows, a run that is
+        not live with its observation as it was and no reward."""
         agent, env = self.agent, self.env
+        live = np.flatnonzero(live_R)
+        runs = None if live.size == agent.num_runs else torch.from_numpy(live)
+        if runs is not None and live.size > 1:  # one graph for any number of live runs (one: its own)
+            torch._dynamo.mark_dynamic(runs, 0)
         u_act = agent._explore.next()
-        env.draw_resets(self.starts)
+        env.draw_resets(self.starts, live_R)
         if not env.state.flags.c_contiguous:  # a reset leaves it transposed; the graph wants one layout
             env.state = np.ascontiguousarray(env.state)
         agent.env_steps_R += learn_R
@@ -190,12 +221,15 @@ class FusedDQNStep:
         lr_R, t_R = agent._count_step(active) if update else (np.zeros(agent.num_runs), agent.updates_R)
         step_size, bias2_sqrt = bias_corrections(lr_R, t_R, self.betas)
         with torch.no_grad(), flush_denormals():
-            out = self._graph(update, torch.from_numpy(np.ascontiguousarray(obs_NO, dtype=np.float32)), tensor(u_act),
+            out = self._graph(runs, torch.from_numpy(np.ascontiguousarray(obs_NO, dtype=np.float32)), tensor(u_act),
                               tensor(epsilon_R), torch.from_numpy(learn_R), torch.from_numpy(active), tensor(u_slots),
                               step_size, bias2_sqrt, torch.from_numpy(env.state), torch.from_numpy(env.steps),
                               torch.from_numpy(env.prev_done), torch.from_numpy(self.starts), agent.online,
                               agent.target, agent.grad, agent.adam_m, agent.adam_v)
         next_obs, reward, terminated, truncated, loss = (t.numpy() for t in out)
+        if runs is not None:
+            next_obs, reward, terminated, truncated, loss = self._widen(live, obs_NO, next_obs, reward, terminated,
+                                                                        truncated, loss)
         agent.gradient_steps += 1  # as OffPolicyAgent.learn counts them: every step, learning or not
         if update:
             loss = loss.astype(np.float64)
@@ -203,6 +237,16 @@ class FusedDQNStep:
             agent.adam_t.copy_(torch.from_numpy(np.where(stepped | ~active, t_R, t_R - 1)).to(agent.adam_t.dtype))
         self._pending = (learn_R, active, loss if update else None)
         return next_obs, reward, terminated, truncated
+
+    @staticmethod
+    def _widen(live: np.ndarray, obs_NO: np.ndarray, next_obs, reward, terminated, truncated, loss):
+        """A compacted step's rows as every sub-env's: the runs not stepped keep their observation."""
+        N = len(obs_NO)
+        wide = [np.array(obs_NO, dtype=np.float32), np.zeros(N, np.float32), np.zeros(N, bool), np.zeros(N, bool),
+                np.full(N, np.nan, np.float32)]
+        for whole, rows in zip(wide, (next_obs, reward, terminated, truncated, loss)):
+            whole[live] = rows
+        return wide
 
     def settle(self) -> None:
         """The step's losses recorded (DQN's ``_settle``: a run whose loss is not finite took no

@@ -179,11 +179,12 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         return np.array(rows).T, np.array(terminated)
 
     # ------------------------------------------------------------ as tensors (rl_lab.batched.fused)
-    def draw_resets(self, starts_4N: np.ndarray) -> None:
-        """Before :meth:`step_tensors`: the start states of the sub-envs whose next step resets them,
-        into their columns of ``starts_4N``; the same draws, from the same generators, as :meth:`step`
-        makes for them (a step draws nothing else, so drawing before the physics changes no number)."""
-        resetting = self.prev_done.nonzero()[0]
+    def draw_resets(self, starts_4N: np.ndarray, stepped: np.ndarray | None = None) -> None:
+        """Before :meth:`step_tensors`: the start states of the sub-envs whose next step resets them
+        (among ``stepped``, bool; None: all), into their columns of ``starts_4N``; the same draws, from
+        the same generators, as :meth:`step` makes for them (a step draws nothing else, so drawing
+        before the physics changes no number)."""
+        resetting = (self.prev_done if stepped is None else self.prev_done & stepped).nonzero()[0]
         if resetting.size:
             starts_4N[:, resetting] = self._draw_starts(resetting)
 
