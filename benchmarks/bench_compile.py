@@ -11,10 +11,10 @@ steps/s, the training loop's time, the final return with its 95% confidence inte
 compiled summary lies inside the eager one's interval. With ``--jax``, the JAX yardstick
 (``../shared/yardsticks/jax_dqn.py``: the same DQN, the whole loop jitted) as two processes of 10
 runs, one per core, as its README says, and each path's ratio to it. First (``--steady``), one
-process's step with every run stepping, eager and compiled, beside the kernel floor of
-``bench_floor.py`` (the update's four 128 x 128 products): the share of a step that is not them.
+process's step at 10, 5 and 1 live runs, eager and compiled taking turns, beside the kernel floor
+of ``bench_floor.py`` (the update's four 128 x 128 products): the share of a step that is not them.
 
-    python benchmarks/bench_compile.py [--pairs 2] [--runs 20] [--episodes 300] [--steady 3000]
+    python benchmarks/bench_compile.py [--pairs 2] [--runs 20] [--episodes 300] [--steady 2000]
         [--jax /tmp/jaxvenv/bin/python ../shared/yardsticks/jax_dqn.py]
 """
 
@@ -28,6 +28,8 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 from bench_common import machine  # benchmarks/
 
@@ -68,24 +70,60 @@ def jax_rate(python: str, script: str) -> float:
     return sum(rates)
 
 
-def steady(steps: int) -> None:
-    """One process of 10 runs on one thread, every run stepping (a step budget, no tail), eager then
-    compiled: the milliseconds of a step beside bench_floor.py's four 128 x 128 products for it."""
+def preset_runner(compiled: bool, runs: int):
+    """The article preset's runner of ``runs`` runs in this process (a step budget too large
+    to end), reset and ready to step."""
+    from hydra import compose, initialize_config_module
+
+    from rl_lab.config import register_configs, to_object
+    from rl_lab.experiment import build
+    from rl_lab.runner import Runner
+
+    register_configs()
+    with initialize_config_module("rl_lab.conf", version_base="1.3"):
+        cfg = to_object(compose("config", overrides=["experiment=cartpole_dqn_article", f"runner.runs={runs}",
+                                                     "agent.workers=1", f"agent.compile={str(compiled).lower()}"]))
+    built = build(cfg)
+    runner = Runner(env=built.env, agent=built.agent, schedule=built.schedule, episodes=None, steps=10 ** 9,
+                    seeds=built.seeds, env_seeds=built.env_seeds)
+    runner.obs_NO, _ = runner.env.reset(seed=runner.env_seeds)
+    return runner
+
+
+def steady(steps: int, rounds: int = 4) -> None:
+    """One process of 10 runs on one thread, eager and compiled side by side, each first stepped past
+    its compiles (and 1,000 steps, so that every run learns): the milliseconds of a step with 10, 5
+    and 1 runs live, the two paths taking turns (``rounds``), beside bench_floor.py's four
+    128 x 128 products of a step."""
     import torch
 
-    from bench_dqn import matmul_peak, ours
+    from bench_dqn import matmul_peak
     from bench_floor import dqn_floor
 
+    from rl_lab.cli import keep_freed_memory
+
     torch.set_num_threads(1)
+    keep_freed_memory()  # as the rl-lab command does
     floor = dqn_floor(matmul_peak())["big_s"]
-    print(f"== one process, 10 runs, one thread, {steps} env steps per run (compiled before timing); "
-          f"the four 128 x 128 products of a step alone: {floor * 1e3:.3f} ms")
-    ours(100, 1, runs=10, flops=False, compile=True)  # compiles: the same shapes reuse its graph in this process
-    for compiled in (False, True):
-        r = ours(steps, 1, runs=10, flops=False, compile=compiled)
-        step = 10 / (r["steps"] / r["seconds"])
-        print(f"  {'compiled' if compiled else 'eager':8s} {r['steps'] / r['seconds']:7,.0f} env steps/s: {step * 1e3:.3f} ms "
-              f"a step, {(step - floor) / step:.0%} of it beside the four products")
+    print(f"== one process, 10 runs, one thread, {steps} steps at each number of live runs, the paths taking "
+          f"turns; the four 128 x 128 products of a 10-run step alone: {floor * 1e3:.3f} ms")
+    paths = {"eager": preset_runner(False, 10), "compiled": preset_runner(True, 10)}
+    for live in (10, 5, 1):
+        seconds = dict.fromkeys(paths, 0.0)
+        for runner in paths.values():
+            runner.live_R[:] = np.arange(10) < live
+            for _ in range(1000 if live == 10 else 20):  # the compiles of this number of live runs, and learning
+                runner._step()
+        for _ in range(rounds):
+            for name, runner in paths.items():
+                start = time.perf_counter()
+                for _ in range(steps // rounds):
+                    runner._step()
+                seconds[name] += time.perf_counter() - start
+        ms = {name: s / (steps // rounds * rounds) * 1e3 for name, s in seconds.items()}
+        share = f", {(ms['compiled'] - floor * 1e3) / ms['compiled']:.0%} of it beside the four products" if live == 10 else ""
+        print(f"  {live:2d} live: eager {ms['eager']:.3f} ms a step, compiled {ms['compiled']:.3f} ms{share}: "
+              f"compiled {ms['eager'] / ms['compiled']:.2f}x eager")
 
 
 def show(name: str, r: dict[str, float], jax: float | None) -> None:
@@ -100,8 +138,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=20)
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--jax", nargs=2, metavar=("PYTHON", "JAX_DQN_PY"))
-    ap.add_argument("--steady", type=int, default=3000, metavar="STEPS",
-                    help="env steps per run of the one-process step timing against the kernel floor (0: skip)")
+    ap.add_argument("--steady", type=int, default=2000, metavar="STEPS",
+                    help="steps of the one-process step timing at each number of live runs (0: skip)")
     args = ap.parse_args()
     print(machine())
     if args.steady:

@@ -30,14 +30,14 @@ RUNS = 4
 ATOL, RTOL = 1e-6, 1e-5
 
 
-def cartpole_dqn(compile: bool, episodes: int = 30, **overrides):
-    """A runner of RUNS DQN runs on CartPole (one env per run), the path chosen by ``compile``."""
+def cartpole_dqn(compile: bool, episodes: int = 30, runs: int = RUNS, **overrides):
+    """A runner of ``runs`` DQN runs on CartPole (one env per run), the path chosen by ``compile``."""
     cfg = DQNConfig(**{"hidden": [16, 16], "workers": 1, "compile": compile, **overrides})
-    env = PerRunCartPoleVectorEnv(num_envs=RUNS)
+    env = PerRunCartPoleVectorEnv(num_envs=runs)
     agent = DQN(config=cfg, observation_space=env.single_observation_space, action_space=env.single_action_space,
-                num_runs=RUNS, rngs=[np.random.default_rng(100 + k) for k in range(RUNS)])
+                num_runs=runs, rngs=[np.random.default_rng(100 + k) for k in range(runs)])
     return Runner(env=env, agent=agent, schedule=make_schedule(0.1, "schedule"), episodes=episodes,
-                  seeds=np.arange(RUNS), env_seeds=list(range(10, 10 + RUNS)))
+                  seeds=np.arange(runs), env_seeds=list(range(10, 10 + runs)))
 
 
 def counting(runner: Runner) -> list[int]:
@@ -102,10 +102,14 @@ def test_the_fused_step_equals_the_eager_one_within_float_tolerance():
     np.testing.assert_allclose(fa.last_loss_R, ea.last_loss_R, rtol=1e-4)
 
 
-def test_one_fused_update_equals_the_eager_one():
-    """The first gradient steps (learning starts at batch_size transitions), Double DQN, Huber,
-    clipping and target sync by steps: every branch of the update's arithmetic in the graph."""
-    options = {"double": True, "loss": "huber", "max_grad_norm": 0.5, "target_update": "steps", "target_every": 5}
+# every branch of the update's arithmetic in the graph: Double DQN, Huber, clipping, target sync by steps
+OPTIONS = {"double": True, "loss": "huber", "max_grad_norm": 0.5, "target_update": "steps", "target_every": 5}
+
+
+@pytest.mark.parametrize("options", [{}, pytest.param(OPTIONS, marks=pytest.mark.slow, id="options")],
+                         ids=lambda o: "defaults" if not o else "options")  # options: graphs of their own, make e2e
+def test_one_fused_update_equals_the_eager_one(options):
+    """The first gradient steps (learning starts at batch_size transitions)."""
     runners = [cartpole_dqn(c, **options) for c in (False, True)]
     for runner in runners:
         runner.obs_NO, _ = runner.env.reset(seed=runner.env_seeds)
@@ -144,3 +148,14 @@ def test_the_fused_path_repeats_itself_and_resumes_bit_for_bit():
     assert torch.equal(resumed.agent.online, whole.agent.online)
     assert torch.equal(resumed.agent.adam_m, whole.agent.adam_m)
     np.testing.assert_array_equal(resumed.agent.replay.obs, whole.agent.replay.obs)
+
+
+@pytest.mark.slow  # graphs of another batch size compiled: make e2e
+def test_a_fused_run_does_not_depend_on_its_neighbours():
+    """Runs 0-1 of a 4-run batch and the same runs alone as a 2-run batch: bit for bit, the tail's
+    compacted graphs (other numbers of live runs in each batch) included."""
+    four, two = cartpole_dqn(True, episodes=20), cartpole_dqn(True, episodes=20, runs=2)
+    a, b = four.run(), two.run()
+    np.testing.assert_array_equal(a.returns_RE[:2], b.returns_RE)
+    assert torch.equal(four.agent.online[:2], two.agent.online)
+    assert torch.equal(four.agent.adam_v[:2], two.agent.adam_v)

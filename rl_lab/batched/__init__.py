@@ -20,6 +20,9 @@ the kit's pieces (:mod:`rl_lab.kit`) hold none of it:
   operands' shape) and denormal flushing;
 * :mod:`rl_lab.batched.compiled`: an update's arithmetic as one ``torch.compile`` graph
   (``agent.compile=true``), equal to the eager path within float tolerance.
+* :mod:`rl_lab.batched.fused`: a whole env step as one compiled graph (``agent.compile=true``
+  with DQN on CartPole), on the eager path's own state and draws, equal to it within float
+  tolerance.
 
 **The contract.** Every piece keeps these; each is tested where it is written.
 
@@ -45,8 +48,9 @@ the kit's pieces (:mod:`rl_lab.kit`) hold none of it:
 5. *Resume is bit-identical.* Every piece's state is plain tensors, arrays and numbers
    (``torch.load(weights_only=True)``); loading it continues exactly where it was.
 
-The compiled path keeps points 1, 4 and 5 on its own, and point 2 with a tolerance instead of
-bits: fused loops sum in another order than eager kernels (:mod:`rl_lab.batched.compiled`).
+The compiled paths keep points 1, 4 and 5 on their own, and point 2 with a tolerance instead of
+bits: fused loops sum in another order than eager kernels (:mod:`rl_lab.batched.compiled`,
+:mod:`rl_lab.batched.fused`).
 
 Changing float order on purpose (a new fast path, another summation order) is allowed: the
 commit re-stores ``benchmarks/digests.json`` with the before/after summaries in its message.

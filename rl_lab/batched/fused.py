@@ -163,6 +163,7 @@ class FusedDQNStep:
         self.fields = {name: torch.from_numpy(getattr(agent.replay, name))
                        for name in ("obs", "action", "reward", "next_obs", "terminated", "ended")}
         self.pos, self.size = torch.from_numpy(agent.replay.pos_R), torch.from_numpy(agent.replay.size_R)
+        # the C++ wrapper calls the kernels without the Python wrapper's per-call cost, and compiles sooner
         self._graph: Callable[..., Any] = compile_step(self._step_graph, options={"cpp_wrapper": True})
         agent.learner.uncompiled()  # the graph traces the update's arithmetic itself
         self._pending: tuple[np.ndarray, np.ndarray, np.ndarray | None] | None = None
@@ -205,8 +206,14 @@ class FusedDQNStep:
         not live with its observation as it was and no reward."""
         agent, env = self.agent, self.env
         live = np.flatnonzero(live_R)
+        # every run live: the graph on the arrays themselves; else a second graph on the live runs'
+        # gathered rows, its number of runs dynamic (a lone live run is stepped beside a finished one,
+        # masked: Inductor would compile sizes 0 and 1 apart). One dynamic graph for every step was
+        # measured slower at every number of live runs.
+        if live.size == 1 < agent.num_runs:
+            live = np.sort(np.append(live, np.flatnonzero(~live_R)[0]))
         runs = None if live.size == agent.num_runs else torch.from_numpy(live)
-        if runs is not None and live.size > 1:  # one graph for any number of live runs (one: its own)
+        if runs is not None:
             torch._dynamo.mark_dynamic(runs, 0)
         u_act = agent._explore.next()
         env.draw_resets(self.starts, live_R)
