@@ -79,6 +79,7 @@ def test_cartpole_as_tensors_steps_as_the_numpy_env_does():
     assert worst <= 1e-15  # float64 state: at most a last-bit difference
 
 
+@pytest.mark.slow  # the tail's compacted graph compiled (up to a minute cold): make e2e
 def test_the_fused_step_equals_the_eager_one_within_float_tolerance():
     """Whole runs on both paths: the same episodes and replay, the weights within ATOL/RTOL, the same
     counters; the graph took every step, those after the first run's last episode compacted."""
