@@ -45,14 +45,15 @@ import torch
 from bench_common import machine  # benchmarks/
 
 from rl_lab.cli import keep_freed_memory
+from rl_lab.envs.cartpole import physics_tensors
 
 RL_LAB = str(Path(sys.executable).with_name("rl-lab"))
 HIDDEN, CAPACITY, BATCH, GAMMA, LR, EPSILON, SYNC_EVERY = 128, 10_000, 32, 0.98, 5e-4, 0.1, 400
 BETA1, BETA2, ADAM_EPS = 0.9, 0.999, 1e-8
 PIECES = ("act and env step", "replay insert", "TD loss and gradient", "Adam and target")
-# Gymnasium's CartPole constants
-GRAVITY, MASSPOLE, TOTAL_MASS, LENGTH, FORCE, TAU = 9.8, 0.1, 1.1, 0.5, 10.0, 0.02
-POLEMASS_LENGTH, X_LIMIT, THETA_LIMIT, MAX_STEPS = 0.05, 2.4, 12 * 2 * np.pi / 360, 500
+# Gymnasium's CartPole constants, in physics_tensors' order
+CONSTANTS = (9.8, 0.1, 1.1, 0.5, 0.05, 0.02, 2.4, 12 * 2 * np.pi / 360, 10.0)
+MAX_STEPS = 500
 
 
 def init_params(rngs: list[np.random.Generator]) -> list[torch.Tensor]:
@@ -96,15 +97,8 @@ def act_and_step(state, steps, prev_done, next_start, ep_return, params, u):
     q = forward(params, obs[:, None])[0][:, 0]
     greedy = (q[:, 1] > q[:, 0]).to(torch.int64)
     action = torch.where(u[:, 0] < EPSILON, (u[:, 1] >= 0.5).to(torch.int64), greedy)
-    # Gymnasium's CartPole Euler step
-    x, x_dot, theta, theta_dot = state.unbind(1)
-    force = torch.where(action == 1, FORCE, -FORCE).to(state.dtype)
-    cos, sin = torch.cos(theta), torch.sin(theta)
-    temp = (force + POLEMASS_LENGTH * theta_dot.square() * sin) / TOTAL_MASS
-    theta_acc = (GRAVITY * sin - cos * temp) / (LENGTH * (4.0 / 3.0 - MASSPOLE * cos.square() / TOTAL_MASS))
-    x_acc = temp - POLEMASS_LENGTH * theta_acc * cos / TOTAL_MASS
-    stepped = torch.stack([x + TAU * x_dot, x_dot + TAU * x_acc, theta + TAU * theta_dot, theta_dot + TAU * theta_acc], 1)
-    term = (stepped[:, 0].abs() > X_LIMIT) | (stepped[:, 2].abs() > THETA_LIMIT)
+    stepped, term = physics_tensors(state.t(), action, CONSTANTS)  # Gymnasium's CartPole Euler step
+    stepped = stepped.t()
     steps = steps + 1
     trunc = steps >= MAX_STEPS
     # next-step autoreset: a sub-env done last step starts its next episode from its drawn start

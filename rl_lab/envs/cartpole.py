@@ -198,21 +198,7 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         may round the last bit otherwise than the C library (tests/test_fused.py bounds it)."""
         import torch  # only the compiled path needs it
 
-        g, mp, tm, length, pml, tau, x_max, theta_max, force_mag = self._row_constants
-        x, x_dot, theta, theta_dot = state.unbind(0)
-        force = torch.where(action == 1, force_mag, -force_mag).to(state.dtype)
-        costheta, sintheta = torch.cos(theta), torch.sin(theta)
-        temp = (force + pml * theta_dot.square() * sintheta) / tm
-        thetaacc = (g * sintheta - costheta * temp) / (length * (4.0 / 3.0 - mp * costheta.square() / tm))
-        xacc = temp - pml * thetaacc * costheta / tm
-        if self.kinematics_integrator == "euler":
-            stepped = torch.stack([x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot,
-                                   theta_dot + tau * thetaacc])
-        else:  # semi-implicit euler
-            x_dot = x_dot + tau * xacc
-            theta_dot = theta_dot + tau * thetaacc
-            stepped = torch.stack([x + tau * x_dot, x_dot, theta + tau * theta_dot, theta_dot])
-        terminated = (stepped[0].abs() > x_max) | (stepped[2].abs() > theta_max)
+        stepped, terminated = physics_tensors(state, action, self._row_constants, self.kinematics_integrator == "euler")
         new_steps = steps + 1
         truncated = new_steps >= self.max_episode_steps
         reward = -terminated.to(torch.float32) if self._sutton_barto_reward else torch.ones_like(stepped[0], dtype=torch.float32)
@@ -261,6 +247,28 @@ class PerRunCartPoleVectorEnv(CartPoleVectorEnv):
         self.prev_done = np.array(saved["prev_done"], dtype=np.bool_)
         for rng, st in zip(self.sub_rngs, saved["sub_rngs"], strict=True):
             rng.bit_generator.state = st
+
+
+def physics_tensors(state, action, constants: tuple[float, ...], euler: bool = True):
+    """The next ``(4, N)`` state and the terminations as torch operations: Gymnasium's
+    ``CartPoleVectorEnv.step`` expressions in its order, ``constants`` its gravity, masspole,
+    total_mass, length, polemass_length, tau, x_threshold, theta_threshold_radians and force_mag."""
+    import torch
+
+    g, mp, tm, length, pml, tau, x_max, theta_max, force_mag = constants
+    x, x_dot, theta, theta_dot = state.unbind(0)
+    force = torch.where(action == 1, force_mag, -force_mag).to(state.dtype)
+    costheta, sintheta = torch.cos(theta), torch.sin(theta)
+    temp = (force + pml * theta_dot.square() * sintheta) / tm
+    thetaacc = (g * sintheta - costheta * temp) / (length * (4.0 / 3.0 - mp * costheta.square() / tm))
+    xacc = temp - pml * thetaacc * costheta / tm
+    if euler:
+        stepped = torch.stack([x + tau * x_dot, x_dot + tau * xacc, theta + tau * theta_dot, theta_dot + tau * thetaacc])
+    else:  # semi-implicit euler
+        x_dot = x_dot + tau * xacc
+        theta_dot = theta_dot + tau * thetaacc
+        stepped = torch.stack([x + tau * x_dot, x_dot, theta + tau * theta_dot, theta_dot])
+    return stepped, (stepped[0].abs() > x_max) | (stepped[2].abs() > theta_max)
 
 
 def make_vector(config: CartPoleConfig, num_envs: int, render_mode: str | None = None) -> PerRunCartPoleVectorEnv:
