@@ -160,3 +160,21 @@ def test_a_fused_run_does_not_depend_on_its_neighbours():
     np.testing.assert_array_equal(a.returns_RE[:2], b.returns_RE)
     assert torch.equal(four.agent.online[:2], two.agent.online)
     assert torch.equal(four.agent.adam_v[:2], two.agent.adam_v)
+
+
+@pytest.mark.slow  # make e2e, beside the other whole-run comparisons
+def test_an_eager_checkpoint_resumes_on_the_fused_path():
+    """The paths keep one state: an eager run checkpointed mid-run and restored with agent.compile=true
+    finishes as the eager run does (the same episodes, weights within ATOL/RTOL)."""
+    whole = cartpole_dqn(False, episodes=20)
+    reference = whole.run()
+    first = cartpole_dqn(False, episodes=20)
+    first.obs_NO, _ = first.env.reset(seed=first.env_seeds)
+    for _ in range(300):
+        first._step()
+    resumed = cartpole_dqn(True, episodes=20)
+    resumed.restore(pickle.loads(pickle.dumps(first.checkpoint_state())))
+    again = resumed.run()
+    np.testing.assert_array_equal(again.returns_RE, reference.returns_RE)
+    torch.testing.assert_close(resumed.agent.online, whole.agent.online, atol=ATOL, rtol=RTOL)
+    np.testing.assert_array_equal(resumed.agent.updates_R, whole.agent.updates_R)

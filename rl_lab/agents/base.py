@@ -224,8 +224,8 @@ class Agent:
         """Called after the runs in ``done_R`` finished an episode."""
 
     def fused_step(self, env: Any) -> Any:
-        """The whole training step on ``env`` as one compiled call (``step(obs, epsilon_R, learn_R)``
-        and ``settle()``, :mod:`rl_lab.batched.fused`), or None: the runner's act, step and learn."""
+        """The whole training step on ``env`` as one compiled call (``step(obs, epsilon_R, learn_R,
+        live_R)`` and ``settle()``, :mod:`rl_lab.batched.fused`), or None: the runner's act, step and learn."""
         return None
 
     def state_dict(self) -> dict[str, Any]:

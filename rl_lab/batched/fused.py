@@ -26,7 +26,8 @@ What it keeps to (the contract of :mod:`rl_lab.batched`, and :mod:`rl_lab.batche
 Runs finish at different times. While every run is live the graph works on the arrays
 themselves; once some have finished, a second graph (its number of runs dynamic) gathers the
 live runs' rows, steps them and writes them back, so the tail of an experiment costs what its
-live runs cost. A finished run's env is no longer stepped (the eager path steps it, masked).
+live runs cost. A finished run's env is no longer stepped (the eager path steps it, masked),
+except a lone live run's neighbour, stepped beside it so that one run needs no graph of its own.
 The graphs' C++ wrapper (Inductor's ``cpp_wrapper``) calls the kernels without the Python
 wrapper's per-call cost.
 """
@@ -127,8 +128,8 @@ def tensor(x: np.ndarray) -> torch.Tensor:
 # ------------------------------------------------------------------ DQN
 class FusedDQNStep:
     """DQN's whole step on a tensor-physics env (see the module docstring). ``step`` takes the
-    runner's observations, epsilons and the runs whose transition is learned from (live, not an
-    autoreset step, still learning) and returns the env's ``(obs, reward, terminated, truncated)``
+    runner's observations, epsilons, the runs whose transition is learned from (live, not an
+    autoreset step, still learning) and the live runs, and returns the env's ``(obs, reward, terminated, truncated)``
     as numpy; :meth:`settle` then records the losses and raises the step's divergence, if any, where
     the runner catches an agent's."""
 

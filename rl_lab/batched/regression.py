@@ -97,9 +97,8 @@ class TDStep:
         self.per_w, self.per_td = (tensors.get(name) for name in self.PER_TENSORS)  # None without agent.prioritized
 
     def uncompiled(self) -> None:
-        """The update's arithmetic eager again: where a fused step (:mod:`rl_lab.batched.fused`)
-        has taken the whole step, the steps it leaves to the eager path are few-run ones, where the
-        eager arithmetic is the faster."""
+        """The update's arithmetic as a plain method again (``agent.compile`` had compiled it): a
+        fused step (:mod:`rl_lab.batched.fused`) traces it into its own graph instead."""
         self.__dict__.pop("_regress", None)
 
     def losses(self, s, a, r, s2, term, runs: slice | torch.Tensor | None = None,
