@@ -131,19 +131,22 @@ def test_a_configuration_outside_the_graph_keeps_the_eager_step_and_says_why(cap
     assert "agent.prioritized and agent.n_step > 1 are not in the graph" in caplog.text
 
 
+def checkpoint_after(steps: int, compile: bool) -> dict:
+    """A 20-episode run's checkpoint after ``steps`` steps, pickled and loaded as a checkpoint file holds it."""
+    runner = cartpole_dqn(compile, episodes=20)
+    runner.obs_NO, _ = runner.env.reset(seed=runner.env_seeds)
+    for _ in range(steps):
+        runner._step()
+    return pickle.loads(pickle.dumps(runner.checkpoint_state()))
+
+
 @pytest.mark.slow  # two more fused agents compiled: make e2e
 def test_the_fused_path_repeats_itself_and_resumes_bit_for_bit():
-    """The same seed twice, and once checkpointed mid-run (pickled, as a checkpoint file holds it) and
-    restored into a new runner: the same episodes and weights, bit for bit."""
-    whole = cartpole_dqn(True, episodes=20)
+    """A run, and the same seed checkpointed mid-run and restored into a new runner: the same episodes
+    and weights, bit for bit."""
+    whole, resumed = (cartpole_dqn(True, episodes=20) for _ in range(2))
     reference = whole.run()
-    first = cartpole_dqn(True, episodes=20)
-    first.obs_NO, _ = first.env.reset(seed=first.env_seeds)
-    for _ in range(300):
-        first._step()
-    state = pickle.loads(pickle.dumps(first.checkpoint_state()))
-    resumed = cartpole_dqn(True, episodes=20)
-    resumed.restore(state)
+    resumed.restore(checkpoint_after(300, compile=True))
     again = resumed.run()
     np.testing.assert_array_equal(again.returns_RE, reference.returns_RE)
     assert torch.equal(resumed.agent.online, whole.agent.online)
@@ -166,14 +169,9 @@ def test_a_fused_run_does_not_depend_on_its_neighbours():
 def test_an_eager_checkpoint_resumes_on_the_fused_path():
     """The paths keep one state: an eager run checkpointed mid-run and restored with agent.compile=true
     finishes as the eager run does (the same episodes, weights within ATOL/RTOL)."""
-    whole = cartpole_dqn(False, episodes=20)
+    whole, resumed = cartpole_dqn(False, episodes=20), cartpole_dqn(True, episodes=20)
     reference = whole.run()
-    first = cartpole_dqn(False, episodes=20)
-    first.obs_NO, _ = first.env.reset(seed=first.env_seeds)
-    for _ in range(300):
-        first._step()
-    resumed = cartpole_dqn(True, episodes=20)
-    resumed.restore(pickle.loads(pickle.dumps(first.checkpoint_state())))
+    resumed.restore(checkpoint_after(300, compile=False))
     again = resumed.run()
     np.testing.assert_array_equal(again.returns_RE, reference.returns_RE)
     torch.testing.assert_close(resumed.agent.online, whole.agent.online, atol=ATOL, rtol=RTOL)
