@@ -178,9 +178,12 @@ class DQN(OffPolicyAgent):
 
     def learn(self, batch: Transitions) -> None:
         super().learn(batch)
+        self.sync_by_steps(np.asarray(batch.mask_R, dtype=bool))
+
+    def sync_by_steps(self, learned_R: np.ndarray) -> None:
+        """``agent.target_update=steps``: theta^- follows theta at every ``target_every``-th env step of a run."""
         if self.cfg.target_update == "steps":
-            sync_(self.target, self.online, self.cfg.tau,
-                  np.asarray(batch.mask_R, dtype=bool) & (self.env_steps_R % self.cfg.target_every == 0))
+            sync_(self.target, self.online, self.cfg.tau, learned_R & (self.env_steps_R % self.cfg.target_every == 0))
 
     def end_episodes(self, done_R: np.ndarray) -> None:
         done_R = np.asarray(done_R, dtype=bool)

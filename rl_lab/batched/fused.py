@@ -42,7 +42,6 @@ import torch
 
 from rl_lab.batched.compiled import compile_step
 from rl_lab.batched.numerics import flush_denormals
-from rl_lab.kit.target import sync_
 
 log = logging.getLogger(__name__)
 
@@ -220,11 +219,8 @@ class FusedDQNStep:
         env.draw_resets(self.starts, live_R)
         if not env.state.flags.c_contiguous:  # a reset leaves it transposed; the graph wants one layout
             env.state = np.ascontiguousarray(env.state)
-        agent.env_steps_R += learn_R
-        agent.epsilon_R = np.asarray(epsilon_R, dtype=np.float64)
-        agent.vector_steps += 1
-        active = learn_R & (agent.env_steps_R >= agent.learning_starts)
-        u_slots = agent._slots_u.next()  # drawn for every run at every step, learning or not
+        active = agent.count_step(learn_R[:, None], epsilon_R)  # train_freq is 1: never None
+        u_slots = agent.slot_uniforms()
         update = bool(active.any())
         lr_R, t_R = agent._count_step(active) if update else (np.zeros(agent.num_runs), agent.updates_R)
         step_size, bias2_sqrt = bias_corrections(lr_R, t_R, self.betas)
@@ -266,5 +262,4 @@ class FusedDQNStep:
         self._pending = None
         if loss is not None:
             agent.metrics = {"loss": agent._settle(active, loss)}
-        if agent.cfg.target_update == "steps":
-            sync_(agent.target, agent.online, agent.cfg.tau, learn_R & (agent.env_steps_R % agent.cfg.target_every == 0))
+        agent.sync_by_steps(learn_R)

@@ -190,22 +190,36 @@ class OffPolicyAgent(Agent):
                    (np.asarray(batch.terminated_R, dtype=bool) | np.asarray(batch.truncated_R, dtype=bool)).reshape(R, E))
         for e in range(E):
             self.replay.add(mask[:, e], *(c[:, e] for c in columns))
-        self.env_steps_R += mask.sum(axis=1)
-        if batch.epsilon_R is not None:  # what the step acted at, for a target that needs it (expected SARSA)
-            self.epsilon_R = np.asarray(batch.epsilon_R, dtype=np.float64).reshape(R, -1)[:, -1]
-        self.vector_steps += 1
-        if self.vector_steps % self.config.train_freq:
+        active_R = self.count_step(mask, batch.epsilon_R)
+        if active_R is None:
             return
-        active_R = mask.any(axis=1) & (self.env_steps_R >= self.learning_starts)
         for _ in range(self.config.gradient_steps):
-            u_RB = self._slots_u.next()  # drawn for every run, learning or not; gathered only if one learns
-            if self._per_u is not None:
-                u_RB = self._per_u.next()  # the stratified draws replace the uniform ones
+            u_RB = self.slot_uniforms()
             if active_R.any():
                 with flush_denormals():  # dead ReLU units' Adam moments would slow every update (rl_lab.batched.numerics)
                     terms = self.update(self.minibatch(u_RB), active_R)
                 self.metrics = {k: v.detach().cpu().numpy() for k, v in terms.items()}
             self.gradient_steps += 1
+
+    def count_step(self, mask_RE: np.ndarray, epsilon_R: np.ndarray | None) -> np.ndarray | None:
+        """A vector step's counters, its transitions ``mask_RE`` (``(R, E)``) stored: env steps,
+        the epsilon it acted at (for a target that needs it: expected SARSA), vector steps. Returns
+        the runs that update at this step (a transition stored, ``learning_starts`` reached), or
+        None where no update is due (``train_freq``)."""
+        R = self.num_runs
+        self.env_steps_R += mask_RE.sum(axis=1)
+        if epsilon_R is not None:
+            self.epsilon_R = np.asarray(epsilon_R, dtype=np.float64).reshape(R, -1)[:, -1]
+        self.vector_steps += 1
+        if self.vector_steps % self.config.train_freq:
+            return None
+        return mask_RE.any(axis=1) & (self.env_steps_R >= self.learning_starts)
+
+    def slot_uniforms(self) -> np.ndarray:
+        """One minibatch's ``(R, B)`` uniforms, drawn for every run, learning or not (prioritized:
+        the stratified draws, which replace the uniform ones)."""
+        u_RB = self._slots_u.next()
+        return u_RB if self._per_u is None else self._per_u.next()
 
     def minibatch(self, u_RB: np.ndarray) -> dict[str, Any]:
         """The ``(R, B, ...)`` tensors of a minibatch drawn by the uniforms ``u_RB``
