@@ -17,11 +17,13 @@ the ratio, and the fraction of greedy starts that reach 500 steps.
 
     pip install -c constraints.txt -e ".[bench]"   # Stable-Baselines3
     python benchmarks/bench_ppo.py [--algo ppo|a2c] [--steps N] [--skip-rl-lab] [--workers auto,1]
+                                   [--compile false,true] [--pairs N]
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -74,15 +76,20 @@ def sb3_reference(algo: str, steps: int) -> dict:
             "steps_per_s": sum(o["steps"] for o in outs) / wall, "success": sum(o["success"] for o in outs) / 2}
 
 
-def rl_lab_run(algo: str, steps: int, workers: str = "auto") -> dict:
-    """The whole command, timed; ``workers``: agent.workers (``auto``: the preset's, null)."""
+def rl_lab_run(algo: str, steps: int, workers: str = "auto", compile: str = "false", cache: str | None = None) -> dict:
+    """The whole command, timed; ``workers``: agent.workers (``auto``: the preset's, null);
+    ``compile``: agent.compile, its kernels cached in ``cache`` (shared by this invocation's runs)."""
     extra = [] if workers == "auto" else [f"agent.workers={workers}"]
+    if compile != "false":
+        extra.append(f"agent.compile={compile}")
+    env = {**os.environ, **({"TORCHINDUCTOR_CACHE_DIR": cache} if cache else {})}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         start = time.perf_counter()
         proc = subprocess.run([RL_LAB, f"experiment=cartpole_{algo}", f"runner.steps={steps}", "runner.progress=none",
                                f"hydra.run.dir={out}", f"tracking.uri=sqlite:///{tmp}/m.db",
-                               f"tracking.artifact_location={tmp}/art", *extra], capture_output=True, text=True, cwd=tmp)
+                               f"tracking.artifact_location={tmp}/art", *extra], capture_output=True, text=True, cwd=tmp,
+                              env=env)
         wall = time.perf_counter() - start
         if proc.returncode != 0:
             sys.exit(f"rl-lab failed:\n{proc.stderr[-3000:]}")
@@ -99,6 +106,11 @@ def main() -> None:
     ap.add_argument("--workers", default="auto",
                     help="agent.workers values to time rl-lab's PPO with, comma-separated (auto: the default, "
                          "the job's cores as processes; 1: one process)")
+    ap.add_argument("--compile", default="false",
+                    help="agent.compile values to time rl-lab's PPO with, comma-separated (true: the minibatch step "
+                         "as one torch.compile graph; the first compiled command compiles cold, later ones load "
+                         "this invocation's cache)")
+    ap.add_argument("--pairs", type=int, default=1, help="rounds of the rl-lab variants, taking turns")
     args = ap.parse_args()
     steps = args.steps or DEFAULT_STEPS[args.algo]
     name = args.algo.upper()
@@ -112,14 +124,21 @@ def main() -> None:
               f"greedy {o['success']:.0%}")
     if args.skip_rl_lab:
         return
-    for workers in (args.workers.split(",") if args.algo == "ppo" else ["auto"]):
-        ours = rl_lab_run(args.algo, steps, workers)
-        label = "" if workers == "auto" else f" agent.workers={workers}"
-        print(f"rl-lab experiment=cartpole_{args.algo}{label}, 20 runs: {ours['steps']} env steps in {ours['wall_s']:.1f} s "
-              f"(whole command) = {ours['steps_per_s']:.0f} env steps/s -> {ours['steps_per_s'] / ref['steps_per_s']:.1f}x "
-              "the reference (target >= 8x, aim 15x)")
-        for line in ours["summary"]:
-            print(f"  {line}")
+    variants = [(w, c) for w in args.workers.split(",") for c in args.compile.split(",")] if args.algo == "ppo" \
+        else [("auto", "false")]
+    compiled_before = False
+    with tempfile.TemporaryDirectory() as cache:
+        for _ in range(args.pairs):
+            for workers, comp in variants:
+                ours = rl_lab_run(args.algo, steps, workers, comp, cache)
+                label = ("" if workers == "auto" else f" agent.workers={workers}") + \
+                    ("" if comp == "false" else f" agent.compile={comp} ({'warm' if compiled_before else 'cold'} cache)")
+                compiled_before |= comp != "false"
+                print(f"rl-lab experiment=cartpole_{args.algo}{label}, 20 runs: {ours['steps']} env steps in "
+                      f"{ours['wall_s']:.1f} s (whole command) = {ours['steps_per_s']:.0f} env steps/s -> "
+                      f"{ours['steps_per_s'] / ref['steps_per_s']:.2f}x the reference (target >= 8x, aim 15x)", flush=True)
+                for line in ours["summary"]:
+                    print(f"  {line}")
 
 
 if __name__ == "__main__":

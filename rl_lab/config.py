@@ -480,6 +480,12 @@ class PPOConfig(PolicyConfig):
     # processes sharing each minibatch's gradient step, each with its share of the runs (rl_lab/batched/workers.py);
     # null: the job's cores (a lone CLI job: all) with >= 4 runs each, on CPU; 1: this process only
     workers: Optional[int] = field(None, ge=1)
+    # torch.compile (needs g++): each minibatch's step (gather, loss, backward, clip, Adam) as one graph
+    # (rl_lab/batched/compiled.py); equal to the eager path within float tolerance, not bit for bit
+    compile: bool = False
+
+    def check(self) -> list[tuple[str, str]]:
+        return super().check() or compile_problems(self.compile, self.device)
 
 
 @dataclass
@@ -507,6 +513,16 @@ class ReinforceConfig(PolicyConfig):
     normalize_returns: bool = field(True, choices=(True, False))  # standardise G (or G - b) per run per update
     gae_lambda: float = field(1.0, ge=1.0, le=1.0)  # fixed: Monte-Carlo returns (no bootstrap, no GAE)
     normalize_advantage: bool = field(False, choices=(False,))  # not used: see normalize_returns
+
+
+def compile_problems(compile: bool, device: str) -> list[tuple[str, str]]:
+    """What is wrong with ``agent.compile=true`` here (an agent config's check), or nothing."""
+    if compile and device != "cpu":
+        return [("compile", "compiles the update for agent.device=cpu only so far (Inductor's C++ backend); "
+                            "set agent.compile=false on a GPU")]
+    if compile and (missing := compiler_missing()):
+        return [("compile", missing)]
+    return []
 
 
 def compiler_missing() -> str | None:
@@ -611,11 +627,8 @@ class DQNConfig(OffPolicyConfig):
         if self.hidden is not None and "hidden" not in self.network:
             return [("hidden", f"is a shorthand for agent.network.hidden, but agent.network ({target}) has no "
                                "hidden; set that network's own arguments under agent.network")]
-        if self.compile and self.device != "cpu":
-            return [("compile", "compiles the update for agent.device=cpu only so far (Inductor's C++ backend); "
-                                "set agent.compile=false on a GPU")]
-        if self.compile and (missing := compiler_missing()):
-            return [("compile", missing)]
+        if problems := compile_problems(self.compile, self.device):
+            return problems
         if self.batch_size > self.buffer_size:
             return [("batch_size", f"{self.batch_size} is larger than agent.buffer_size={self.buffer_size}: minibatches "
                                    "are drawn from a run's replay buffer, which would never hold one, so the agent would "

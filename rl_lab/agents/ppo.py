@@ -89,7 +89,8 @@ class PPO(OnPolicyAgent):
         self.kl_stops_R = np.zeros(self.num_runs, dtype=np.int64)  # updates each run ended early on target_kl
         self.learner = MinibatchStep(net=self.net, params=self.params, grads=self.grads, adam=self.adam,
                                      loss_fn=self._terms, max_grad_norm=cfg.max_grad_norm,
-                                     veto=self._kl_passed if cfg.target_kl is not None else None)
+                                     veto=self._kl_passed if cfg.target_kl is not None else None,
+                                     compiled=cfg.compile)
         self._loss_R = np.full(self.num_runs, np.nan)
         self.shared_step = SharedStep(self.learner, num_runs=self.num_runs, workers=self.workers, name="ppo",
                                       batch_size=min(cfg.batch_size, cfg.n_steps * self.envs_per_run))
@@ -98,10 +99,10 @@ class PPO(OnPolicyAgent):
         cfg = self.config
         return ppo_terms(net, *args, normalize=cfg.normalize_advantage, clip_vf=cfg.clip_range_vf, vf_coef=cfg.vf_coef)
 
-    def _kl_passed(self, terms: dict[str, torch.Tensor]) -> np.ndarray:
+    def _kl_passed(self, terms: dict[str, torch.Tensor]) -> torch.Tensor:
         # SB3: a minibatch whose KL before its step passes 1.5 target_kl is not stepped on, and
         # the run's update ends there (its later minibatches and epochs are skipped)
-        return terms["approx_kl"].cpu().numpy() > 1.5 * self.config.target_kl
+        return terms["approx_kl"] > 1.5 * self.config.target_kl
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "kl_stops_R": self.kl_stops_R.copy()}

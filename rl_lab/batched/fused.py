@@ -40,7 +40,7 @@ from typing import Any, Callable
 import numpy as np
 import torch
 
-from rl_lab.batched.compiled import compile_step
+from rl_lab.batched.compiled import adam_rows_, bias_corrections, compile_step
 from rl_lab.batched.numerics import flush_denormals
 
 log = logging.getLogger(__name__)
@@ -90,33 +90,6 @@ def write_rows_(t: torch.Tensor, runs: torch.Tensor | None, rows: torch.Tensor, 
         t.copy_(rows)
     else:
         t.index_copy_(dim, runs, rows)
-
-
-def adam_rows_(params: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
-               step_R: torch.Tensor, step_size_R: torch.Tensor, bias2_sqrt_R: torch.Tensor, *,
-               betas: tuple[float, float], eps: float) -> None:
-    """One Adam step of the rows ``step_R`` of ``(R, P)`` tensors, in place (torch's single-tensor
-    Adam's operations, :class:`rl_lab.batched.stacked.StackedAdam`); the others keep theirs. The bias
-    corrections come in per run, computed outside: traced, ``beta ** t`` was recomputed in every
-    iteration of the parameter loop, which made Adam the step's slowest kernel
-    (benchmarks/bench_compiled_step.py)."""
-    b1, b2 = betas
-    keep = step_R[:, None]
-    m = torch.lerp(exp_avg, grad, 1 - b1)
-    v = exp_avg_sq * b2 + (1 - b2) * grad * grad
-    p = params - step_size_R[:, None] * (m / (v.sqrt() / bias2_sqrt_R[:, None] + eps))
-    exp_avg.copy_(torch.where(keep, m, exp_avg))
-    exp_avg_sq.copy_(torch.where(keep, v, exp_avg_sq))
-    params.copy_(torch.where(keep, p, params))
-
-
-def bias_corrections(lr_R: np.ndarray, t_R: np.ndarray, betas: tuple[float, float]) -> tuple[torch.Tensor, torch.Tensor]:
-    """Adam's step sizes ``lr / (1 - beta1^t)`` and ``sqrt(1 - beta2^t)`` per run, as float32
-    tensors (a run that has not stepped yet counts as t = 1: masked, but finite)."""
-    t = np.maximum(np.asarray(t_R, dtype=np.float64), 1.0)
-    b1, b2 = betas
-    step_size = np.asarray(lr_R, dtype=np.float64) / (1 - b1 ** t)
-    return (torch.from_numpy(step_size.astype(np.float32)), torch.from_numpy(np.sqrt(1 - b2 ** t).astype(np.float32)))
 
 
 def tensor(x: np.ndarray) -> torch.Tensor:

@@ -52,6 +52,7 @@ from torch import nn
 
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, mlp_parameters
 from rl_lab.agents.networks import MLP, QNetwork, build_network
+from rl_lab.batched.compiled import GraphGradientStep, bias_corrections, gather_cells
 from rl_lab.batched.stacked import StackedModule, clip_grad_norm_, resolve_device
 from rl_lab.batched.workers import job_cores, share_for_workers
 from rl_lab.kit.actor_critic import ActorCritic, SharedActorCritic, action_layout, orthogonal
@@ -99,16 +100,21 @@ class MinibatchStep:
     the ``(R,)`` tensors ``per_run`` (PPO's clip range). The agent sets both before the
     steps of an update (with helpers: copies into shared tensors made at the first update,
     :meth:`share`). A run steps where ``active_R`` and its loss is finite, unless ``veto``
-    (a ``(n,)`` bool of its terms, PPO's target-KL stop) stops it, which ``stopped_R``
+    (a ``(n,)`` bool tensor of its terms, PPO's target-KL stop) stops it, which ``stopped_R``
     reports. Everything per run (gradient, clipping, Adam) is that run's own, so a range's
-    numbers are those of the whole stack's rows (tested with helpers and without)."""
+    numbers are those of the whole stack's rows (tested with helpers and without).
+    ``compiled``: the same step as one ``torch.compile`` graph
+    (:class:`rl_lab.batched.compiled.GraphGradientStep`), equal to this one within float tolerance."""
 
     flush_denormal = False  # a helper computes as this process does (rl_lab.batched.workers)
 
     def __init__(self, *, net: StackedModule, params: torch.Tensor, grads: torch.Tensor, adam: Optimizer,
-                 loss_fn, max_grad_norm: float | None, veto=None):
+                 loss_fn, max_grad_norm: float | None, veto=None, compiled: bool = False):
         self.net, self.params, self.grads, self.adam = net, params, grads, adam
         self.loss_fn, self.max_grad_norm, self.veto = loss_fn, max_grad_norm, veto
+        # agent.compile: the whole step as one graph, Adam included (rl_lab/batched/compiled.py)
+        self.graph = GraphGradientStep(net, loss_fn, max_grad_norm=max_grad_norm, veto=veto, betas=adam.betas,
+                                       eps=adam.eps) if compiled else None
         self.sources: dict[str, torch.Tensor] = {}
         self.per_run: dict[str, torch.Tensor] = {}
         self.stopped_R = torch.zeros(params.shape[0], dtype=torch.bool)  # vetoed on the last step
@@ -162,14 +168,15 @@ class MinibatchStep:
             rows = lambda x: x[lo:hi]  # noqa: E731
             params, grads = self._rows(lo, hi)
         idx = rows(torch.as_tensor(np.asarray(rows_RB), device=device))
-        pick = lambda x: rows(x).gather(1, idx if x.ndim == 2 else idx.unsqueeze(-1).expand(-1, -1, x.shape[-1]))  # noqa: E731
-        args = [pick(x) for x in self.sources.values()] + [rows(x) for x in self.per_run.values()]
+        if self.graph is not None:
+            return self._graph_step(lo, hi, rows, idx, active, lr_R, loss_R, pair)
+        args = [gather_cells(rows(x), idx) for x in self.sources.values()] + [rows(x) for x in self.per_run.values()]
         loss, _, terms = self.net.batched_value_and_grad(params, self.loss_fn, *args, grad_RP=grads)
         loss, terms = loss[:n], {k: v[:n] for k, v in terms.items()}
         step = np.zeros(active.shape, dtype=bool)
         step[lo:hi] = active[lo:hi]
         if self.veto is not None:
-            stop = active[lo:hi] & self.veto(terms)
+            stop = active[lo:hi] & self.veto(terms).cpu().numpy()
             self.stopped_R[lo:hi] = torch.as_tensor(stop)
             step[lo:hi] &= ~stop
         if self.max_grad_norm is not None:
@@ -180,6 +187,30 @@ class MinibatchStep:
         step[lo:hi] &= np.isfinite(loss_np)
         self.adam.step(step, np.asarray(lr_R, dtype=np.float64), lo, hi)
         loss_R[lo:hi] = np.where(active[lo:hi], loss_np, np.nan)
+
+    def _graph_step(self, lo: int, hi: int, rows, idx: torch.Tensor, active: np.ndarray, lr_R, loss_R,
+                    pair: bool) -> None:
+        """:meth:`step` as one graph on the rows ``rows`` selects (a pair of copies of a lone run's,
+        written back after), with Adam's bias corrections at each run's next step count."""
+        a = self.adam
+        state = (self.params, self.grads, a.exp_avg, a.exp_avg_sq)
+        mine = tuple(rows(t) for t in state)  # slices are views, written in place; a pair is copies
+        t_next = a.steps[lo:hi].cpu().numpy().astype(np.float64) + 1.0
+        step_size, bias2_sqrt = bias_corrections(np.asarray(lr_R, dtype=np.float64)[lo:hi], t_next, a.betas)
+        live = rows(torch.as_tensor(active)).to(device=self.params.device)
+        if pair:
+            step_size, bias2_sqrt = (x.expand(2) for x in (step_size, bias2_sqrt))
+        loss, stepped, stopped = self.graph(mine, idx, live, step_size.to(self.params.device),
+                                            bias2_sqrt.to(self.params.device),
+                                            [rows(x) for x in self.sources.values()],
+                                            [rows(x) for x in self.per_run.values()])
+        n = hi - lo
+        if pair:
+            for t, copy in zip(state, mine):
+                t[lo].copy_(copy[0])
+        a.steps[lo:hi] += stepped[:n].to(a.steps.dtype)
+        self.stopped_R[lo:hi] = stopped[:n].cpu()
+        loss_R[lo:hi] = np.where(active[lo:hi], loss[:n].detach().cpu().numpy(), np.nan)
 
 
 class OnPolicyAgent(Agent):
