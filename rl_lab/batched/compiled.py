@@ -3,9 +3,11 @@
 A batched update at a few runs is many small kernels, and each eager call's dispatch costs as
 much as its arithmetic. Under ``torch.compile(fullgraph=True)`` (Inductor's C++ backend on the
 CPU) the elementwise work between the matrix products fuses into a few loops and the Python
-between them is gone. The eager path stays the reference (``agent.compile=false``, the default);
-the compiled one is experimental, and not yet faster as a whole command
-(``benchmarks/bench_compile.py``; docs/benchmarks.md says what is known of why).
+between them is gone. The eager path stays the reference (``agent.compile=false``, the default).
+DQN's compiled update alone was not faster as a whole command (``benchmarks/bench_compile.py``);
+its whole env step is (:mod:`rl_lab.batched.fused`), and so is PPO's whole minibatch step,
+:class:`GraphGradientStep` (``benchmarks/bench_ppo.py --compile false,true``; figures in
+docs/benchmarks.md).
 
 What this module keeps to (the contract of :mod:`rl_lab.batched`, with one change):
 
@@ -15,10 +17,12 @@ What this module keeps to (the contract of :mod:`rl_lab.batched`, with one chang
   eager kernels; tests hold one compiled update to the eager one within a stated tolerance,
   and ``benchmarks/bench_compile.py`` holds the compiled path's summary inside the eager path's
   confidence interval. ``benchmarks/digests.json`` keeps the eager path's digests.
-* *Only the update's arithmetic is a graph.* Parameters, optimizer state (torch's fused Adam)
-  and the replay stay outside it; the one input the graph writes is the gradient buffer, once and
-  whole. On an env with tensor physics (CartPole) :mod:`rl_lab.batched.fused` takes the whole
-  env step as one graph instead, which writes parameters, moments, the env and the replay in place.
+* *What a graph writes.* DQN's compiled update writes only the gradient buffer, once and
+  whole; parameters, optimizer state (torch's fused Adam) and the replay stay outside it. On an
+  env with tensor physics (CartPole) :mod:`rl_lab.batched.fused` takes DQN's whole env step as
+  one graph instead, which writes parameters, moments, the env and the replay in place. PPO's
+  :class:`GraphGradientStep` writes the parameters, the gradient buffer and Adam's moments of
+  its rows in place; the step counts are counted outside, from the runs it says stepped.
 * *Compiled once per shape, cached on disk.* Inductor's caches go to ``outputs/compile_cache``
   of the directory rl-lab was started in (``TORCHINDUCTOR_CACHE_DIR`` set by the user wins), so a
   second experiment of the same shapes loads its kernels instead of compiling them; a change of
@@ -26,7 +30,8 @@ What this module keeps to (the contract of :mod:`rl_lab.batched`, with one chang
   with that size dynamic.
 
 Code traced into a graph asks :func:`in_graph` where it must differ from eager code: an
-``out=`` argument, which Dynamo cannot trace, becomes a value copied in afterwards. (Narrow
+``out=`` argument, which Dynamo cannot trace, becomes a value copied in afterwards, and a
+narrow head takes its plain product (:func:`rl_lab.batched.heads.stacked_head`). (Narrow
 products written as a broadcast multiply and a sum, for Inductor to fuse, ran slower than its
 ``bmm`` calls: the update's products stay ``bmm``.)
 """

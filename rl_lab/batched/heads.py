@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from rl_lab.batched.compiled import in_graph
+
 NARROW_HEAD = 2  # outputs up to which a stacked head takes NarrowLinear's backward
 
 
@@ -46,7 +48,11 @@ class NarrowLinear(torch.autograd.Function):
 
 def stacked_head(x_RBI: torch.Tensor, w_RIO: torch.Tensor, b_RO: torch.Tensor) -> torch.Tensor:
     """The last layer of a stacked forward: :class:`NarrowLinear` for a narrow head under
-    autograd, else one ``baddbmm`` (the same forward either way)."""
+    autograd, else one ``baddbmm`` (the same forward either way). In a compiled graph always the
+    ``baddbmm``: Inductor derives its backward, and AOTAutograd's cache, which a graph of a custom
+    ``autograd.Function`` bypasses, then holds the graph's forward and backward between processes."""
+    if in_graph():
+        return torch.baddbmm(b_RO.unsqueeze(1), x_RBI, w_RIO)
     if torch.is_grad_enabled() and w_RIO.shape[-1] <= NARROW_HEAD < w_RIO.shape[-2] and w_RIO.requires_grad:
         return NarrowLinear.apply(x_RBI, w_RIO, b_RO)
     return torch.baddbmm(b_RO.unsqueeze(1), x_RBI, w_RIO)
