@@ -22,12 +22,13 @@ Stable-Baselines3 is installed). For each, on one torch thread (one core; the
   row, timed alone, plus the rollout's tanh; and the whole update's FLOPs at the
   matmul peak. Against them: the whole command's budget at 8x the reference, and
   rl-lab's own gradient step, measured through its runner (one process,
-  ``agent.workers=1``, the first 10,240 env steps per run).
+  ``agent.workers=1``, the first 10,240 env steps per run), eager and, where a C++ compiler
+  is on PATH, with ``agent.compile=true``.
 
 These are lower bounds: every other kernel (the small layers, the loss, Adam,
 the replay, the env) and all of Python are left out.
 
-    python benchmarks/bench_floor.py [--skip-sb3] [--skip-rl-lab]
+    python benchmarks/bench_floor.py [--skip-sb3] [--skip-rl-lab] [--only dqn|ppo]
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ from bench_common import command, machine  # noqa: E402
 from bench_dqn import matmul_peak, ours, reference  # noqa: E402
 
 from rl_lab.cli import keep_freed_memory  # noqa: E402
+from rl_lab.config import compiler_missing  # noqa: E402
 
 DQN_TARGET = 20_000  # env steps/s on both cores (issue 18)
 DQN_RATIO = 12  # ... about 12x the article's loop as two processes
@@ -106,8 +108,9 @@ def ppo_floor(peak: float, R: int = 20, rows: int = 256, H: int = 64, O: int = 4
             "flops": flops, "flops_s": flops / (peak * 1e9), "env_steps": R * steps}
 
 
-def ppo_step(steps: int = 10_240) -> float:
-    """Seconds per gradient step of ``experiment=cartpole_ppo``'s update, one process, through the runner."""
+def ppo_step(steps: int = 10_240, compile: bool = False) -> float:
+    """Seconds per gradient step of ``experiment=cartpole_ppo``'s update, one process, through the runner
+    (``compile``: ``agent.compile=true``, its first update, which compiles, left out as every first one is)."""
     from hydra import compose, initialize_config_module
 
     from rl_lab.config import register_configs, to_object
@@ -117,7 +120,7 @@ def ppo_step(steps: int = 10_240) -> float:
     register_configs()
     with initialize_config_module("rl_lab.conf", version_base="1.3"):
         cfg = to_object(compose("config", overrides=["experiment=cartpole_ppo", f"runner.steps={steps}",
-                                                     "agent.workers=1"]))
+                                                     "agent.workers=1", f"agent.compile={str(compile).lower()}"]))
     built = build(cfg)
     agent, update, spent = built.agent, type(built.agent).update, []
 
@@ -171,9 +174,11 @@ def print_ppo(peak: float, skip_sb3: bool, skip_rl_lab: bool) -> None:
     print(f"  the update's {floor['flops'] / 1e12:.2f} TFLOP at the {peak:.0f} GFLOP/s matmul peak: "
           f"{floor['flops_s']:.1f} s on one core, {floor['flops_s'] / 2:.1f} s on 2")
     if not skip_rl_lab:
-        mine = ppo_step()
-        print(f"  rl-lab's gradient step, one process through its runner: {mine * 1e3:.2f} ms, "
-              f"{(mine - floor['step_s']) * 1e3:.2f} ms of it beside these kernels")
+        for compiled in (False, True) if compiler_missing() is None else (False,):
+            mine = ppo_step(compile=compiled)
+            print(f"  rl-lab's gradient step ({'agent.compile=true' if compiled else 'eager'}), one process through "
+                  f"its runner: {mine * 1e3:.2f} ms, {(mine - floor['step_s']) * 1e3:.2f} ms of it beside these kernels "
+                  f"({(mine - floor['step_s']) / mine:.0%} of the step)", flush=True)
     if skip_sb3 or importlib.util.find_spec("stable_baselines3") is None:
         print("  (Stable-Baselines3 not measured: pip install -c constraints.txt -e '.[bench]' for the budget)")
         return
@@ -190,6 +195,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--skip-sb3", action="store_true", help="no Stable-Baselines3 reference (no PPO budget)")
     ap.add_argument("--skip-rl-lab", action="store_true", help="no rl-lab steps through the runner")
+    ap.add_argument("--only", choices=("dqn", "ppo"), help="one of the two floors")
     args = ap.parse_args()
     print(f"== the kernel floor under the throughput targets ({machine()})", flush=True)
     print(f"   {command()}", flush=True)
@@ -197,8 +203,10 @@ def main() -> None:
     keep_freed_memory()  # as the rl-lab command does
     peak = matmul_peak()
     print(f"fp32 matmul peak, one thread: {peak:.1f} GFLOP/s")
-    print_dqn(peak, args.skip_rl_lab)
-    print_ppo(peak, args.skip_sb3, args.skip_rl_lab)
+    if args.only != "ppo":
+        print_dqn(peak, args.skip_rl_lab)
+    if args.only != "dqn":
+        print_ppo(peak, args.skip_sb3, args.skip_rl_lab)
 
 
 if __name__ == "__main__":

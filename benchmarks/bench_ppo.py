@@ -13,7 +13,9 @@ followed by 100 greedy episodes.
 
 rl-lab: ``rl-lab experiment=cartpole_ppo`` (or ``cartpole_a2c``, the same
 settings, 20 runs), the whole command timed. Printed: env steps/s of each,
-the ratio, and the fraction of greedy starts that reach 500 steps.
+the ratio, and the fraction of greedy starts that reach 500 steps. With
+``--pairs N`` the reference and the rl-lab variants take turns N times, each
+ratio against its own round's reference (the machine's speed drifts).
 
     pip install -c constraints.txt -e ".[bench]"   # Stable-Baselines3
     python benchmarks/bench_ppo.py [--algo ppo|a2c] [--steps N] [--skip-rl-lab] [--workers auto,1]
@@ -110,25 +112,29 @@ def main() -> None:
                     help="agent.compile values to time rl-lab's PPO with, comma-separated (true: the minibatch step "
                          "as one torch.compile graph; the first compiled command compiles cold, later ones load "
                          "this invocation's cache)")
-    ap.add_argument("--pairs", type=int, default=1, help="rounds of the rl-lab variants, taking turns")
+    ap.add_argument("--pairs", type=int, default=1,
+                    help="rounds of the reference and the rl-lab variants, taking turns")
     args = ap.parse_args()
     steps = args.steps or DEFAULT_STEPS[args.algo]
     name = args.algo.upper()
     print(f"== {name} on CartPole-v1 beside Stable-Baselines3 ({machine()})", flush=True)
     print(f"   {command()}", flush=True)
-    ref = sb3_reference(args.algo, steps)
-    print(f"Stable-Baselines3 {name}, 2 single-seed processes at once: {ref['steps']} env steps in {ref['wall_s']:.1f} s "
-          f"= {ref['steps_per_s']:.0f} env steps/s combined; greedy: {ref['success']:.0%} of 100 starts reach 500")
-    for o in ref["per_process"]:
-        print(f"  process: {o['steps']} steps, training {o['train_s']:.1f} s ({o['steps'] / o['train_s']:.0f}/s), "
-              f"greedy {o['success']:.0%}")
-    if args.skip_rl_lab:
-        return
     variants = [(w, c) for w in args.workers.split(",") for c in args.compile.split(",")] if args.algo == "ppo" \
         else [("auto", "false")]
     compiled_before = False
     with tempfile.TemporaryDirectory() as cache:
-        for _ in range(args.pairs):
+        for round_ in range(args.pairs):
+            # the reference again in each round: this machine's speed drifts, so each ratio is taken
+            # against the reference of its own round
+            ref = sb3_reference(args.algo, steps)
+            print(f"[round {round_ + 1}] Stable-Baselines3 {name}, 2 single-seed processes at once: {ref['steps']} env "
+                  f"steps in {ref['wall_s']:.1f} s = {ref['steps_per_s']:.0f} env steps/s combined; greedy: "
+                  f"{ref['success']:.0%} of 100 starts reach 500", flush=True)
+            for o in ref["per_process"]:
+                print(f"  process: {o['steps']} steps, training {o['train_s']:.1f} s ({o['steps'] / o['train_s']:.0f}/s), "
+                      f"greedy {o['success']:.0%}")
+            if args.skip_rl_lab:
+                continue
             for workers, comp in variants:
                 ours = rl_lab_run(args.algo, steps, workers, comp, cache)
                 label = ("" if workers == "auto" else f" agent.workers={workers}") + \
@@ -136,10 +142,10 @@ def main() -> None:
                 compiled_before |= comp != "false"
                 print(f"rl-lab experiment=cartpole_{args.algo}{label}, 20 runs: {ours['steps']} env steps in "
                       f"{ours['wall_s']:.1f} s (whole command) = {ours['steps_per_s']:.0f} env steps/s -> "
-                      f"{ours['steps_per_s'] / ref['steps_per_s']:.2f}x the reference (target >= 8x, aim 15x)", flush=True)
+                      f"{ours['steps_per_s'] / ref['steps_per_s']:.2f}x this round's reference (target >= 8x, aim 15x)",
+                      flush=True)
                 for line in ours["summary"]:
                     print(f"  {line}")
-
 
 if __name__ == "__main__":
     main()

@@ -1,5 +1,5 @@
 """agent.compile for PPO: each minibatch's step (gather, loss, backward, clip, target-KL veto, Adam)
-as one torch.compile graph (rl_lab/batched/compiled.py GraphGradientStep).
+as one torch.compile graph (rl_lab/batched/graph_step.py GraphGradientStep).
 
 Between the compiled and the eager path one update agrees within a float tolerance (fused loops
 sum in another order); on the compiled path a seed repeats itself, resumes and splits between
@@ -18,7 +18,7 @@ from tests.conftest import RecordedCheckpoints, make_cfg
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tests/conftest.py
 
-# clip_range_vf and target_kl together once broke Inductor's fusion (rl_lab/batched/compiled.py);
+# clip_range_vf and target_kl together once broke Inductor's fusion (rl_lab/batched/graph_step.py);
 # a target KL this small stops runs' updates after a step or a few, each at its own
 SMALL = ["agent=ppo", "agent.n_steps=16", "agent.batch_size=16", "agent.n_epochs=3", "runner.envs_per_run=2",
          "runner.episodes=null", "agent.ent_coef=0.01", "agent.clip_range_vf=0.3", "agent.target_kl=1e-5"]

@@ -19,8 +19,8 @@ the kit's pieces (:mod:`rl_lab.kit`) hold none of it:
 * :mod:`rl_lab.batched.numerics`: the few-run numpy paths (constants as arrays of their
   operands' shape) and denormal flushing;
 * :mod:`rl_lab.batched.compiled`: an update's arithmetic as one ``torch.compile`` graph
-  (``agent.compile=true``; for PPO the whole minibatch step, Adam included), equal to the eager
-  path within float tolerance.
+  (``agent.compile=true``), equal to the eager path within float tolerance;
+* :mod:`rl_lab.batched.graph_step`: PPO's whole minibatch step, Adam included, as one compiled graph.
 * :mod:`rl_lab.batched.fused`: a whole env step as one compiled graph (``agent.compile=true``
   with DQN on CartPole), on the eager path's own state and draws, equal to it within float
   tolerance.

@@ -6,7 +6,7 @@ CPU) the elementwise work between the matrix products fuses into a few loops and
 between them is gone. The eager path stays the reference (``agent.compile=false``, the default).
 DQN's compiled update alone was not faster as a whole command (``benchmarks/bench_compile.py``);
 its whole env step is (:mod:`rl_lab.batched.fused`), and so is PPO's whole minibatch step,
-:class:`GraphGradientStep` (``benchmarks/bench_ppo.py --compile false,true``; figures in
+:class:`rl_lab.batched.graph_step.GraphGradientStep` (``benchmarks/bench_ppo.py --compile false,true``; figures in
 docs/benchmarks.md).
 
 What this module keeps to (the contract of :mod:`rl_lab.batched`, with one change):
@@ -21,7 +21,7 @@ What this module keeps to (the contract of :mod:`rl_lab.batched`, with one chang
   whole; parameters, optimizer state (torch's fused Adam) and the replay stay outside it. On an
   env with tensor physics (CartPole) :mod:`rl_lab.batched.fused` takes DQN's whole env step as
   one graph instead, which writes parameters, moments, the env and the replay in place. PPO's
-  :class:`GraphGradientStep` writes the parameters, the gradient buffer and Adam's moments of
+  :mod:`rl_lab.batched.graph_step` writes the parameters, the gradient buffer and Adam's moments of
   its rows in place; the step counts are counted outside, from the runs it says stepped.
 * *Compiled once per shape, cached on disk.* Inductor's caches go to ``outputs/compile_cache``
   of the directory rl-lab was started in (``TORCHINDUCTOR_CACHE_DIR`` set by the user wins), so a
@@ -109,58 +109,3 @@ def bias_corrections(lr_R: np.ndarray, t_R: np.ndarray, betas: tuple[float, floa
     b1, b2 = betas
     step_size = np.asarray(lr_R, dtype=np.float64) / (1 - b1 ** t)
     return (torch.from_numpy(step_size.astype(np.float32)), torch.from_numpy(np.sqrt(1 - b2 ** t).astype(np.float32)))
-
-
-def gather_cells(x_RM: torch.Tensor, idx_RB: torch.Tensor) -> torch.Tensor:
-    """Each run's cells ``idx_RB`` of a rollout tensor ``(R, M, ...)`` (one trailing axis at most)."""
-    return x_RM.gather(1, idx_RB if x_RM.ndim == 2 else idx_RB.unsqueeze(-1).expand(-1, -1, x_RM.shape[-1]))
-
-
-class GraphGradientStep:
-    """A policy agent's minibatch step as one graph (``agent.compile=true``, PPO): the minibatch's
-    cells gathered from the rollout, every run's loss and its gradient (``torch.func.grad_and_value``
-    of the summed losses, so the backward is traced into the same graph as the forward), the
-    per-run clip, the veto, and Adam, on the rows it is given, in place.
-
-    ``loss_fn(net, *minibatch, *per_run)`` is the eager step's (``(R,)`` losses, or a dict of ``(R,)``
-    terms with them under ``"loss"``); ``veto(terms)`` a ``(R,)`` bool tensor of runs that take no
-    step and stop (PPO's target-KL rule), or None. A run steps where it is active, its loss is
-    finite and the veto does not stop it: the eager :class:`rl_lab.kit.on_policy.MinibatchStep`'s
-    rule, with the same arithmetic in another rounding order."""
-
-    def __init__(self, net: Any, loss_fn: Callable[..., Any], *, max_grad_norm: float | None,
-                 veto: Callable[[dict[str, torch.Tensor]], torch.Tensor] | None, betas: tuple[float, float], eps: float):
-        from rl_lab.batched.stacked import clip_grad_norm_  # stacked imports this module
-
-        self.net, self.loss_fn, self.max_grad_norm, self.veto = net, loss_fn, max_grad_norm, veto
-        self.betas, self.eps, self._clip = betas, eps, clip_grad_norm_
-        # Inductor's C++ wrapper, as the fused DQN step; fusion groups of at most 16 nodes: with the
-        # default 64, the graph of PPO with target_kl and clip_range_vf both set fails to compile
-        # (a KeyError in the C++ backend's outer-loop fusion, torch 2.13), and 16 steps no slower
-        self._graph = compile_step(self._step, options={"cpp_wrapper": True, "max_fusion_size": 16})
-
-    def __call__(self, rows: tuple[torch.Tensor, ...], idx_RB: torch.Tensor, active_R: torch.Tensor,
-                 step_size_R: torch.Tensor, bias2_sqrt_R: torch.Tensor, sources: list[torch.Tensor],
-                 per_run: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Steps ``rows`` (parameters, gradient buffer and Adam's moments, ``(n, P)`` each, written in
-        place) on the cells ``idx_RB`` of ``sources``; returns the losses, which runs stepped and which
-        the veto stopped."""
-        return self._graph(*rows, idx_RB, active_R, step_size_R, bias2_sqrt_R, sources, per_run)
-
-    def _step(self, params, grads, exp_avg, exp_avg_sq, idx_RB, active_R, step_size_R, bias2_sqrt_R, sources, per_run):
-        args = [gather_cells(x, idx_RB) for x in sources] + list(per_run)
-
-        def total(flat: torch.Tensor):
-            out = self.loss_fn(lambda x: self.net.run_forward(self.net.views(flat), x), *args)
-            terms = dict(out) if isinstance(out, dict) else {"loss": out}
-            return terms["loss"].sum(), terms
-
-        grad, (_, terms) = torch.func.grad_and_value(total, has_aux=True)(params)
-        loss = terms["loss"]
-        stopped = active_R & self.veto(terms) if self.veto is not None else torch.zeros_like(active_R)
-        step = active_R & torch.isfinite(loss) & ~stopped
-        if self.max_grad_norm is not None:
-            self._clip(self.net, grad, self.max_grad_norm)
-        grads.copy_(grad)
-        adam_rows_(params, grads, exp_avg, exp_avg_sq, step, step_size_R, bias2_sqrt_R, betas=self.betas, eps=self.eps)
-        return loss, step, stopped

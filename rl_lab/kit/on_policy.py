@@ -52,7 +52,8 @@ from torch import nn
 
 from rl_lab.agents.base import Agent, NormalStreams, Transitions, UniformStreams, mlp_parameters
 from rl_lab.agents.networks import MLP, QNetwork, build_network
-from rl_lab.batched.compiled import GraphGradientStep, bias_corrections, gather_cells
+from rl_lab.batched.compiled import bias_corrections
+from rl_lab.batched.graph_step import GraphGradientStep, gather_cells
 from rl_lab.batched.stacked import StackedModule, clip_grad_norm_, resolve_device
 from rl_lab.batched.workers import job_cores, share_for_workers
 from rl_lab.kit.actor_critic import ActorCritic, SharedActorCritic, action_layout, orthogonal
@@ -104,7 +105,7 @@ class MinibatchStep:
     reports. Everything per run (gradient, clipping, Adam) is that run's own, so a range's
     numbers are those of the whole stack's rows (tested with helpers and without).
     ``compiled``: the same step as one ``torch.compile`` graph
-    (:class:`rl_lab.batched.compiled.GraphGradientStep`), equal to this one within float tolerance."""
+    (:class:`rl_lab.batched.graph_step.GraphGradientStep`), equal to this one within float tolerance."""
 
     flush_denormal = False  # a helper computes as this process does (rl_lab.batched.workers)
 
@@ -112,7 +113,7 @@ class MinibatchStep:
                  loss_fn, max_grad_norm: float | None, veto=None, compiled: bool = False):
         self.net, self.params, self.grads, self.adam = net, params, grads, adam
         self.loss_fn, self.max_grad_norm, self.veto = loss_fn, max_grad_norm, veto
-        # agent.compile: the whole step as one graph, Adam included (rl_lab/batched/compiled.py)
+        # agent.compile: the whole step as one graph, Adam included (rl_lab/batched/graph_step.py)
         self.graph = GraphGradientStep(net, loss_fn, max_grad_norm=max_grad_norm, veto=veto, betas=adam.betas,
                                        eps=adam.eps) if compiled else None
         self.sources: dict[str, torch.Tensor] = {}
