@@ -43,6 +43,7 @@ def trained(*overrides, runs=3, steps=32, compile=True, callbacks=(), state=None
     return b.agent, runner.run()
 
 
+@pytest.mark.slow  # a cold compile of the graph (20-60 s of one worker) would take a tenth of make test: make e2e
 def test_one_compiled_update_equals_the_eager_one_within_float_tolerance():
     """One rollout of 16 vector steps, then one update (3 epochs of 2 minibatches) on each path:
     the same rollout, the same target-KL stops, parameters and moments within float tolerance."""
@@ -57,6 +58,20 @@ def test_one_compiled_update_equals_the_eager_one_within_float_tolerance():
     assert not torch.equal(compiled.params, built("agent.workers=1", compile=False).agent.params)  # it learned
     torch.testing.assert_close(compiled.params, eager.params, atol=ATOL, rtol=RTOL)
     torch.testing.assert_close(compiled.exp_avg, eager.exp_avg, atol=1e-9, rtol=1e-4)
+    torch.testing.assert_close(compiled.exp_avg_sq, eager.exp_avg_sq, atol=1e-12, rtol=1e-4)
+
+
+@pytest.mark.slow  # a second graph compiled cold: make e2e
+def test_a_gaussian_policys_compiled_update_equals_the_eager_one_within_float_tolerance():
+    """PPO over a Box (Pendulum-v1): the diagonal Gaussian's log-probabilities and entropy in the graph."""
+    box = ("env=gym", "env.id=Pendulum-v1", "agent.target_kl=null", "agent.workers=1")
+    eager, res_e = trained(*box, compile=False)
+    compiled, res_c = trained(*box)
+    assert compiled.continuous and eager.updates == compiled.updates == 1
+    np.testing.assert_array_equal(res_c.returns_RE, res_e.returns_RE)
+    assert compiled.adam_steps.tolist() == eager.adam_steps.tolist() == [6.0] * 3  # 3 epochs x 2 minibatches
+    assert not torch.equal(compiled.params, built(*box, compile=False).agent.params)
+    torch.testing.assert_close(compiled.params, eager.params, atol=ATOL, rtol=RTOL)
     torch.testing.assert_close(compiled.exp_avg_sq, eager.exp_avg_sq, atol=1e-12, rtol=1e-4)
 
 
