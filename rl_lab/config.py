@@ -481,7 +481,7 @@ class PPOConfig(PolicyConfig):
     # null: the job's cores (a lone CLI job: all) with >= 4 runs each, on CPU; 1: this process only
     workers: Optional[int] = field(None, ge=1)
     # torch.compile (needs g++): each minibatch's step (gather, loss, backward, clip, Adam) as one graph
-    # (rl_lab/batched/compiled.py); equal to the eager path within float tolerance, not bit for bit
+    # (rl_lab/batched/graph_step.py); equal to the eager path within float tolerance, not bit for bit
     compile: bool = False
 
     def check(self) -> list[tuple[str, str]]:

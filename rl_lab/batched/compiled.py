@@ -65,7 +65,7 @@ def cache_dir() -> Path:
     return Path(os.environ.get(CACHE_ENV) or Path.cwd() / "outputs" / "compile_cache")
 
 
-def compile_step(fn: F, options: dict[str, Any] | None = None) -> F:
+def compile_step(fn: F, options: dict[str, Any] | None = None, dynamic: bool | None = None) -> F:
     """``fn`` under ``torch.compile(fullgraph=True)``, its kernels cached under :func:`cache_dir`.
 
     Inductor compiles in this process (no compile workers): agents' helper processes are forked
@@ -81,7 +81,8 @@ def compile_step(fn: F, options: dict[str, Any] | None = None) -> F:
     # one graph per agent config and shape: a process that builds many (a search's trials) must
     # not run past Dynamo's limit of 8, where it would silently go back to eager arithmetic
     dynamo.recompile_limit = max(dynamo.recompile_limit, 64)
-    return torch.compile(fn, fullgraph=True, options=options)  # options: Inductor's settings for this graph
+    # options: Inductor's settings for this graph; dynamic=False: a graph per shape, never a dynamic one
+    return torch.compile(fn, fullgraph=True, options=options, dynamic=dynamic)
 
 
 def adam_rows_(params: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,

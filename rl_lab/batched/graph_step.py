@@ -41,7 +41,10 @@ class GraphGradientStep:
         # Inductor's C++ wrapper, as the fused DQN step; fusion groups of at most 16 nodes: with the
         # default 64, the graph of PPO with target_kl and clip_range_vf both set fails to compile
         # (a KeyError in the C++ backend's outer-loop fusion, torch 2.13), and 16 steps no slower
-        self._graph = compile_step(self._step, options={"cpp_wrapper": True, "max_fusion_size": 16})
+        # static shapes: after a recompile for a new shape (another agent's size, another share of the
+        # runs) Dynamo would trace a dynamic graph, which rounds otherwise than the static one, so a
+        # seed's numbers would depend on what the process had compiled before (a test caught it)
+        self._graph = compile_step(self._step, options={"cpp_wrapper": True, "max_fusion_size": 16}, dynamic=False)
 
     def __call__(self, rows: tuple[torch.Tensor, ...], idx_RB: torch.Tensor, active_R: torch.Tensor,
                  step_size_R: torch.Tensor, bias2_sqrt_R: torch.Tensor, sources: list[torch.Tensor],

@@ -51,8 +51,6 @@ def stacked_head(x_RBI: torch.Tensor, w_RIO: torch.Tensor, b_RO: torch.Tensor) -
     autograd, else one ``baddbmm`` (the same forward either way). In a compiled graph always the
     ``baddbmm``: Inductor derives its backward, and AOTAutograd's cache, which a graph of a custom
     ``autograd.Function`` bypasses, then holds the graph's forward and backward between processes."""
-    if in_graph():
-        return torch.baddbmm(b_RO.unsqueeze(1), x_RBI, w_RIO)
-    if torch.is_grad_enabled() and w_RIO.shape[-1] <= NARROW_HEAD < w_RIO.shape[-2] and w_RIO.requires_grad:
+    if not in_graph() and torch.is_grad_enabled() and w_RIO.shape[-1] <= NARROW_HEAD < w_RIO.shape[-2] and w_RIO.requires_grad:
         return NarrowLinear.apply(x_RBI, w_RIO, b_RO)
     return torch.baddbmm(b_RO.unsqueeze(1), x_RBI, w_RIO)

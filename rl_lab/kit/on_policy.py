@@ -163,14 +163,16 @@ class MinibatchStep:
         if pair:
             sel = torch.tensor([lo, lo], device=device)
             rows = lambda x: x.index_select(0, sel)  # noqa: E731
-            params = rows(self.params)
-            grads = torch.empty_like(params)
         else:
             rows = lambda x: x[lo:hi]  # noqa: E731
-            params, grads = self._rows(lo, hi)
         idx = rows(torch.as_tensor(np.asarray(rows_RB), device=device))
         if self.graph is not None:
             return self._graph_step(lo, hi, rows, idx, active, lr_R, loss_R, pair)
+        if pair:
+            params = rows(self.params)
+            grads = torch.empty_like(params)
+        else:
+            params, grads = self._rows(lo, hi)
         args = [gather_cells(rows(x), idx) for x in self.sources.values()] + [rows(x) for x in self.per_run.values()]
         loss, _, terms = self.net.batched_value_and_grad(params, self.loss_fn, *args, grad_RP=grads)
         loss, terms = loss[:n], {k: v[:n] for k, v in terms.items()}
@@ -196,13 +198,10 @@ class MinibatchStep:
         a = self.adam
         state = (self.params, self.grads, a.exp_avg, a.exp_avg_sq)
         mine = tuple(rows(t) for t in state)  # slices are views, written in place; a pair is copies
-        t_next = a.steps[lo:hi].cpu().numpy().astype(np.float64) + 1.0
-        step_size, bias2_sqrt = bias_corrections(np.asarray(lr_R, dtype=np.float64)[lo:hi], t_next, a.betas)
-        live = rows(torch.as_tensor(active)).to(device=self.params.device)
-        if pair:
-            step_size, bias2_sqrt = (x.expand(2) for x in (step_size, bias2_sqrt))
-        loss, stepped, stopped = self.graph(mine, idx, live, step_size.to(self.params.device),
-                                            bias2_sqrt.to(self.params.device),
+        # every run's Adam factors at its next step count, and the rows' picked as the state's are
+        factors = bias_corrections(lr_R, a.steps.cpu().numpy() + 1.0, a.betas) + (torch.as_tensor(active),)
+        step_size, bias2_sqrt, live = (rows(x.to(self.params.device)) for x in factors)
+        loss, stepped, stopped = self.graph(mine, idx, live, step_size, bias2_sqrt,
                                             [rows(x) for x in self.sources.values()],
                                             [rows(x) for x in self.per_run.values()])
         n = hi - lo
