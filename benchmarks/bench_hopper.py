@@ -12,12 +12,17 @@ alone, and the whole command), each run's final return (mean of its last 100 tra
 episodes) and the greedy evaluation.
 
     pip install -c constraints.txt -e ".[bench,mujoco]"   # Stable-Baselines3, MuJoCo
-    python benchmarks/bench_hopper.py [--steps 500000] [--runs 5] [--eval-episodes 10]
+    python benchmarks/bench_hopper.py [--steps 500000] [--runs 5] [--eval-episodes 10] [--compile false,true]
+
+``--compile false,true`` times rl-lab once per ``agent.compile`` value, after the same SB3
+reference; the compiled runs share one Inductor cache in this invocation, so the first compiles
+cold and is labelled so.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import re
 import statistics
 import subprocess
@@ -73,14 +78,18 @@ def sb3_reference(runs: int, steps: int, eval_episodes: int) -> dict:
     return {"wall_s": wall, "train_s": train_wall, "steps": sum(o["steps"] for o in outs), "runs": outs}
 
 
-def rl_lab_run(runs: int, steps: int, eval_episodes: int) -> dict:
+def rl_lab_run(runs: int, steps: int, eval_episodes: int, compile: str = "false", cache: str | None = None) -> dict:
+    """One ``rl-lab experiment=hopper_ppo`` command, timed whole; ``compile``: agent.compile, its kernels
+    cached in ``cache``."""
+    env = {**os.environ, **({"TORCHINDUCTOR_CACHE_DIR": cache} if cache else {})}
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "run"
         start = time.perf_counter()
         proc = subprocess.run([RL_LAB, "experiment=hopper_ppo", f"runner.runs={runs}", f"runner.steps={steps}",
                                f"runner.eval_episodes={eval_episodes}", "runner.progress=none", f"hydra.run.dir={out}",
+                               f"agent.compile={compile}",
                                f"tracking.uri=sqlite:///{tmp}/m.db", f"tracking.artifact_location={tmp}/art"],
-                              capture_output=True, text=True, cwd=tmp)
+                              capture_output=True, text=True, cwd=tmp, env=env)
         wall = time.perf_counter() - start
         if proc.returncode != 0:
             sys.exit(f"rl-lab failed:\n{proc.stderr[-3000:]}")
@@ -98,23 +107,32 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=500_000, help="env steps per run and per SB3 seed (the preset's)")
     ap.add_argument("--runs", type=int, default=5, help="rl-lab runs, and SB3 seeds")
     ap.add_argument("--eval-episodes", type=int, default=10, help="greedy episodes per run after training")
+    ap.add_argument("--compile", default="false", help="agent.compile values to time rl-lab with, comma-separated")
     args = ap.parse_args()
     print(machine())
     print(f"== hopper_ppo, {args.runs} runs x {args.steps:,} env steps, {args.eval_episodes} greedy episodes each")
     ref = sb3_reference(args.runs, args.steps, args.eval_episodes)
-    ours = rl_lab_run(args.runs, args.steps, args.eval_episodes)
-    rows = {"Stable-Baselines3 PPO (one seed per core)": (ref, [o["final"] for o in ref["runs"]],
-                                                            statistics.mean(o["eval"] for o in ref["runs"])),
-            "rl-lab experiment=hopper_ppo": (ours, ours["finals"], ours["eval"])}
-    print(f"{'':44s} {'training':>14s} {'whole':>14s}  final return per run (mean, range)       greedy")
+    sb3_finals = [o["final"] for o in ref["runs"]]
+    rows = {"Stable-Baselines3 PPO (one seed per core)": (ref, sb3_finals,
+                                                            statistics.mean(o["eval"] for o in ref["runs"]))}
+    with tempfile.TemporaryDirectory() as cache:
+        compiled_before = False
+        for comp in args.compile.split(","):
+            ours = rl_lab_run(args.runs, args.steps, args.eval_episodes, comp, cache)
+            label = "rl-lab experiment=hopper_ppo" + (
+                "" if comp == "false" else f" agent.compile={comp} ({'warm' if compiled_before else 'cold'})")
+            compiled_before |= comp != "false"
+            rows[label] = (ours, ours["finals"], ours["eval"])
+    print(f"{'':56s} {'training':>14s} {'whole':>14s}  final return per run (mean, range)       greedy")
     for name, (r, finals, greedy) in rows.items():
-        print(f"{name:44s} {r['steps'] / r['train_s']:8,.0f} st/s {r['steps'] / r['wall_s']:8,.0f} st/s  "
+        print(f"{name:56s} {r['steps'] / r['train_s']:8,.0f} st/s {r['steps'] / r['wall_s']:8,.0f} st/s  "
               f"{statistics.mean(finals):7.1f} ({min(finals):.1f} .. {max(finals):.1f})   {greedy:8.1f}")
-    print(f"rl-lab / SB3 env steps/s: training {ref['train_s'] / ours['train_s']:.2f}x, whole "
-          f"{ref['wall_s'] / ours['wall_s']:.2f}x (target >= 2x); rl-lab's final mean within SB3's range: "
-          f"{min(o['final'] for o in ref['runs']) <= statistics.mean(ours['finals']) <= max(o['final'] for o in ref['runs'])}")
-    for line in ours["summary"]:
-        print(f"  rl-lab: {line}")
+    for name, (r, finals, _) in list(rows.items())[1:]:
+        print(f"{name}: rl-lab / SB3 env steps/s: training {ref['train_s'] / r['train_s']:.2f}x, whole "
+              f"{ref['wall_s'] / r['wall_s']:.2f}x (target >= 2x); final mean within SB3's range: "
+              f"{min(sb3_finals) <= statistics.mean(finals) <= max(sb3_finals)}")
+        for line in r["summary"]:
+            print(f"  {line}")
 
 
 if __name__ == "__main__":
