@@ -15,6 +15,7 @@
    (``-m runner.runs=1 runner.seed=range(0,20)``), against the batched command.
 
     python benchmarks/bench_foundation.py [--pairs 2] [--against 48e0151] [--rounds 3] [--unbatched]
+    python benchmarks/bench_foundation.py --pairs 0 --rounds 0 --unbatched   # the unbatched comparison alone
 """
 
 from __future__ import annotations
@@ -136,14 +137,15 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--pairs", type=int, default=2, help="interleaved pairs of the default experiment (0: none)")
     ap.add_argument("--against", default="48e0151", help="a commit to time beside this one ('' for none)")
-    ap.add_argument("--rounds", type=int, default=3, help="rounds of the plain loop against 4 and 20 runs")
+    ap.add_argument("--rounds", type=int, default=3, help="rounds of the plain loop against 4 and 20 runs (0: none)")
     ap.add_argument("--unbatched", action="store_true", help="also the 20 runs one process each")
     args = ap.parse_args()
     print(machine())
     with tempfile.TemporaryDirectory() as tmp:
         if args.pairs:
             default_experiment(args, Path(tmp))
-        against_plain_loop(Path(tmp), args.rounds)
+        if args.rounds:
+            against_plain_loop(Path(tmp), args.rounds)
         if args.unbatched:
             unbatched(Path(tmp))
 
