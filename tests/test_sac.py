@@ -218,7 +218,7 @@ def test_dpoac_sac_preset_pushes_with_a_continuous_force_in_newtons(tmp_path):
     assert (cfg.env.name, cfg.env.force_levels, cfg.agent.name, cfg.runner.runs, cfg.runner.steps) == (
         "dpoac", None, "sac", 20, 100_000)
     assert cfg.agent.buffer_size >= cfg.runner.steps and cfg.agent.learning_starts == 1000
-    assert list(cfg.agent.network.hidden) == [64, 64] and cfg.agent.critic_network is None  # dpoac_ppo's size
+    assert list(cfg.agent.network["hidden"]) == [64, 64] and cfg.agent.critic_network is None  # dpoac_ppo's size
     from rl_lab.experiment import run_experiment
 
     agent = build(make_cfg("experiment=dpoac_sac", "runner.runs=2", "agent.network.hidden=[8]")).agent
